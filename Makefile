@@ -1,0 +1,35 @@
+# Every target sets up what it needs: the first run creates .venv from requirements/dev.txt,
+# pinned by constraints.txt, and installs this package into it (editable).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.clidd-installed
+PYTEST_ARGS ?=
+export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+
+.PHONY: venv test demo bench lint fuzz clean
+
+venv: $(STAMP)
+
+$(STAMP): requirements/dev.txt constraints.txt setup.py
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -r requirements/dev.txt -c constraints.txt
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	@echo "make demo: the extractor/matcher demo lands with the nodes issue; not available yet." >&2
+	@exit 2
+
+bench: $(STAMP)
+	$(VENV)/bin/clidd-bench all --out docs/bench
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check clidd_ros msg_adapters test
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

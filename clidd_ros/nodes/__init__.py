@@ -1,0 +1,1 @@
+"""ROS 2 nodes: thin rclpy glue over the ROS-free core."""

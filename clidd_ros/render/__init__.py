@@ -1,0 +1,1 @@
+"""Exact ray-plane renderer used to make the ground-truth fixture bags."""

@@ -1,0 +1,1 @@
+"""Command-line tools: bags, benchmarks, training and evaluation."""

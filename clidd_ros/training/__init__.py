@@ -1,0 +1,1 @@
+"""Teacher distillation training (needs the `train` extra: kornia)."""

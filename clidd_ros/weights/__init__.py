@@ -1,0 +1,1 @@
+"""Shipped CLIDD weights (one state dict per variant) and their manifest."""

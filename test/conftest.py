@@ -1,0 +1,34 @@
+"""Shared fixtures: a private ROS_DOMAIN_ID per test, paths to ../shared."""
+from __future__ import annotations
+
+import itertools
+import os
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+# Domain ids 1..100, offset by pid so two concurrent pytest runs rarely collide.
+_domains = itertools.count((os.getpid() * 7) % 100)
+
+
+def next_domain_id() -> int:
+    return 1 + next(_domains) % 100
+
+
+@pytest.fixture
+def ros_domain_id(monkeypatch) -> int:
+    """A ROS_DOMAIN_ID of this test's own, exported for subprocesses too."""
+    domain = next_domain_id()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("RMW_IMPLEMENTATION", os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"))
+    return domain
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    if not SHARED.is_dir():
+        pytest.skip("../shared is absent")
+    return SHARED
