@@ -42,6 +42,7 @@ setup(
         "clidd_ros.tools",
         "clidd_ros.training",
         "clidd_ros.render",
+        "clidd_ros.bagio",
         "clidd_ros.weights",
     ],
     package_data={"clidd_ros.weights": ["*.pt", "manifest.json"]},

@@ -31,7 +31,7 @@ class BasicLayer(nn.Module):
 
 
 class ResNetBlock(nn.Module):
-    """3x3 conv + BN + ReLU + 3x3 conv + BN, plus the skip (1x1 conv with bias when widths differ)."""
+    """conv3x3-BN-ReLU-conv3x3-BN plus the skip (1x1 conv with bias when widths differ), ReLU."""
 
     def __init__(self, c_in: int, c_out: int):
         super().__init__()

@@ -1,0 +1,1 @@
+"""Accuracy evaluation: synthetic homographies, HPatches layout, real sequences."""

@@ -1,0 +1,226 @@
+"""ROS-free feature extraction: image -> keypoints, scores, unit-norm descriptors.
+
+Keypoint convention: (x, y) in input-image pixels, float32, where integer values are pixel
+centres (OpenCV's convention). The network runs on the image resized so that H and W are
+multiples of 32 (and the longer side at most ``max_image_size``); keypoints are mapped back.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .kernels import resolve_backend
+from .model import build_model, fuse_bn, get_config
+from .model.postprocess import select_keypoints
+from .model.weights import WeightsError, load_into, read_state_dict, shipped_state_dict
+
+MIN_SIDE = 32
+
+
+@dataclass
+class Features:
+    """Sparse features of one image."""
+
+    keypoints: np.ndarray  # (N, 2) float32, x then y, input pixels
+    scores: np.ndarray  # (N,) float32, detection logits
+    descriptors: np.ndarray  # (N, D) float32, unit norm
+    image_size: tuple[int, int]  # (height, width) of the input image
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.keypoints)
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"device={device!r} requested but CUDA is not available on this "
+                           "machine; use device='cpu' or 'auto'")
+    if device != "cpu" and not device.startswith("cuda"):
+        raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {device!r}")
+    return torch.device(device)
+
+
+def image_to_tensor(image: np.ndarray) -> torch.Tensor:
+    """Validate an HxW (uint8/uint16/float32) or HxWx3 uint8 RGB image -> (1, 3, H, W) in [0, 1]."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
+    if image.ndim == 2:
+        scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0,
+                 np.dtype(np.float32): 1.0}.get(image.dtype)
+        if scale is None:
+            raise ValueError(f"a gray image must be uint8, uint16 or float32, got {image.dtype}")
+    elif image.ndim == 3 and image.shape[2] == 3:
+        if image.dtype != np.uint8:
+            raise ValueError(f"an RGB image must be uint8, got {image.dtype}")
+        scale = 255.0
+    else:
+        raise ValueError(f"image must be HxW or HxWx3 (RGB), got shape {image.shape}")
+    height, width = image.shape[:2]
+    if height < MIN_SIDE or width < MIN_SIDE:
+        raise ValueError(f"image is {width}x{height} px; both sides must be at least {MIN_SIDE}")
+    tensor = torch.from_numpy(np.ascontiguousarray(image)).float()
+    if scale != 1.0:
+        tensor = tensor / scale
+    else:
+        tensor = torch.nan_to_num(tensor).clamp_(0.0, 1.0)
+    tensor = tensor[None, None].expand(1, 3, height, width) if image.ndim == 2 else \
+        tensor.permute(2, 0, 1)[None]
+    return tensor.contiguous()
+
+
+def network_size(height: int, width: int, max_image_size: int | None) -> tuple[int, int]:
+    """(H, W) the network runs at: scaled to the size cap, rounded down to multiples of 32."""
+    scale = 1.0
+    if max_image_size:
+        scale = min(1.0, max_image_size / max(height, width))
+    net_h = int(height * scale) // 32 * 32
+    net_w = int(width * scale) // 32 * 32
+    if net_h < MIN_SIDE or net_w < MIN_SIDE:
+        raise ValueError(f"image {width}x{height} with max_image_size={max_image_size} leaves "
+                         f"less than {MIN_SIDE} px for the network")
+    return net_h, net_w
+
+
+class Extractor:
+    """CLIDD keypoints and descriptors for numpy images.
+
+    ``weights``: None = the shipped weights of ``variant``; a path = our own or an official
+    release file (plain state dict, loaded with weights_only=True); "random" = random init.
+    """
+
+    def __init__(
+        self,
+        variant: str = "A48",
+        weights: str | Path | None = None,
+        device: str = "auto",
+        backend: str = "auto",
+        max_keypoints: int = 1024,
+        nms_radius: int = 2,
+        score_threshold: float | None = None,
+        max_image_size: int | None = None,
+        subpixel: bool = False,
+        fuse: bool = True,
+        **ablation,
+    ):
+        if max_keypoints < 1:
+            raise ValueError(f"max_keypoints must be >= 1, got {max_keypoints}")
+        if nms_radius < 0:
+            raise ValueError(f"nms_radius must be >= 0, got {nms_radius}")
+        if max_image_size is not None and max_image_size < MIN_SIDE:
+            raise ValueError(f"max_image_size must be >= {MIN_SIDE}, got {max_image_size}")
+        self.config = get_config(variant, **ablation)
+        self.variant = self.config.name
+        self.device = resolve_device(device)
+        self.backend = resolve_backend(backend, self.device)
+        self.max_keypoints = int(max_keypoints)
+        self.nms_radius = int(nms_radius)
+        self.score_threshold = score_threshold
+        self.max_image_size = max_image_size
+        self.subpixel = subpixel
+        self._fuse = fuse
+        self.weights_source = "random" if weights == "random" else str(weights or "shipped")
+        network = build_model(self.config)
+        if weights is None:
+            load_into(network, shipped_state_dict(self.variant), f"shipped {self.variant} weights")
+        elif weights != "random":
+            load_into(network, read_state_dict(weights), str(weights))
+        self._set_network(network)
+
+    def _set_network(self, network: torch.nn.Module) -> None:
+        network = network.eval()
+        self.model = (fuse_bn(network) if self._fuse else network).to(self.device)
+
+    def load_official(self, path: str | Path) -> None:
+        """Load an authors' release file (A48.pth ... U128.pth) into this extractor."""
+        network = build_model(self.config)
+        load_into(network, read_state_dict(path), str(path))
+        self.weights_source = str(path)
+        self._set_network(network)
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.config.c_desc
+
+    @torch.inference_mode()
+    def extract_tensor(self, images: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor,
+                                                                  torch.Tensor]]:
+        """Batched entry point: (B, 3, H, W) float in [0, 1], H and W multiples of 32.
+
+        Returns per image (keypoints (N, 2), scores (N,), descriptors (N, D)) in the batch's
+        pixel coordinates, on the extractor's device.
+        """
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+        height, width = images.shape[-2:]
+        if height % 32 or width % 32 or height < MIN_SIDE or width < MIN_SIDE:
+            raise ValueError(f"H and W must be multiples of 32 (>= 32), got {height}x{width}")
+        images = images.to(self.device, torch.float32)
+        levels = self.model.backbone(images)
+        logits = self.model.detect(levels)
+        selected = select_keypoints(logits, self.max_keypoints, self.nms_radius,
+                                    self.score_threshold, subpixel=self.subpixel)
+        counts = [len(k) for k, _ in selected]
+        n_max = max(counts) if counts else 0
+        padded = images.new_zeros(len(selected), n_max, 2)
+        for b, (kps, _) in enumerate(selected):
+            padded[b, :len(kps)] = kps
+        descriptors = self.model.describe(levels, padded, (height, width), backend=self.backend)
+        return [(kps, scores, descriptors[b, :len(kps)])
+                for b, (kps, scores) in enumerate(selected)]
+
+    @torch.inference_mode()
+    def __call__(self, image: np.ndarray) -> Features:
+        timings = {}
+        start = time.perf_counter()
+        tensor = image_to_tensor(image)
+        height, width = tensor.shape[-2:]
+        net_h, net_w = network_size(height, width, self.max_image_size)
+        tensor = tensor.to(self.device)
+        if (net_h, net_w) != (height, width):
+            tensor = F.interpolate(tensor, size=(net_h, net_w), mode="bilinear",
+                                   align_corners=False, antialias=True)
+        timings["preprocess"] = _lap(start, self.device)
+        t = time.perf_counter()
+        levels = self.model.backbone(tensor)
+        timings["backbone"] = _lap(t, self.device)
+        t = time.perf_counter()
+        logits = self.model.detect(levels)
+        timings["detect"] = _lap(t, self.device)
+        t = time.perf_counter()
+        (keypoints, scores), = select_keypoints(logits, self.max_keypoints, self.nms_radius,
+                                                self.score_threshold, subpixel=self.subpixel)
+        timings["postprocess"] = _lap(t, self.device)
+        t = time.perf_counter()
+        descriptors = self.model.describe(levels, keypoints[None], (net_h, net_w),
+                                          backend=self.backend)[0]
+        timings["describe"] = _lap(t, self.device)
+        # Network pixel centres -> input pixel centres.
+        scale = keypoints.new_tensor([width / net_w, height / net_h])
+        keypoints = (keypoints + 0.5) * scale - 0.5
+        timings["total"] = _lap(start, self.device)
+        return Features(
+            keypoints=keypoints.float().cpu().numpy().reshape(-1, 2),
+            scores=scores.float().cpu().numpy().reshape(-1),
+            descriptors=descriptors.float().cpu().numpy().reshape(-1, self.descriptor_dim),
+            image_size=(int(height), int(width)),
+            timings_ms=timings,
+        )
+
+
+def _lap(start: float, device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return (time.perf_counter() - start) * 1e3
+
+
+__all__ = ["Extractor", "Features", "WeightsError", "image_to_tensor", "network_size",
+           "resolve_device"]

@@ -1,0 +1,375 @@
+"""ROS-free per-frame logic shared by the nodes and ``clidd-bag process``.
+
+Messages are duck-typed (rclpy or rosbags classes; msg_adapters converts both), so this module
+never imports rclpy:
+
+* :class:`ExtractorSettings` - the extractor parameters in their ROS form (``weights: ""`` =
+  shipped, ``score_threshold: -.inf`` = none, ``max_image_size: 0`` = no cap), validated and
+  turned into an :class:`~clidd_ros.extractor.Extractor`;
+* :class:`FeaturePipeline` - image message -> extractor input -> Features -> features
+  PointCloud2, with an extractor that can be replaced atomically while frames flow;
+* :class:`MatchSettings`, :class:`FrameMatcher` - features message pairs -> matches message,
+  refusing incompatible descriptors with one warning per change;
+* :class:`SequentialPairs` and :class:`ApproximateSync` - which features messages to pair;
+* :func:`draw_keypoints`, :func:`draw_matches` - debug images.
+"""
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from msg_adapters import (
+    AdapterError,
+    FeaturesMessage,
+    features_to_pointcloud2,
+    image_msg_to_extractor_input,
+    matches_to_pointcloud2,
+    pointcloud2_to_features,
+)
+
+from .extractor import Extractor, Features
+from .matching import METHODS, match
+from .model.config import VARIANTS
+
+DEVICES = ("auto", "cpu", "cuda")
+BACKENDS = ("auto", "torch", "triton")
+DESCRIPTOR_ENCODINGS = ("float32", "int8")
+WEIGHTS_SHIPPED = ""
+WARM_UP_SIDE = 64
+
+
+class MalformedInput(ValueError):
+    """An input message that cannot be processed (bad encoding, size, layout): skip it."""
+
+
+def stamp_seconds(header) -> float:
+    return float(header.stamp.sec) + float(header.stamp.nanosec) * 1e-9
+
+
+@dataclass(frozen=True)
+class ExtractorSettings:
+    """Everything that defines an Extractor, in the node parameters' conventions."""
+
+    variant: str = "A48"
+    weights: str = WEIGHTS_SHIPPED
+    device: str = "auto"
+    backend: str = "auto"
+    max_keypoints: int = 1024
+    nms_radius: int = 2
+    score_threshold: float = float("-inf")
+    max_image_size: int = 0
+
+    def problem(self) -> str | None:
+        """Why these settings cannot work (checked before anything is loaded), or None."""
+        if self.variant not in VARIANTS:
+            return f"variant {self.variant!r} is unknown; choose one of {', '.join(VARIANTS)}"
+        if self.device not in DEVICES and not self.device.startswith("cuda:"):
+            return f"device {self.device!r} is not one of auto, cpu, cuda, cuda:N"
+        if self.backend not in BACKENDS:
+            return f"backend {self.backend!r} is not one of {', '.join(BACKENDS)}"
+        if self.max_keypoints < 1:
+            return f"max_keypoints must be >= 1, got {self.max_keypoints}"
+        if self.nms_radius < 0:
+            return f"nms_radius must be >= 0, got {self.nms_radius}"
+        if math.isnan(self.score_threshold) or self.score_threshold == math.inf:
+            return f"score_threshold must be finite or -.inf (none), got {self.score_threshold}"
+        if 0 < self.max_image_size < 32:
+            return f"max_image_size must be 0 (no cap) or >= 32, got {self.max_image_size}"
+        return None
+
+    def build(self) -> Extractor:
+        """A ready Extractor; ValueError for bad settings, WeightsError / RuntimeError from
+        loading (missing or corrupt weights, CUDA unavailable)."""
+        reason = self.problem()
+        if reason:
+            raise ValueError(reason)
+        return Extractor(
+            variant=self.variant,
+            weights=self.weights or None,
+            device=self.device,
+            backend=self.backend,
+            max_keypoints=self.max_keypoints,
+            nms_radius=self.nms_radius,
+            score_threshold=(self.score_threshold if math.isfinite(self.score_threshold)
+                             else None),
+            max_image_size=self.max_image_size or None,
+        )
+
+    @classmethod
+    def from_mapping(cls, values: dict[str, Any]) -> ExtractorSettings:
+        """Settings from a parameter mapping; keys that are not settings are ignored."""
+        names = cls.__dataclass_fields__
+        return cls(**{key: value for key, value in values.items() if key in names})
+
+    def updated(self, values: dict[str, Any]) -> ExtractorSettings:
+        names = self.__dataclass_fields__
+        return replace(self, **{key: value for key, value in values.items() if key in names})
+
+
+@dataclass
+class FrameResult:
+    """One processed image."""
+
+    header: Any
+    image: np.ndarray  # the extractor input (for debug drawing)
+    features: Features
+    message: Any  # the features PointCloud2
+    variant: str
+
+
+class FeaturePipeline:
+    """Image messages -> features messages with a swappable extractor.
+
+    ``swap`` builds the new extractor before replacing the reference, so a failed load leaves
+    the running one untouched and a frame in flight finishes on the extractor it started with.
+    """
+
+    def __init__(self, settings: ExtractorSettings, descriptor_encoding: str = "float32",
+                 features_cls=None):
+        if descriptor_encoding not in DESCRIPTOR_ENCODINGS:
+            raise ValueError(f"descriptor_encoding must be one of {DESCRIPTOR_ENCODINGS}, "
+                             f"got {descriptor_encoding!r}")
+        self.descriptor_encoding = descriptor_encoding
+        self._features_cls = features_cls
+        self._lock = threading.Lock()
+        self._state = (settings, self._load(settings))
+
+    @staticmethod
+    def _load(settings: ExtractorSettings) -> Extractor:
+        """Build and run once on a blank image, so the first real frame pays no lazy set-up."""
+        extractor = settings.build()
+        extractor(np.zeros((WARM_UP_SIDE, WARM_UP_SIDE), np.uint8))
+        return extractor
+
+    @property
+    def settings(self) -> ExtractorSettings:
+        return self._state[0]
+
+    @property
+    def extractor(self) -> Extractor:
+        return self._state[1]
+
+    def swap(self, settings: ExtractorSettings) -> Extractor:
+        """Load ``settings`` aside and switch to them; on any error nothing changes."""
+        with self._lock:
+            self._state = (settings, self._load(settings))
+            return self._state[1]
+
+    def set_descriptor_encoding(self, encoding: str) -> None:
+        if encoding not in DESCRIPTOR_ENCODINGS:
+            raise ValueError(f"descriptor_encoding must be one of {DESCRIPTOR_ENCODINGS}")
+        self.descriptor_encoding = encoding
+
+    def process(self, image_msg) -> FrameResult:
+        """Extract features from an Image or CompressedImage message.
+
+        MalformedInput for a message that cannot be converted or is too small; any other
+        exception (e.g. CUDA out of memory) is a failure of this frame only.
+        """
+        _, extractor = self._state  # one consistent (settings, extractor) for this frame
+        try:
+            image = image_msg_to_extractor_input(image_msg)
+        except AdapterError as exc:
+            raise MalformedInput(str(exc)) from exc
+        try:
+            features = extractor(image)
+        except ValueError as exc:  # the extractor's checks: size, dtype, layout
+            raise MalformedInput(str(exc)) from exc
+        message = features_to_pointcloud2(
+            features.keypoints, features.scores, features.descriptors, image_msg.header,
+            extractor.variant, encoding=self.descriptor_encoding, msg_cls=self._features_cls)
+        return FrameResult(image_msg.header, image, features, message, extractor.variant)
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    method: str = "dual_softmax"
+    temperature: float = 20.0
+    threshold: float = 0.01
+    ratio: float = 0.0  # Lowe ratio for mnn; 0 disables
+
+    def problem(self) -> str | None:
+        if self.method not in METHODS:
+            return f"method {self.method!r} is not one of {', '.join(METHODS)}"
+        if not self.temperature > 0:
+            return f"temperature must be > 0, got {self.temperature}"
+        if not 0.0 <= self.ratio <= 1.0:
+            return f"ratio must be in [0, 1] (0 disables), got {self.ratio}"
+        return None
+
+    def updated(self, values: dict[str, Any]) -> MatchSettings:
+        names = self.__dataclass_fields__
+        return replace(self, **{key: value for key, value in values.items() if key in names})
+
+
+def decode_features(msg) -> FeaturesMessage:
+    """A features PointCloud2 -> FeaturesMessage; MalformedInput when it does not decode."""
+    try:
+        return pointcloud2_to_features(msg)
+    except AdapterError as exc:
+        raise MalformedInput(str(exc)) from exc
+
+
+@dataclass
+class MatchResult:
+    frame0: FeaturesMessage
+    frame1: FeaturesMessage
+    idx0: np.ndarray
+    idx1: np.ndarray
+    confidence: np.ndarray
+    message: Any
+    match_ms: float
+
+
+@dataclass
+class Incompatible:
+    """Two frames that cannot be matched; ``warn`` is True once per change of the reason."""
+
+    reason: str
+    warn: bool
+
+
+class FrameMatcher:
+    """Matches FeaturesMessage pairs; refuses different variants or descriptor dimensions."""
+
+    def __init__(self, settings: MatchSettings, matches_cls=None):
+        reason = settings.problem()
+        if reason:
+            raise ValueError(reason)
+        self.settings = settings
+        self._matches_cls = matches_cls
+        self._last_refusal: str | None = None
+
+    def match(self, frame0: FeaturesMessage, frame1: FeaturesMessage) -> MatchResult | Incompatible:
+        reason = _incompatibility(frame0, frame1)
+        if reason is not None:
+            warn = reason != self._last_refusal
+            self._last_refusal = reason
+            return Incompatible(reason, warn)
+        self._last_refusal = None
+        settings = self.settings
+        start = time.perf_counter()
+        idx0, idx1, confidence = match(
+            frame0.descriptors, frame1.descriptors, method=settings.method,
+            temperature=settings.temperature, threshold=settings.threshold,
+            ratio=settings.ratio or None)
+        match_ms = (time.perf_counter() - start) * 1e3
+        message = matches_to_pointcloud2(
+            frame0.keypoints[idx0], frame1.keypoints[idx1], confidence, idx0, idx1,
+            frame0.header, frame1.header, msg_cls=self._matches_cls)
+        return MatchResult(frame0, frame1, idx0, idx1, confidence, message, match_ms)
+
+
+def _incompatibility(frame0: FeaturesMessage, frame1: FeaturesMessage) -> str | None:
+    dim0, dim1 = frame0.descriptors.shape[1], frame1.descriptors.shape[1]
+    if dim0 != dim1:
+        return (f"descriptor dimensions differ: {frame0.variant} gives {dim0}, "
+                f"{frame1.variant} gives {dim1}; not matching these frames")
+    if frame0.variant != frame1.variant:
+        return (f"descriptors come from different variants ({frame0.variant} vs "
+                f"{frame1.variant}); not matching these frames")
+    return None
+
+
+class SequentialPairs:
+    """Pairs each frame with the previous one of the same source."""
+
+    def __init__(self):
+        self._previous: dict[str, FeaturesMessage] = {}
+
+    def push(self, frame: FeaturesMessage, source: str = "") -> tuple[FeaturesMessage,
+                                                                   FeaturesMessage] | None:
+        previous = self._previous.get(source)
+        self._previous[source] = frame
+        return None if previous is None else (previous, frame)
+
+
+@dataclass
+class ApproximateSync:
+    """Approximate time synchronisation of two streams (stereo, two cameras).
+
+    A new item is paired with the other stream's queued item nearest in time if within
+    ``slop`` seconds; the pair and everything older on both sides leave the queues. Items
+    that can no longer be paired (older than the other stream's newest minus slop) are
+    discarded and counted in ``unpaired``. Queues hold at most ``queue_size`` items.
+    """
+
+    slop: float = 0.05
+    queue_size: int = 10
+    unpaired: int = 0
+    _queues: tuple[deque, deque] = field(default_factory=lambda: (deque(), deque()))
+    _newest: list = field(default_factory=lambda: [-math.inf, -math.inf])
+
+    def add(self, side: int, stamp: float, item) -> tuple[Any, Any] | None:
+        """Add ``item`` of stream ``side`` (0 or 1); a (item0, item1) pair when one forms."""
+        other = 1 - side
+        self._newest[side] = max(self._newest[side], stamp)
+        self._prune(other, self._newest[side] - self.slop)
+        queue = self._queues[other]
+        best = min(range(len(queue)), key=lambda i: abs(queue[i][0] - stamp), default=None)
+        if best is not None and abs(queue[best][0] - stamp) <= self.slop:
+            partner = queue[best][1]
+            for _ in range(best + 1):
+                queue.popleft()
+            self.unpaired += best
+            self._prune(side, stamp)
+            return (item, partner) if side == 0 else (partner, item)
+        own = self._queues[side]
+        own.append((stamp, item))
+        if len(own) > self.queue_size:
+            own.popleft()
+            self.unpaired += 1
+        return None
+
+    def _prune(self, side: int, before: float) -> None:
+        queue = self._queues[side]
+        while queue and queue[0][0] < before:
+            queue.popleft()
+            self.unpaired += 1
+
+
+def to_bgr8(image: np.ndarray) -> np.ndarray:
+    """An extractor input (gray uint8/uint16/float32 or RGB uint8) as a BGR uint8 image."""
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    if image.dtype == np.uint16:
+        gray = (image >> 8).astype(np.uint8)
+    elif image.dtype == np.uint8:
+        gray = image
+    else:
+        gray = (np.clip(np.nan_to_num(image), 0.0, 1.0) * 255.0).astype(np.uint8)
+    return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+
+
+def draw_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
+    canvas = to_bgr8(image).copy()
+    for x, y in np.round(keypoints).astype(int):
+        cv2.circle(canvas, (int(x), int(y)), 2, (0, 255, 0), 1, cv2.LINE_AA)
+    return canvas
+
+
+def draw_matches(image0: np.ndarray, image1: np.ndarray, points0: np.ndarray,
+                 points1: np.ndarray, max_lines: int = 300) -> np.ndarray:
+    """Side-by-side images with a line per match (an evenly spaced subset past max_lines)."""
+    left, right = to_bgr8(image0), to_bgr8(image1)
+    height = max(left.shape[0], right.shape[0])
+    canvas = np.zeros((height, left.shape[1] + right.shape[1], 3), np.uint8)
+    canvas[:left.shape[0], :left.shape[1]] = left
+    canvas[:right.shape[0], left.shape[1]:] = right
+    step = max(1, len(points0) // max_lines)
+    offset = np.array([left.shape[1], 0], np.float32)
+    for index, (p0, p1) in enumerate(zip(points0[::step], points1[::step] + offset, strict=True)):
+        colour = tuple(int(c) for c in cv2.applyColorMap(
+            np.uint8([[index * 37 % 256]]), cv2.COLORMAP_HSV)[0, 0])
+        a, b = tuple(int(v) for v in np.round(p0)), tuple(int(v) for v in np.round(p1))
+        cv2.line(canvas, a, b, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, a, 2, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, b, 2, colour, 1, cv2.LINE_AA)
+    return canvas

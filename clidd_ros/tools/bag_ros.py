@@ -1,0 +1,185 @@
+"""The DDS side of `clidd-bag`: ``play`` (bag -> topics) and ``record --topics`` (topics ->
+bag). The only module of the bag tools that imports rclpy.
+
+Messages travel serialized both ways (rclpy publishes and receives raw CDR), so nothing is
+deserialized: a bag message is published byte for byte and a received one written as is.
+Images (Image, CompressedImage, CameraInfo) are published with sensor-data QoS (best effort,
+keep last 5); other topics reliable, keep last 10. The recorder matches each topic's
+publishers: best effort if any publisher is, else reliable.
+"""
+from __future__ import annotations
+
+import importlib
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from ..bagio import BagError, BagReader, BagWriter
+
+SENSOR_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
+                "sensor_msgs/msg/CameraInfo")
+
+
+def message_class(msgtype: str):
+    """rclpy class of a 'pkg/msg/Name' type; BagError when its package is not installed."""
+    package, kind, name = msgtype.split("/")
+    try:
+        return getattr(importlib.import_module(f"{package}.{kind}"), name)
+    except (ImportError, AttributeError) as exc:
+        raise BagError(f"no Python message class for {msgtype} (is the {package} package of "
+                       "ROS 2 installed?)") from exc
+
+
+def _init_rclpy():
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    return rclpy
+
+
+def _qos(best_effort: bool, depth: int):
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                      durability=DurabilityPolicy.VOLATILE,
+                      reliability=ReliabilityPolicy.BEST_EFFORT if best_effort
+                      else ReliabilityPolicy.RELIABLE)
+
+
+def parse_remaps(remaps: list[str]) -> dict[str, str]:
+    mapping = {}
+    for item in remaps:
+        source, sep, target = item.partition(":=")
+        if not sep or not source or not target:
+            raise BagError(f"--remap {item!r}: expected FROM:=TO")
+        mapping[source] = target
+    return mapping
+
+
+def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
+         topics: list[str] | None = None, remaps: list[str] = (),
+         wait_for_subscribers: float = 0.0, start_delay: float = 0.5,
+         stop: Callable[[], bool] = lambda: False,
+         log: Callable[[str], None] = print) -> dict[str, int]:
+    """Publish a bag's messages with their recorded spacing divided by ``rate``.
+
+    ``wait_for_subscribers`` > 0: first wait up to that many seconds until every image topic
+    has a subscriber. Returns messages published per (output) topic.
+    """
+    if not rate > 0:
+        raise BagError(f"--rate must be positive, got {rate}")
+    mapping = parse_remaps(list(remaps))
+    with BagReader(bag_path) as reader:
+        known = reader.topics()
+        for name in topics or ():
+            if name not in known:
+                raise BagError(f"{bag_path}: no topic {name!r} in the bag "
+                               f"(topics: {', '.join(sorted(known))})")
+        connections = [c for c in reader.connections if not topics or c.topic in topics]
+        classes = {c.msgtype: message_class(c.msgtype) for c in connections}
+        rclpy = _init_rclpy()
+        try:
+            node = rclpy.create_node("clidd_bag_play")
+            publishers = {}
+            for conn in connections:
+                out = mapping.get(conn.topic, conn.topic)
+                sensor = conn.msgtype in SENSOR_TYPES
+                publishers[conn.id] = node.create_publisher(
+                    classes[conn.msgtype], out, _qos(sensor, 5 if sensor else 10))
+            image_pubs = [publishers[c.id] for c in connections
+                          if c.msgtype in SENSOR_TYPES[:2]]
+            if wait_for_subscribers > 0:
+                deadline = time.monotonic() + wait_for_subscribers
+                while not stop() and time.monotonic() < deadline and \
+                        not all(p.get_subscription_count() for p in image_pubs):
+                    time.sleep(0.05)
+                missing = [p.topic_name for p in image_pubs if not p.get_subscription_count()]
+                if missing:
+                    log(f"warning: no subscriber after {wait_for_subscribers:.1f} s on "
+                        f"{', '.join(missing)}; playing anyway")
+            time.sleep(start_delay)
+            counts = {p.topic_name: 0 for p in publishers.values()}
+            while not stop():
+                _play_once(reader, connections, publishers, rate, counts, stop)
+                if not loop:
+                    break
+            return counts
+        finally:
+            rclpy.try_shutdown()
+
+
+def _play_once(reader, connections, publishers, rate, counts, stop) -> None:
+    wall_start = time.monotonic()
+    bag_start = None
+    for conn, timestamp, raw in reader.messages(connections):
+        if bag_start is None:
+            bag_start = timestamp
+        delay = wall_start + (timestamp - bag_start) * 1e-9 / rate - time.monotonic()
+        while delay > 0 and not stop():
+            time.sleep(min(delay, 0.05))
+            delay = wall_start + (timestamp - bag_start) * 1e-9 / rate - time.monotonic()
+        if stop():
+            return
+        publisher = publishers[conn.id]
+        publisher.publish(bytes(raw))
+        counts[publisher.topic_name] += 1
+
+
+def record_topics(output: str | Path, topics: list[str], duration: float | None = None,
+                  idle_timeout: float | None = None, discovery_timeout: float = 30.0,
+                  overwrite: bool = False, stop: Callable[[], bool] = lambda: False,
+                  log: Callable[[str], None] = print) -> dict[str, int]:
+    """Record live ``topics`` into an MCAP bag until stopped, ``duration`` seconds after
+    subscribing, or ``idle_timeout`` seconds without a message once one has arrived."""
+    rclpy = _init_rclpy()
+    try:
+        node = rclpy.create_node("clidd_bag_record")
+        types = _discover(node, rclpy, topics, discovery_timeout, stop)
+        with BagWriter(output, overwrite=overwrite,
+                       custom_data={"recorded_live": ",".join(topics)}) as bag:
+            last = [None]
+            for topic in topics:
+                connection = bag.add_topic(topic, types[topic])
+                best_effort = any("BEST_EFFORT" in str(info.qos_profile.reliability)
+                                  for info in node.get_publishers_info_by_topic(topic))
+
+                def write(raw: bytes, connection=connection) -> None:
+                    bag.write(connection, time.time_ns(), raw)
+                    last[0] = time.monotonic()
+
+                node.create_subscription(message_class(types[topic]), topic, write,
+                                         _qos(best_effort, 100), raw=True)
+            log("recording " + ", ".join(f"{t} ({types[t]})" for t in topics))
+            sys.stdout.flush()
+            started = time.monotonic()
+            while not stop():
+                rclpy.spin_once(node, timeout_sec=0.05)
+                now = time.monotonic()
+                if duration is not None and now - started >= duration:
+                    break
+                if idle_timeout is not None and last[0] is not None and \
+                        now - last[0] >= idle_timeout:
+                    break
+            return dict(bag.counts)
+    finally:
+        rclpy.try_shutdown()
+
+
+def _discover(node, rclpy, topics: list[str], timeout: float, stop) -> dict[str, str]:
+    """Wait until every topic has a publisher; its type name ('pkg/msg/Name')."""
+    deadline = time.monotonic() + timeout
+    while True:
+        found = {name: kinds for name, kinds in node.get_topic_names_and_types()}
+        types = {t: found[t][0] for t in topics if found.get(t)}
+        if len(types) == len(topics) or stop():
+            break
+        if time.monotonic() > deadline:
+            missing = [t for t in topics if t not in types]
+            raise BagError(f"no publisher appeared on {', '.join(missing)} within "
+                           f"{timeout:.0f} s")
+        rclpy.spin_once(node, timeout_sec=0.1)
+    if len(types) < len(topics):
+        raise BagError("stopped before every topic had a publisher; nothing recorded")
+    return types

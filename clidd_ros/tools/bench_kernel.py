@@ -1,0 +1,185 @@
+"""`clidd-bench kernel`: the description head, fused/chunked vs unfused, over keypoint counts.
+
+For every variant and N = 1024 ... 16384 (log2 steps) it measures latency (median of
+``--repeat`` timed calls after a warm-up), keypoints/s and peak memory, writes
+``kernel.csv`` and ``kernel.png`` (log2 axes, like the paper's kernel-fusion figure) into
+``--out`` (default bench_output/kernel).
+
+Implementations: ``unfused`` (describe_unfused: every level's samples for all N keypoints in
+one tensor, then one matmul), ``chunked`` (describe_torch, the CPU path) and, on CUDA,
+``fused`` (the Triton kernels).
+
+Peak memory is the high-water mark of the bytes allocated during one call, above what was
+allocated before it. On CUDA it is torch.cuda.max_memory_allocated(); on the CPU it is
+replayed from the allocation and free events that torch.profiler records with
+``profile_memory=True`` (every tensor allocation of the call, inputs excluded).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from ..kernels import describe_torch, describe_unfused
+from ..model.config import VARIANTS, get_config
+
+DEFAULT_OUT = Path("bench_output/kernel")
+FIELDS = ("variant", "impl", "device", "n", "latency_ms", "keypoints_per_s", "peak_mib")
+
+
+def peak_bytes(fn: Callable[[], object], device: torch.device) -> int:
+    """Peak bytes allocated while ``fn()`` runs, above the allocation before the call."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.reset_peak_memory_stats(device)
+        before = torch.cuda.memory_allocated(device)
+        fn()
+        torch.cuda.synchronize(device)
+        return torch.cuda.max_memory_allocated(device) - before
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        fn()
+    events = sorted((e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"
+                     and e.device_type() == torch.autograd.DeviceType.CPU),
+                    key=lambda e: e.start_ns())
+    current = peak = 0
+    for event in events:
+        current += event.nbytes()
+        peak = max(peak, current)
+    return peak
+
+
+def latency_s(fn: Callable[[], object], device: torch.device, repeat: int) -> float:
+    """Median wall time of ``repeat`` calls after one warm-up call."""
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    fn()
+    sync()
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def make_inputs(variant: str, count: int, image_size: tuple[int, int], device: torch.device,
+                dtype: torch.dtype = torch.float32, seed: int = 0):
+    """Random feature maps (1/2, 1/8, 1/32 of the image), keypoints and head weights."""
+    cfg = get_config(variant)
+    height, width = image_size
+    gen = torch.Generator().manual_seed(seed)
+    features = [torch.randn(1, c, height // s, width // s, generator=gen).to(device, dtype)
+                for c, s in zip(cfg.channels, (2, 8, 32), strict=True)]
+    keypoints = (torch.rand(1, count, 2, generator=gen)
+                 * torch.tensor([width - 1.0, height - 1.0])).to(device)
+    rows = cfg.offset_sets * cfg.m * 2
+    pred_w = (torch.randn(rows, cfg.predictor_in, generator=gen) * 0.1).to(device)
+    pred_b = torch.randn(rows, generator=gen).to(device)
+    agg_w = (torch.randn(cfg.c_desc, cfg.c_sum, cfg.m, generator=gen)
+             / (cfg.c_sum * cfg.m) ** 0.5).to(device)
+    agg_b = torch.zeros(cfg.c_desc).to(device)
+    return (features, keypoints, image_size, pred_w, pred_b, agg_w, agg_b), cfg.max_offset
+
+
+def implementations(device: torch.device) -> dict[str, Callable]:
+    impls = {"unfused": describe_unfused, "chunked": describe_torch}
+    if device.type == "cuda":
+        from ..kernels.triton_ops import describe_triton
+        impls["fused"] = describe_triton
+    return impls
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), metavar="NAME",
+                        help="variants to measure (default: all nine)")
+    parser.add_argument("--n", nargs="+", type=int, default=[1024, 2048, 4096, 8192, 16384],
+                        help="keypoint counts (default: 1024 ... 16384 in log2 steps)")
+    parser.add_argument("--impl", nargs="+", default=None,
+                        help="implementations (default: unfused, chunked and, on CUDA, fused)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument("--dtype", choices=("float32", "float16"), default="float32",
+                        help="feature-map dtype (float16 only for the fused kernel)")
+    parser.add_argument("--image-size", type=int, nargs=2, default=(480, 640),
+                        metavar=("H", "W"))
+    parser.add_argument("--repeat", type=int, default=5, help="timed calls per point")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for (variant, impl) in dict.fromkeys((r["variant"], r["impl"]) for r in rows):
+        sel = [r for r in rows if r["variant"] == variant and r["impl"] == impl]
+        style = {"unfused": "--", "chunked": "-", "fused": "-"}.get(impl, ":")
+        ns = [r["n"] for r in sel]
+        axes[0].plot(ns, [r["keypoints_per_s"] for r in sel], style, marker="o",
+                     label=f"{variant} {impl}")
+        axes[1].plot(ns, [max(r["peak_mib"], 1e-3) for r in sel], style, marker="o",
+                     label=f"{variant} {impl}")
+    for ax, label in zip(axes, ("keypoints / s", "peak memory (MiB)"), strict=True):
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log", base=2)
+        ax.set_xlabel("keypoints N")
+        ax.set_ylabel(label)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[1].legend(fontsize=6, ncol=2)
+    fig.suptitle(f"CLIDD description head on {rows[0]['device']}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    device = torch.device(args.device)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dtype = getattr(torch, args.dtype)
+    available = implementations(device)
+    impls = args.impl or list(available)
+    unknown = [name for name in impls if name not in available]
+    if unknown:
+        print(f"clidd-bench kernel: {unknown} unavailable on {device}; choose from "
+              f"{list(available)}", file=sys.stderr)
+        return 2
+    if dtype == torch.float16 and impls != ["fused"]:
+        print("clidd-bench kernel: --dtype float16 needs --impl fused", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else DEFAULT_OUT
+    out.mkdir(parents=True, exist_ok=True)
+    label = torch.cuda.get_device_name(device) if device.type == "cuda" else \
+        f"cpu ({torch.get_num_threads()} threads)"
+    rows = []
+    for variant in args.variants:
+        for count in args.n:
+            inputs, max_offset = make_inputs(variant, count, tuple(args.image_size), device,
+                                             dtype)
+            for impl in impls:
+                call = lambda fn=available[impl]: fn(*inputs, max_offset=max_offset)
+                with torch.no_grad():
+                    seconds = latency_s(call, device, args.repeat)
+                    peak = peak_bytes(call, device)
+                row = {"variant": get_config(variant).name, "impl": impl, "device": label,
+                       "n": count, "latency_ms": round(seconds * 1e3, 3),
+                       "keypoints_per_s": round(count / seconds, 1),
+                       "peak_mib": round(peak / 2**20, 3)}
+                rows.append(row)
+                print(",".join(str(row[f]) for f in FIELDS), flush=True)
+    with open(out / "kernel.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    plot(rows, out / "kernel.png")
+    print(f"wrote {out / 'kernel.csv'} and {out / 'kernel.png'}")
+    return 0

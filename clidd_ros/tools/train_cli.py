@@ -1,0 +1,64 @@
+"""`clidd-train`: distil a CLIDD variant from ALIKED-N32 on a folder of photographs."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..model.config import VARIANTS
+
+DEFAULT_TEACHER = (Path(__file__).resolve().parents[2].parent
+                   / "shared/weights/teacher/aliked-n32.pth")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="clidd-train", description=__doc__)
+    parser.add_argument("--variant", required=True, choices=list(VARIANTS))
+    parser.add_argument("--images", required=True, type=Path,
+                        help="training photographs (never the validation folder)")
+    parser.add_argument("--out", required=True, type=Path, help="run folder (checkpoint, log)")
+    parser.add_argument("--teacher", type=Path, default=DEFAULT_TEACHER,
+                        help="ALIKED-N32 weights (default: %(default)s)")
+    parser.add_argument("--cache", default=None,
+                        help="teacher cache .npz, or several joined with commas "
+                             "(default: OUT/../teacher_cache_<size>.npz, built when missing)")
+    parser.add_argument("--crop-size", type=int, default=256)
+    parser.add_argument("--crops-per-image", type=int, default=1)
+    parser.add_argument("--iterations", type=int, default=3000)
+    parser.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--keypoints", type=int, default=1024,
+                        help="teacher keypoints used per crop (the paper: 1024)")
+    parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        from ..training.teacher import build_cache
+        from ..training.trainer import TrainConfig, train
+    except ImportError as exc:
+        print(f"clidd-train needs the 'train' extra (kornia): {exc}", file=sys.stderr)
+        return 2
+    cache = args.cache or str(args.out.parent / f"teacher_cache_{args.crop_size}.npz")
+    if "," not in cache and not Path(cache).is_file():
+        if not args.teacher.is_file():
+            print(f"teacher weights not found: {args.teacher}", file=sys.stderr)
+            return 2
+        build_cache(args.images, args.teacher, cache, args.crop_size, args.crops_per_image,
+                    args.seed)
+    cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
+                      iterations=args.iterations, minutes=args.minutes,
+                      batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
+                      threads=args.threads, seed=args.seed)
+    exported = train(cfg, resume=args.resume)
+    print(f"weights written to {exported}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""The three training losses of the paper (Sec. 3.4): DualSoftmax, Orthogonal-Procrustes and
+UnfoldSoftmax. Exact formulations are documented in docs/training.md."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+TEMPERATURE = 20.0
+DUSTBIN_LOGIT = 0.0
+
+
+def dual_softmax_loss(desc_a: torch.Tensor, desc_b: torch.Tensor, visible: torch.Tensor,
+                      temperature: float = TEMPERATURE) -> torch.Tensor:
+    """-mean log diag(softmax_r(tS) * softmax_c(tS)) over visible correspondences of one image.
+
+    desc_a, desc_b: (N, D) unit descriptors of corresponding points; visible: (N,) bool.
+    The softmaxes run over the visible points only (invisible ones have no partner).
+    """
+    a, b = desc_a[visible], desc_b[visible]
+    if a.shape[0] < 2:
+        return desc_a.sum() * 0.0
+    logits = temperature * (a @ b.t())
+    log_p = 2.0 * logits.diagonal() - torch.logsumexp(logits, 1) - torch.logsumexp(logits, 0)
+    return -log_p.mean()
+
+
+def procrustes_targets(teacher: torch.Tensor, dim: int) -> torch.Tensor:
+    """Rank-``dim`` approximation U_C S_C of the (B*N, C_t) teacher descriptors, rows unit norm."""
+    u, s, _ = torch.linalg.svd(teacher, full_matrices=False)
+    low_rank = u[:, :dim] * s[:dim]
+    return F.normalize(low_rank, dim=1)
+
+
+def orthogonal_procrustes_loss(student: torch.Tensor, teacher: torch.Tensor) -> torch.Tensor:
+    """mean (1 - diag(D_n Omega D_A^T))^2 with Omega the orthogonal map best aligning D_n to D_A.
+
+    student: (B*N, C) unit descriptors D_A; teacher: (B*N, C_t) unit teacher descriptors.
+    Omega = V U^T from the SVD U S V^T of D_A^T D_n (no gradient through Omega or the target).
+    """
+    with torch.no_grad():
+        target = procrustes_targets(teacher.float(), student.shape[1])
+        u, _, vh = torch.linalg.svd(student.detach().t() @ target)
+        omega = vh.t() @ u.t()
+    aligned = target @ omega
+    cosine = (aligned * student).sum(dim=1)
+    return ((1.0 - cosine) ** 2).mean()
+
+
+def unfold_softmax_loss(logits: torch.Tensor, keypoints: list[torch.Tensor], cell: int = 8
+                        ) -> torch.Tensor:
+    """Detection loss on the raw (B, 1, H, W) logit map against teacher keypoints.
+
+    The map is unfolded into non-overlapping cell x cell windows; each window is one
+    classification over its cell^2 pixels plus a dustbin with a fixed logit of 0. A window
+    holding teacher keypoints targets them (uniformly when several); an empty window targets
+    the dustbin. This keeps the logits calibrated (0 = "no keypoint") without any activation.
+    """
+    batch, _, height, width = logits.shape
+    windows = F.pixel_unshuffle(logits, cell)  # (B, cell^2, H/cell, W/cell)
+    dustbin = torch.full_like(windows[:, :1], DUSTBIN_LOGIT)
+    log_prob = torch.log_softmax(torch.cat([windows, dustbin], dim=1), dim=1)
+    target = torch.zeros_like(log_prob)
+    for b, kps in enumerate(keypoints):
+        x = kps[:, 0].round().long().clamp(0, width - 1)
+        y = kps[:, 1].round().long().clamp(0, height - 1)
+        channel = (y % cell) * cell + (x % cell)
+        target[b].index_put_((channel, y // cell, x // cell), torch.ones_like(channel,
+                             dtype=target.dtype), accumulate=True)
+    empty = target.sum(dim=1, keepdim=True) == 0
+    target[:, -1:] = empty.to(target.dtype)
+    target = target / target.sum(dim=1, keepdim=True)
+    return -(target * log_prob).sum(dim=1).mean()

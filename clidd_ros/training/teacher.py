@@ -1,0 +1,94 @@
+"""ALIKED-N32 teacher (kornia + ../shared weights) and the per-crop cache of its outputs.
+
+Training-time only: the product never imports this module.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .data import list_images, load_rgb, random_crops
+
+TEACHER_KEYPOINTS = 1024
+
+
+def load_aliked(weights: str | Path, model_name: str = "aliked-n32",
+                max_keypoints: int = TEACHER_KEYPOINTS) -> torch.nn.Module:
+    """An ALIKED model from kornia with the official weights (only dkd.hw_grid is missing)."""
+    from kornia.feature.aliked import ALIKED
+
+    weights = Path(weights)
+    if not weights.is_file():
+        raise FileNotFoundError(f"teacher weights not found: {weights}")
+    model = ALIKED(model_name=model_name, max_num_keypoints=max_keypoints, detection_threshold=0.0)
+    state = torch.load(weights, map_location="cpu", weights_only=True)
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not key.endswith("hw_grid") for key in missing):
+        raise RuntimeError(f"{weights} does not match {model_name}: missing {missing}, "
+                           f"unexpected {unexpected}")
+    return model.eval()
+
+
+@torch.inference_mode()
+def run_teacher(model: torch.nn.Module, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoints (N, 2) pixel centres and unit descriptors (N, 128) of one uint8 RGB image."""
+    tensor = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+    features = model(tensor)[0]
+    return features.keypoints.numpy().astype(np.float32), \
+        features.descriptors.numpy().astype(np.float32)
+
+
+def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str | Path,
+                crop_size: int = 256, crops_per_image: int = 4, seed: int = 0) -> Path:
+    """Crops of every image in ``images`` with teacher keypoints/descriptors, in one .npz."""
+    cache_file = Path(cache_file)
+    if cache_file.is_file():
+        return cache_file
+    rng = np.random.default_rng(seed)
+    teacher = load_aliked(teacher_weights)
+    crops, keypoints, descriptors, counts = [], [], [], []
+    for path in tqdm(list_images(images), desc="teacher cache", unit="img"):
+        for crop in random_crops(load_rgb(path), crop_size, crops_per_image, rng):
+            kps, desc = run_teacher(teacher, crop)
+            if len(kps) < 64:  # featureless crop (sky, flat colour): nothing to learn from
+                continue
+            crops.append(crop)
+            keypoints.append(kps)
+            descriptors.append(desc.astype(np.float16))
+            counts.append(len(kps))
+    cache_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache_file.with_suffix(".tmp.npz")
+    np.savez(tmp, crops=np.stack(crops), counts=np.array(counts),
+             keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
+             crop_size=crop_size, seed=seed)
+    tmp.rename(cache_file)
+    return cache_file
+
+
+class TeacherCache:
+    """Random access to the cached crops and their teacher outputs (one or more .npz files,
+    given as a list or joined with commas)."""
+
+    def __init__(self, cache_files: str | Path | list):
+        if isinstance(cache_files, (str, Path)):
+            cache_files = str(cache_files).split(",")
+        parts = [np.load(f) for f in cache_files]
+        sizes = {int(p["crop_size"]) for p in parts}
+        if len(sizes) != 1:
+            raise ValueError(f"cache files have different crop sizes: {sorted(sizes)}")
+        self.crop_size = sizes.pop()
+        self.crops = np.concatenate([p["crops"] for p in parts])
+        self.counts = np.concatenate([p["counts"] for p in parts])
+        self.offsets = np.concatenate([[0], np.cumsum(self.counts)])
+        self.keypoints = np.concatenate([p["keypoints"] for p in parts])
+        self.descriptors = np.concatenate([p["descriptors"] for p in parts])
+
+    def __len__(self) -> int:
+        return len(self.crops)
+
+    def __getitem__(self, index: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lo, hi = self.offsets[index], self.offsets[index + 1]
+        return self.crops[index], self.keypoints[lo:hi], self.descriptors[lo:hi].astype(np.float32)

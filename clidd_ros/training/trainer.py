@@ -1,0 +1,225 @@
+"""Distillation training loop: resumable, CSV log, tqdm bar, loss-curve PNG, exported weights."""
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..model import build_model, get_config
+from .data import HomographyRanges, make_pair
+from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
+from .teacher import TeacherCache
+
+# Loss weights (w_DS, w_OP, w_US) of the paper's Table "Loss weighting configurations".
+LOSS_WEIGHTS = {
+    "A48": (0.05, 1.0, 1.0), "N64": (0.1, 1.0, 1.0), "T64": (0.5, 1.0, 1.0),
+    "S64": (1.0, 0.0, 1.0), "M64": (1.0, 0.0, 1.0), "L64": (1.0, 0.0, 1.0),
+    "G128": (1.0, 0.0, 1.0), "E128": (1.0, 0.0, 1.0), "U128": (1.0, 0.0, 1.0),
+}
+LOG_FIELDS = ["iteration", "elapsed_s", "lr", "loss", "ds", "op", "us"]
+
+
+@dataclass
+class TrainConfig:
+    variant: str
+    cache: str
+    out: str
+    iterations: int = 3000
+    minutes: float | None = None  # wall-clock budget; progress = max(iterations, time) fraction
+    batch_size: int = 4
+    max_keypoints: int = 1024  # teacher keypoints per crop (the paper: 1024)
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    epochs: int = 3  # the paper: 3 epochs, lr halved after each
+    seed: int = 0
+    checkpoint_every: int = 200
+    threads: int = 2
+    homography: HomographyRanges = field(default_factory=HomographyRanges)
+
+    @property
+    def loss_weights(self) -> tuple[float, float, float]:
+        return LOSS_WEIGHTS[self.variant]
+
+
+def _pad(points: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    n_max = max(len(p) for p in points)
+    padded = torch.zeros(len(points), n_max, 2)
+    valid = torch.zeros(len(points), n_max, dtype=torch.bool)
+    for b, p in enumerate(points):
+        padded[b, :len(p)] = torch.from_numpy(p)
+        valid[b, :len(p)] = True
+    return padded, valid
+
+
+class TrainSample(NamedTuple):
+    image_a: np.ndarray  # (S, S, 3) uint8
+    image_b: np.ndarray  # warp of A, (S, S, 3) uint8
+    detections: np.ndarray  # all teacher keypoints on A (detection target)
+    keypoints_a: np.ndarray  # teacher keypoints used for description, (N, 2)
+    teacher_descriptors: np.ndarray  # (N, 128)
+    keypoints_b: np.ndarray  # keypoints_a warped into B, (N, 2)
+    visible: np.ndarray  # (N,) bool, keypoints_b inside B
+
+
+def _images(arrays: list[np.ndarray]) -> torch.Tensor:
+    return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def training_step(model, batch: list[TrainSample], weights) -> dict[str, torch.Tensor]:
+    """The weighted DS + OP + US loss of one batch, with its parts."""
+    w_ds, w_op, w_us = weights
+    images_a = _images([s.image_a for s in batch])
+    images_b = _images([s.image_b for s in batch])
+    size = tuple(images_a.shape[-2:])
+    count = len(batch)
+    levels = model.backbone(torch.cat([images_a, images_b]))
+    logits = model.detect([level[:count] for level in levels])
+    kps_a, valid = _pad([s.keypoints_a for s in batch])
+    kps_b, _ = _pad([s.keypoints_b for s in batch])
+    desc_a = model.describe([level[:count] for level in levels], kps_a, size, backend="torch")
+    desc_b = model.describe([level[count:] for level in levels], kps_b, size, backend="torch")
+    ds = torch.stack([
+        dual_softmax_loss(desc_a[b][valid[b]], desc_b[b][valid[b]],
+                          torch.from_numpy(batch[b].visible))
+        for b in range(count)
+    ]).mean()
+    op = torch.zeros(())
+    if w_op > 0:
+        teacher = torch.from_numpy(np.concatenate([s.teacher_descriptors for s in batch]))
+        op = orthogonal_procrustes_loss(desc_a[valid], teacher)
+    us = unfold_softmax_loss(logits, [torch.from_numpy(s.detections) for s in batch])
+    total = w_ds * ds + w_op * op + w_us * us
+    return {"loss": total, "ds": ds, "op": op, "us": us}
+
+
+def _sample_batch(cache: TeacherCache, cfg: TrainConfig, rng: np.random.Generator):
+    batch = []
+    for index in rng.integers(0, len(cache), cfg.batch_size):
+        crop, detections, descriptors = cache[int(index)]
+        keypoints = detections
+        if len(keypoints) > cfg.max_keypoints:
+            keep = rng.choice(len(keypoints), cfg.max_keypoints, replace=False)
+            keypoints, descriptors = keypoints[keep], descriptors[keep]
+        image_a, image_b, kps_b, visible, _ = make_pair(crop, keypoints, cfg.homography, rng)
+        batch.append(TrainSample(image_a, image_b, detections, keypoints, descriptors, kps_b,
+                                 visible))
+    return batch
+
+
+def _lr_at(cfg: TrainConfig, progress: float) -> float:
+    return cfg.lr * 0.5 ** min(int(progress * cfg.epochs), cfg.epochs - 1)
+
+
+def train(cfg: TrainConfig, resume: bool = False) -> Path:
+    """Train ``cfg.variant``; returns the path of the exported weights (``OUT/VARIANT.pt``)."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = out / "checkpoint.pt"
+    log_path = out / "log.csv"
+    torch.manual_seed(cfg.seed)
+    model = build_model(get_config(cfg.variant)).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    cache = TeacherCache(cfg.cache)
+    start_iter, elapsed_before = 0, 0.0
+    if resume and checkpoint_path.is_file():
+        state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        start_iter, elapsed_before = int(state["iteration"]), float(state["elapsed_s"])
+    elif log_path.exists():
+        log_path.unlink()
+    rng = np.random.default_rng(cfg.seed + start_iter)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    new_log = not log_path.exists()
+    started = time.time() - elapsed_before
+    iteration = start_iter
+    last = {}
+    with open(log_path, "a", newline="") as log_file, \
+            tqdm(total=cfg.iterations, initial=start_iter, desc=f"train {cfg.variant}") as bar:
+        writer = csv.DictWriter(log_file, LOG_FIELDS)
+        if new_log:
+            writer.writeheader()
+        while True:
+            elapsed = time.time() - started
+            progress = iteration / cfg.iterations
+            if cfg.minutes:
+                progress = max(progress, elapsed / (60 * cfg.minutes))
+            if progress >= 1.0:
+                break
+            lr = _lr_at(cfg, progress)
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+            losses = training_step(model, _sample_batch(cache, cfg, rng), cfg.loss_weights)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            iteration += 1
+            last = {k: float(v) for k, v in losses.items()}
+            writer.writerow({"iteration": iteration, "elapsed_s": round(elapsed, 1), "lr": lr,
+                             **{k: round(v, 5) for k, v in last.items()}})
+            bar.update(1)
+            bar.set_postfix(loss=f"{last['loss']:.3f}", ds=f"{last['ds']:.2f}",
+                            us=f"{last['us']:.3f}")
+            if iteration % cfg.checkpoint_every == 0:
+                log_file.flush()
+                _save_checkpoint(checkpoint_path, model, optimizer, iteration,
+                                 time.time() - started)
+    wall = time.time() - started
+    _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall)
+    exported = out / f"{cfg.variant}.pt"
+    torch.save({k: v.half() if v.is_floating_point() else v
+                for k, v in model.state_dict().items()}, exported)
+    summary = {"variant": cfg.variant, "iterations": iteration, "wall_time_s": round(wall, 1),
+               "machine": f"{platform.machine()} {platform.processor() or ''} "
+                          f"{torch.get_num_threads()} threads".strip(),
+               "final_losses": last, "config": asdict(cfg)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    plot_losses(log_path, out / "loss_curve.png", cfg.variant)
+    return exported
+
+
+def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+                "iteration": iteration, "elapsed_s": elapsed}, tmp)
+    tmp.replace(path)
+
+
+def plot_losses(log_path: Path, png_path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(log_path) as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows:
+        return
+    its = np.array([int(r["iteration"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    window = max(1, len(rows) // 50)
+    kernel = np.ones(window) / window
+    for key in ("loss", "ds", "op", "us"):
+        values = np.array([float(r[key]) for r in rows])
+        if np.allclose(values, 0):
+            continue
+        smooth = np.convolve(values, kernel, mode="valid")
+        ax.plot(its[window - 1:], smooth, label=key)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (moving average)")
+    ax.set_yscale("log")
+    ax.set_title(f"CLIDD-{title} training")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)

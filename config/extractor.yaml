@@ -1,0 +1,42 @@
+# Every parameter of the extractor node with its default.
+#   clidd-extractor --ros-args --params-file config/extractor.yaml
+# (installed: share/clidd_ros/config). `/**` applies to any node name / namespace.
+/**:
+  ros__parameters:
+    # Input: `image` (raw sensor_msgs/Image) or `image/compressed`. One of: raw, compressed.
+    # Read-only: set it at start-up (--ros-args -p / --params-file).
+    transport: "raw"
+    # CLIDD variant; changing it loads the new network aside and swaps it in (descriptor dimension
+    # 48, 64 or 128). One of: A48, N64, T64, S64, M64, L64, G128, E128, U128.
+    variant: "A48"
+    # Weights: empty = the shipped weights of the variant (sha256-checked), 'random' = random init
+    # (tests only), or a path to a .pt/.pth state dict.
+    weights: ""
+    # auto (CUDA if present, else CPU, logged), cpu, cuda or cuda:N.
+    device: "auto"
+    # Description kernel; triton needs CUDA, auto picks it there. One of: auto, torch, triton.
+    backend: "auto"
+    # Most keypoints per image (top scores after NMS).
+    max_keypoints: 1024
+    # Non-maximum suppression radius in network pixels.
+    nms_radius: 2
+    # Minimum detection logit; -.inf keeps the max_keypoints best whatever their score.
+    score_threshold: -.inf
+    # Longer side the network runs at (input resized down); 0 = the input size.
+    max_image_size: 0
+    # Descriptors on `features`: float32, or int8 (round(127 v), 4x smaller). One of: float32,
+    # int8.
+    descriptor_encoding: "float32"
+    # Always publish `features/debug_image`; when false it is published only while someone
+    # subscribes to it.
+    publish_debug_image: false
+    # Subscription history depth (keep last N). The default 1 with best_effort is ROS's
+    # sensor-data QoS. Read-only: set it at start-up (--ros-args -p / --params-file).
+    qos_depth: 1
+    # Subscription reliability (a reliable subscription does not receive from best-effort
+    # publishers). One of: best_effort, reliable. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    qos_reliability: "best_effort"
+    # Seconds between /diagnostics messages. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    diagnostics_period: 1.0

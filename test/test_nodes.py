@@ -1,0 +1,417 @@
+"""Extractor and matcher nodes in this process: real rclpy, real DDS, a domain of their own.
+
+The harness (``Ros``, image and features builders) is shared with test_nodes_process.py.
+"""
+from __future__ import annotations
+
+import pickle
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import CompressedImage, Image, PointCloud2  # noqa: E402
+
+from msg_adapters import (  # noqa: E402
+    features_to_pointcloud2,
+    numpy_to_image,
+    pointcloud2_to_features,
+    pointcloud2_to_matches,
+)
+
+TIMEOUT = 30.0  # DDS discovery on a loaded machine can take seconds
+RANDOM_CPU = [Parameter("weights", value="random"), Parameter("device", value="cpu")]
+
+
+def wait_until(predicate, timeout: float = TIMEOUT, period: float = 0.02) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())
+
+
+class Ros:
+    """A private rclpy context with a probe node, spun on a background executor."""
+
+    def __init__(self, domain_id: int):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.probe = Node("test_probe", context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
+        self.executor.add_node(self.probe)
+        self.nodes = []
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def add(self, node):
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def publisher(self, msg_type, topic: str, qos=10):
+        """A publisher that already reaches at least one subscriber."""
+        publisher = self.probe.create_publisher(msg_type, topic, qos)
+        assert wait_until(lambda: publisher.get_subscription_count() > 0), \
+            f"nobody subscribed to {topic}"
+        return publisher
+
+    def collect(self, msg_type, topic: str, qos=10) -> list:
+        received: list = []
+        self.probe.create_subscription(msg_type, topic, received.append, qos)
+        return received
+
+    def wait_for_publisher(self, topic: str) -> None:
+        assert wait_until(lambda: self.probe.count_publishers(topic) > 0), \
+            f"nobody publishes {topic}"
+
+    def set_parameters(self, node_name: str, parameters: list[Parameter]):
+        """The SetParametersResult of one parameter through the set_parameters service (what
+        `ros2 param set` calls), or of several set together by set_parameters_atomically."""
+        client = AsyncParameterClient(self.probe, node_name)
+        assert client.wait_for_services(TIMEOUT), f"no parameter services for {node_name}"
+        if len(parameters) == 1:
+            future = client.set_parameters(parameters)
+            assert wait_until(future.done, TIMEOUT)
+            return future.result().results[0]
+        future = client.set_parameters_atomically(parameters)
+        assert wait_until(future.done, TIMEOUT)
+        return future.result().result
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        for node in self.nodes:
+            node.close()
+            node.destroy_node()
+        self.probe.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def diagnostics_values(messages: list, task: str) -> dict[str, str]:
+    """Key/values of the newest /diagnostics status whose name ends with ``: task``."""
+    for array in reversed(messages):
+        for status in array.status:
+            if status.name.endswith(f": {task}"):
+                return {kv.key: kv.value for kv in status.values}
+    return {}
+
+
+def wait_for_diagnostics(messages: list, task: str, predicate) -> dict[str, str]:
+    assert wait_until(lambda: predicate(diagnostics_values(messages, task))), \
+        f"diagnostics never satisfied the condition: {diagnostics_values(messages, task)}"
+    return diagnostics_values(messages, task)
+
+
+def scene(height: int = 120, width: int = 160, seed: int = 0) -> np.ndarray:
+    """A textured gray image (blobs and edges) so that detection finds structure."""
+    rng = np.random.default_rng(seed)
+    image = cv2.GaussianBlur(rng.random((height, width)).astype(np.float32), (0, 0), 2.0)
+    image = (image - image.min()) / (np.ptp(image) + 1e-6)
+    return (image * 255).astype(np.uint8)
+
+
+def image_msg(image: np.ndarray, encoding: str, sec: int = 1, frame_id: str = "camera"):
+    msg = numpy_to_image(image, encoding)
+    msg.header.stamp.sec, msg.header.stamp.nanosec = sec, 500
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def features_msg(keypoints, descriptors, variant: str, sec: int, frame_id: str = "camera"):
+    msg = features_to_pointcloud2(keypoints, np.zeros(len(keypoints), np.float32), descriptors,
+                                  None, variant)
+    msg.header.stamp.sec = sec
+    msg.header.frame_id = frame_id
+    return msg
+
+
+def shifted_crops(shift=(7.0, -4.0), count: int = 300, dim: int = 48, seed: int = 1):
+    """Two views of one synthetic scene: frame 1 is frame 0's crop moved by ``shift``.
+
+    Every scene point has a distinctive random unit descriptor (random-init networks give
+    near-identical descriptors, useless for this check); frame 1 sees the points at
+    p - shift, plus descriptor noise, in a shuffled order, plus points only it sees.
+    """
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(20, 300, (count, 2)).astype(np.float32)
+    descriptors = rng.normal(size=(count, dim)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    order = rng.permutation(count)
+    noisy = descriptors[order] + 0.05 * rng.normal(size=(count, dim)).astype(np.float32)
+    extra = rng.normal(size=(50, dim)).astype(np.float32)
+    desc1 = np.concatenate([noisy, extra])
+    desc1 /= np.linalg.norm(desc1, axis=1, keepdims=True)
+    kp1 = np.concatenate([points[order] - np.float32(shift),
+                          rng.uniform(20, 300, (50, 2)).astype(np.float32)])
+    return (points, descriptors), (kp1, desc1.astype(np.float32))
+
+
+@pytest.fixture
+def ros(ros_domain_id):
+    harness = Ros(ros_domain_id)
+    yield harness
+    harness.close()
+
+
+def extractor(ros: Ros, *overrides: Parameter, namespace: str = ""):
+    from clidd_ros.nodes.extractor_node import make_node
+
+    return ros.add(make_node(ros.context, namespace=namespace,
+                             parameter_overrides=[*RANDOM_CPU, *overrides]))
+
+
+def matcher(ros: Ros, *overrides: Parameter):
+    from clidd_ros.nodes.matcher_node import make_node
+
+    return ros.add(make_node(ros.context, parameter_overrides=list(overrides)))
+
+
+def next_features(received: list, count_before: int):
+    assert wait_until(lambda: len(received) > count_before), "no features message arrived"
+    return pointcloud2_to_features(received[-1])
+
+
+# ------------------------------------------------------------------------- extractor
+
+@pytest.mark.parametrize("encoding", ["bgr8", "mono16", "mono8"])
+def test_image_in_features_out(ros, encoding):
+    extractor(ros, Parameter("max_keypoints", value=200))
+    features = ros.collect(PointCloud2, "features")
+    gray = scene()
+    image = {"bgr8": cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR), "mono8": gray,
+             "mono16": gray.astype(np.uint16) * 257}[encoding]
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    pub.publish(image_msg(image, encoding, sec=17, frame_id="cam_left"))
+    decoded = next_features(features, 0)
+    assert (decoded.stamp, decoded.frame_id) == ((17, 500), "cam_left")
+    assert 0 < len(decoded.keypoints) <= 200
+    assert decoded.descriptors.shape[1] == 48 and decoded.variant == "A48"
+    np.testing.assert_allclose(np.linalg.norm(decoded.descriptors, axis=1), 1.0, atol=1e-4)
+    assert (decoded.keypoints >= 0).all() and (decoded.keypoints[:, 0] < 160).all()
+
+
+def test_compressed_transport(ros):
+    extractor(ros, Parameter("transport", value="compressed"))
+    features = ros.collect(PointCloud2, "features")
+    pub = ros.publisher(CompressedImage, "image/compressed", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    ok, jpeg = cv2.imencode(".jpg", scene())
+    msg = CompressedImage(format="jpeg", data=jpeg.tobytes())
+    msg.header.stamp.sec, msg.header.frame_id = 5, "cam"
+    pub.publish(msg)
+    decoded = next_features(features, 0)
+    assert decoded.stamp == (5, 0) and 0 < len(decoded.keypoints) <= 1024
+
+
+def test_variant_switch_and_invalid_variant(ros):
+    node = extractor(ros)
+    features = ros.collect(PointCloud2, "features")
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    msg = image_msg(scene(), "mono8")
+    pub.publish(msg)
+    assert next_features(features, 0).descriptors.shape[1] == 48
+
+    result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64")])
+    assert result.successful, result.reason
+    assert pub.get_subscription_count() == 1  # the same subscription, never re-created
+    count = len(features)
+    pub.publish(msg)
+    decoded = next_features(features, count)
+    assert decoded.descriptors.shape[1] == 64 and decoded.variant == "N64"
+
+    result = ros.set_parameters(node.get_name(), [Parameter("variant", value="Z99")])
+    assert not result.successful and "Z99" in result.reason and "A48" in result.reason
+    assert node.get_parameter("variant").value == "N64"
+    count = len(features)
+    pub.publish(msg)
+    assert next_features(features, count).descriptors.shape[1] == 64
+
+
+def test_invalid_values_rejected_with_reason(ros):
+    node = extractor(ros)
+    name = node.get_name()
+    for parameter, words in [
+        (Parameter("max_keypoints", value=0), "max_keypoints"),  # IntegerRange
+        (Parameter("device", value="tpu"), "tpu"),
+        (Parameter("descriptor_encoding", value="fp16"), "fp16"),
+        (Parameter("transport", value="compressed"), "read-only"),
+        (Parameter("max_image_size", value=16), "max_image_size"),
+        (Parameter("variant", value=48), "type"),
+    ]:
+        result = ros.set_parameters(name, [parameter])
+        assert not result.successful and words in result.reason.lower(), result.reason
+    assert node.pipeline.extractor.variant == "A48"
+    assert node.pipeline.settings.max_keypoints == 1024
+
+
+def _hostile_pickle(path: Path, marker: Path) -> None:
+    class Payload:
+        def __reduce__(self):
+            return (Path.touch, (marker,))
+
+    path.write_bytes(pickle.dumps({"weight": Payload()}))
+
+
+def test_bad_weights_refused_and_previous_model_kept(ros, tmp_path):
+    import torch
+
+    from clidd_ros import build_model
+
+    node = extractor(ros)
+    before = node.pipeline.extractor
+    good = tmp_path / "n64.pt"
+    torch.save(build_model("N64").state_dict(), good)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    hostile, marker = tmp_path / "hostile.pt", tmp_path / "code-ran"
+    _hostile_pickle(hostile, marker)
+    wrong_layout = tmp_path / "a48_for_n64.pt"
+    torch.save(build_model("A48").state_dict(), wrong_layout)
+
+    for path in (truncated, hostile, tmp_path / "missing.pt"):
+        result = ros.set_parameters(node.get_name(), [Parameter("weights", value=str(path))])
+        assert not result.successful and str(path) in result.reason, result.reason
+        assert node.pipeline.extractor is before
+    assert not marker.exists(), "loading the weights executed code"
+    result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64"),
+                                                   Parameter("weights", value=str(wrong_layout))])
+    assert not result.successful and "N64" in result.reason
+    assert node.pipeline.extractor is before and node.get_parameter("weights").value == "random"
+
+    result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64"),
+                                                   Parameter("weights", value=str(good))])
+    assert result.successful, result.reason
+    assert node.pipeline.extractor.descriptor_dim == 64
+
+
+def test_malformed_image_counted_node_alive(ros):
+    extractor(ros)
+    features = ros.collect(PointCloud2, "features")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    good = image_msg(scene(), "mono8")
+    short = image_msg(scene(), "mono8")
+    short.data = short.data[:1000]
+    bad_encoding = image_msg(scene(), "mono8")
+    bad_encoding.encoding = "not-an-encoding"
+    tiny = image_msg(scene(8, 8), "mono8")  # converts, but is below the extractor's minimum
+    for msg in (short, bad_encoding, tiny):
+        pub.publish(msg)
+        time.sleep(0.2)  # one at a time: the worker keeps only the newest
+    wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) >= 3)
+    pub.publish(good)
+    assert next_features(features, 0) is not None
+    values = wait_for_diagnostics(diagnostics, "extractor",
+                                  lambda v: int(v.get("processed", 0)) >= 1)
+    assert int(values["malformed"]) == 3 and values["variant"] == "A48"
+    assert values["device"] == "cpu" and values["backend"] == "torch"
+
+
+@pytest.mark.parametrize("reliability,depth", [("best_effort", 1), ("reliable", 200)])
+def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
+    """Sensor-data QoS loses the burst in DDS (counted from sequence numbers); a deep reliable
+    queue delivers all of it and the worker drops all but the newest (counted too)."""
+    extractor(ros, Parameter("diagnostics_period", value=0.2),
+              Parameter("qos_reliability", value=reliability), Parameter("qos_depth", value=depth))
+    features = ros.collect(PointCloud2, "features", 200)
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(Image, "image", 200 if reliability == "reliable"
+                        else qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    image = scene(240, 320)
+    start = time.perf_counter()
+    pub.publish(image_msg(image, "mono8", sec=0))
+    next_features(features, 0)
+    single = time.perf_counter() - start
+    burst = [image_msg(image, "mono8", sec=i) for i in range(1, 101)]
+    start = time.perf_counter()
+    for msg in burst:
+        pub.publish(msg)
+    published = time.perf_counter() - start
+    assert wait_until(lambda: pointcloud2_to_features(features[-1]).stamp[0] == 100), \
+        "the newest image was never processed"
+    newest_latency = time.perf_counter() - start - published
+    values = wait_for_diagnostics(
+        diagnostics, "extractor",
+        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == 101
+        and int(v.get("processed", 0)) + int(v.get("dropped", 0)) == int(v["received"]))
+    processed = int(values["processed"])
+    assert processed == len(features) < 101
+    assert int(values["dropped"]) + int(values["lost_in_transport"]) == 101 - processed > 0
+    if reliability == "reliable":
+        assert int(values["lost_in_transport"]) == 0 and int(values["dropped"]) > 0
+    # Newest-only: the last image waits at most for the frame in progress, never for a queue.
+    assert newest_latency < 3 * single + 1.0, (newest_latency, single)
+    assert float(values["latency_p99_ms"]) < (3 * single + 1.0) * 1e3
+    print(f"burst: single {single * 1e3:.0f} ms, published 100 in {published * 1e3:.0f} ms, "
+          f"newest after {newest_latency * 1e3:.0f} ms, {values}")
+
+
+# ------------------------------------------------------------------------- matcher
+
+def test_matcher_sequential_shifted_crop(ros):
+    matcher(ros)
+    matches = ros.collect(PointCloud2, "matches")
+    pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
+    ros.wait_for_publisher("matches")
+    (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
+    pub.publish(features_msg(kp0, d0, "A48", sec=1))
+    time.sleep(0.3)
+    pub.publish(features_msg(kp1, d1, "A48", sec=2))
+    assert wait_until(lambda: len(matches) == 1)
+    decoded = pointcloud2_to_matches(matches[0])
+    assert decoded.stamp0 == (1, 0) and decoded.stamp1 == (2, 0)
+    assert len(decoded.confidence) >= 250  # 300 shared points
+    np.testing.assert_allclose(decoded.keypoints0 - decoded.keypoints1,
+                               np.tile([7.0, -4.0], (len(decoded.confidence), 1)), atol=1e-4)
+    np.testing.assert_array_equal(kp0[decoded.indices0], decoded.keypoints0)
+
+
+def test_matcher_pair_refuses_mismatched_dimensions(ros, capfd):
+    node = matcher(ros, Parameter("mode", value="pair"), Parameter("method", value="mnn"))
+    matches = ros.collect(PointCloud2, "matches")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    left = ros.publisher(PointCloud2, "features0", qos_profile_sensor_data)
+    right = ros.publisher(PointCloud2, "features1", qos_profile_sensor_data)
+    (kp0, d0), (kp1, d1) = shifted_crops(dim=64)
+    for sec in range(1, 4):  # 48-D left, 64-D right: three refusals, one warning
+        left.publish(features_msg(kp0, d0[:, :48], "A48", sec=sec))
+        right.publish(features_msg(kp1, d1, "N64", sec=sec))
+        time.sleep(0.3)
+    values = wait_for_diagnostics(diagnostics, "matcher",
+                                  lambda v: int(v.get("incompatible", 0)) == 3)
+    assert matches == [] and int(values["matched"]) == 0
+    left.publish(features_msg(kp0, d0, "N64", sec=10))
+    right.publish(features_msg(kp1, d1, "N64", sec=10))
+    assert wait_until(lambda: len(matches) == 1), "the matcher stopped working"
+    assert len(pointcloud2_to_matches(matches[0]).confidence) >= 250
+    assert node.matcher.settings.method == "mnn"
+    assert capfd.readouterr().err.count("descriptor dimensions differ") == 1
+
+
+def test_matcher_parameters(ros):
+    node = matcher(ros)
+    name = node.get_name()
+    result = ros.set_parameters(name, [Parameter("method", value="hungarian")])
+    assert not result.successful and "hungarian" in result.reason
+    result = ros.set_parameters(name, [Parameter("temperature", value=0.0)])
+    assert not result.successful
+    result = ros.set_parameters(name, [Parameter("method", value="mnn"),
+                                        Parameter("ratio", value=0.9)])
+    assert result.successful and node.matcher.settings.ratio == 0.9
+    assert node.matcher.settings.method == "mnn"

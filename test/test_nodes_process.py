@@ -1,0 +1,220 @@
+"""Extractor and matcher as separate processes (the installed console scripts), over DDS."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
+from test_nodes import (  # noqa: E402
+    Ros,
+    features_msg,
+    image_msg,
+    next_features,
+    scene,
+    shifted_crops,
+    wait_for_diagnostics,
+    wait_until,
+)
+
+from msg_adapters import pointcloud2_to_matches  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+RANDOM_CPU = ["-p", "weights:=random", "-p", "device:=cpu"]
+
+
+class NodeProcess:
+    """A node started from its console script; output goes to files (never a full pipe)."""
+
+    def __init__(self, script: str, ros_args: list[str], tmp_path: Path):
+        self.log = tmp_path / f"{script}-{time.monotonic_ns()}.log"
+        self._log_file = open(self.log, "w")
+        self.proc = subprocess.Popen([str(BIN / script), "--ros-args", *ros_args],
+                                     stdout=self._log_file, stderr=subprocess.STDOUT,
+                                     env=os.environ.copy())
+
+    def output(self) -> str:
+        return self.log.read_text()
+
+    def rss_kib(self) -> int:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        raise AssertionError("no VmRSS")
+
+    def stop(self, sig=signal.SIGINT, timeout: float = 20.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._log_file.close()
+
+
+@pytest.fixture
+def ros(ros_domain_id):
+    harness = Ros(ros_domain_id)
+    yield harness
+    harness.close()
+
+
+@pytest.fixture
+def spawn(tmp_path):
+    started: list[NodeProcess] = []
+
+    def start(script: str, *ros_args: str) -> NodeProcess:
+        started.append(NodeProcess(script, list(ros_args), tmp_path))
+        return started[-1]
+
+    yield start
+    for process in started:
+        process.stop(signal.SIGKILL)
+
+
+@pytest.mark.parametrize("script", ["clidd-extractor", "clidd-matcher"])
+def test_help_needs_no_dds(script):
+    env = dict(os.environ, RMW_IMPLEMENTATION="rmw_that_does_not_exist")
+    done = subprocess.run([str(BIN / script), "--help"], capture_output=True, text=True,
+                          env=env, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "Parameters" in done.stdout and "qos_reliability" in done.stdout
+    assert "max_keypoints" in done.stdout if script == "clidd-extractor" else \
+        "slop" in done.stdout
+
+
+@pytest.mark.parametrize("args,words", [
+    (["-p", "weights:=/nonexistent/A48.pt", "-p", "device:=cpu"], "/nonexistent/A48.pt"),
+    (["-p", "weights:=random", "-p", "variant:=Q7"], "Q7"),
+    (["-p", "weights:=random", "-p", "max_keypoints:=0"], "max_keypoints"),
+])
+def test_extractor_refuses_to_start_with_clear_error(spawn, ros_domain_id, args, words):
+    node = spawn("clidd-extractor", *args)
+    assert node.proc.wait(120) == 2, node.output()
+    assert words in node.output() and "Traceback" not in node.output()
+
+
+def test_cuda_without_gpu_is_a_clear_start_up_error(spawn, ros_domain_id):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    node = spawn("clidd-extractor", "-p", "weights:=random", "-p", "device:=cuda")
+    assert node.proc.wait(120) == 2
+    assert "CUDA is not available" in node.output() and "Traceback" not in node.output()
+
+
+def test_shipped_weights_missing_names_the_file(spawn, ros_domain_id):
+    from clidd_ros.model.weights import shipped_path
+
+    if shipped_path("A48").is_file():
+        pytest.skip("shipped A48 weights are present")
+    node = spawn("clidd-extractor", "-p", "device:=cpu")
+    assert node.proc.wait(120) == 2
+    assert str(shipped_path("A48")) in node.output()
+
+
+def test_extractor_process_remap_namespace_params_file(ros, spawn):
+    """--params-file with every default, -p overrides, remapping and a namespace; bgr8 in;
+    a variant switch through the parameter service; SIGINT ends it with status 0."""
+    node = spawn("clidd-extractor", "--params-file", str(REPO / "config/extractor.yaml"),
+                 *RANDOM_CPU, "-p", "max_keypoints:=100", "-r", "__ns:=/robot",
+                 "-r", "image:=/cam/image_raw")
+    features = ros.collect(PointCloud2, "/robot/features")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(Image, "/cam/image_raw", qos_profile_sensor_data)
+    ros.wait_for_publisher("/robot/features")
+    bgr = np.repeat(scene()[:, :, None], 3, axis=2)
+    pub.publish(image_msg(bgr, "bgr8", sec=3, frame_id="cam"))
+    decoded = next_features(features, 0)
+    assert decoded.stamp == (3, 500) and decoded.frame_id == "cam"
+    assert 0 < len(decoded.keypoints) <= 100 and decoded.descriptors.shape[1] == 48
+
+    result = ros.set_parameters("/robot/clidd_extractor", [Parameter("variant", value="N64")])
+    assert result.successful, result.reason
+    count = len(features)
+    pub.publish(image_msg(bgr, "bgr8", sec=4))
+    assert next_features(features, count).descriptors.shape[1] == 64
+    values = wait_for_diagnostics(diagnostics, "extractor",
+                                  lambda v: v.get("variant") == "N64")
+    assert values["device"] == "cpu"
+    assert node.stop(signal.SIGINT) == 0, node.output()
+
+
+def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
+    node = spawn("clidd-extractor", *RANDOM_CPU, "-p", "diagnostics_period:=0.2")
+    features = ros.collect(PointCloud2, "features", 200)
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    image = scene(240, 320)
+    rss = []
+    for burst in range(3):  # the first burst warms up; RSS after it is the reference
+        first = 100 * burst + 1
+        for sec in range(first, first + 100):
+            pub.publish(image_msg(image, "mono8", sec=sec))
+        assert wait_until(lambda last=first + 99: any(
+            (msg.header.stamp.sec == last) for msg in features[-3:])), "newest not processed"
+        rss.append(node.rss_kib())
+    values = wait_for_diagnostics(
+        diagnostics, "extractor",
+        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == 300)
+    assert int(values["dropped"]) + int(values["lost_in_transport"]) > 0
+    assert int(values["processed"]) < 300
+    assert rss[2] - rss[0] < 20 * 1024, f"RSS grew: {rss} KiB"
+    assert node.stop(signal.SIGTERM) == 0, node.output()
+
+
+def test_extractor_and_matcher_processes_chain(ros, spawn):
+    """Image -> extractor process -> matcher process -> matches; malformed input on the way."""
+    extractor = spawn("clidd-extractor", *RANDOM_CPU)
+    matcher = spawn("clidd-matcher", "--params-file", str(REPO / "config/matcher.yaml"))
+    matches = ros.collect(PointCloud2, "matches")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("matches")
+    assert wait_until(lambda: ros.probe.count_subscribers("features") >= 2)
+    bad = image_msg(scene(), "mono8")
+    bad.encoding = "16UC7"
+    pub.publish(bad)
+    for sec in (1, 2):
+        time.sleep(0.5)
+        pub.publish(image_msg(scene(seed=sec), "mono8", sec=sec))
+    assert wait_until(lambda: len(matches) >= 1), matcher.output()
+    decoded = pointcloud2_to_matches(matches[-1])
+    assert decoded.stamp0 == (1, 500) and decoded.stamp1 == (2, 500)
+    wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) == 1)
+    wait_for_diagnostics(diagnostics, "matcher", lambda v: int(v.get("matched", 0)) >= 1)
+    assert extractor.proc.poll() is None and matcher.proc.poll() is None
+    assert matcher.stop() == 0 and extractor.stop() == 0
+
+
+def test_matcher_process_warns_once_on_mismatched_dimensions(ros, spawn):
+    matcher = spawn("clidd-matcher", "-p", "mode:=pair")
+    matches = ros.collect(PointCloud2, "matches")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    left = ros.publisher(PointCloud2, "features0", qos_profile_sensor_data)
+    right = ros.publisher(PointCloud2, "features1", qos_profile_sensor_data)
+    (kp0, d0), (kp1, d1) = shifted_crops(dim=64)
+    for sec in range(1, 5):
+        left.publish(features_msg(kp0, d0[:, :48], "A48", sec=sec))
+        right.publish(features_msg(kp1, d1, "N64", sec=sec))
+        time.sleep(0.2)
+    wait_for_diagnostics(diagnostics, "matcher", lambda v: int(v.get("incompatible", 0)) == 4)
+    assert matches == [] and matcher.proc.poll() is None
+    assert matcher.stop() == 0
+    assert matcher.output().count("descriptor dimensions differ") == 1, matcher.output()
