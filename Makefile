@@ -22,8 +22,7 @@ test: $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP)
-	@echo "make demo: the extractor/matcher demo lands with the nodes issue; not available yet." >&2
-	@exit 2
+	$(PY) -m clidd_ros.tools.demo
 
 bench: $(STAMP)
 	$(VENV)/bin/clidd-bench all --out docs/bench

@@ -1,6 +1,8 @@
 """Torch description path: chunked == unfused, bounded peak memory, backend dispatch."""
 from __future__ import annotations
 
+from functools import partial
+
 import pytest
 import torch
 from kernel_inputs import MAX_OFFSET, make_inputs
@@ -56,7 +58,7 @@ def test_chunked_peak_memory_is_bounded():
         inputs, max_offset = bench_inputs("M64", count, (240, 320), CPU)
         with torch.no_grad():
             for name, fn in (("chunked", describe_torch), ("unfused", describe_unfused)):
-                peaks[name, count] = peak_bytes(lambda: fn(*inputs, max_offset=max_offset), CPU)
+                peaks[name, count] = peak_bytes(partial(fn, *inputs, max_offset=max_offset), CPU)
     output_growth = (16384 - 4096) * 64 * 4 * 2  # descriptors, before and after normalising
     assert peaks["chunked", 16384] <= peaks["chunked", 4096] + output_growth + 2**20
     assert peaks["unfused", 16384] >= 3 * peaks["unfused", 4096]

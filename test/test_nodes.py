@@ -22,6 +22,7 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import CompressedImage, Image, PointCloud2  # noqa: E402
+from test_pipeline import scene, shifted_crops  # noqa: E402
 
 from msg_adapters import (  # noqa: E402
     features_to_pointcloud2,
@@ -114,14 +115,6 @@ def wait_for_diagnostics(messages: list, task: str, predicate) -> dict[str, str]
     return diagnostics_values(messages, task)
 
 
-def scene(height: int = 120, width: int = 160, seed: int = 0) -> np.ndarray:
-    """A textured gray image (blobs and edges) so that detection finds structure."""
-    rng = np.random.default_rng(seed)
-    image = cv2.GaussianBlur(rng.random((height, width)).astype(np.float32), (0, 0), 2.0)
-    image = (image - image.min()) / (np.ptp(image) + 1e-6)
-    return (image * 255).astype(np.uint8)
-
-
 def image_msg(image: np.ndarray, encoding: str, sec: int = 1, frame_id: str = "camera"):
     msg = numpy_to_image(image, encoding)
     msg.header.stamp.sec, msg.header.stamp.nanosec = sec, 500
@@ -135,27 +128,6 @@ def features_msg(keypoints, descriptors, variant: str, sec: int, frame_id: str =
     msg.header.stamp.sec = sec
     msg.header.frame_id = frame_id
     return msg
-
-
-def shifted_crops(shift=(7.0, -4.0), count: int = 300, dim: int = 48, seed: int = 1):
-    """Two views of one synthetic scene: frame 1 is frame 0's crop moved by ``shift``.
-
-    Every scene point has a distinctive random unit descriptor (random-init networks give
-    near-identical descriptors, useless for this check); frame 1 sees the points at
-    p - shift, plus descriptor noise, in a shuffled order, plus points only it sees.
-    """
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(20, 300, (count, 2)).astype(np.float32)
-    descriptors = rng.normal(size=(count, dim)).astype(np.float32)
-    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
-    order = rng.permutation(count)
-    noisy = descriptors[order] + 0.05 * rng.normal(size=(count, dim)).astype(np.float32)
-    extra = rng.normal(size=(50, dim)).astype(np.float32)
-    desc1 = np.concatenate([noisy, extra])
-    desc1 /= np.linalg.norm(desc1, axis=1, keepdims=True)
-    kp1 = np.concatenate([points[order] - np.float32(shift),
-                          rng.uniform(20, 300, (50, 2)).astype(np.float32)])
-    return (points, descriptors), (kp1, desc1.astype(np.float32))
 
 
 @pytest.fixture
@@ -178,6 +150,17 @@ def matcher(ros: Ros, *overrides: Parameter):
     return ros.add(make_node(ros.context, parameter_overrides=list(overrides)))
 
 
+def publish_until(publisher, msg, received: list, period: float = 0.5) -> None:
+    """Publish ``msg`` until ``received`` grows: the first messages after discovery may reach a
+    reader that has not matched the writer yet and be lost, so tests never count on them."""
+    count = len(received)
+    deadline = time.monotonic() + TIMEOUT
+    while len(received) == count:
+        assert time.monotonic() < deadline, "nothing came back"
+        publisher.publish(msg)
+        wait_until(lambda: len(received) > count, period)
+
+
 def next_features(received: list, count_before: int):
     assert wait_until(lambda: len(received) > count_before), "no features message arrived"
     return pointcloud2_to_features(received[-1])
@@ -194,8 +177,8 @@ def test_image_in_features_out(ros, encoding):
              "mono16": gray.astype(np.uint16) * 257}[encoding]
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("features")
-    pub.publish(image_msg(image, encoding, sec=17, frame_id="cam_left"))
-    decoded = next_features(features, 0)
+    publish_until(pub, image_msg(image, encoding, sec=17, frame_id="cam_left"), features)
+    decoded = pointcloud2_to_features(features[-1])
     assert (decoded.stamp, decoded.frame_id) == ((17, 500), "cam_left")
     assert 0 < len(decoded.keypoints) <= 200
     assert decoded.descriptors.shape[1] == 48 and decoded.variant == "A48"
@@ -211,8 +194,8 @@ def test_compressed_transport(ros):
     ok, jpeg = cv2.imencode(".jpg", scene())
     msg = CompressedImage(format="jpeg", data=jpeg.tobytes())
     msg.header.stamp.sec, msg.header.frame_id = 5, "cam"
-    pub.publish(msg)
-    decoded = next_features(features, 0)
+    publish_until(pub, msg, features)
+    decoded = pointcloud2_to_features(features[-1])
     assert decoded.stamp == (5, 0) and 0 < len(decoded.keypoints) <= 1024
 
 
@@ -222,8 +205,8 @@ def test_variant_switch_and_invalid_variant(ros):
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("features")
     msg = image_msg(scene(), "mono8")
-    pub.publish(msg)
-    assert next_features(features, 0).descriptors.shape[1] == 48
+    publish_until(pub, msg, features)
+    assert pointcloud2_to_features(features[-1]).descriptors.shape[1] == 48
 
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64")])
     assert result.successful, result.reason
@@ -305,6 +288,7 @@ def test_malformed_image_counted_node_alive(ros):
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("features")
     good = image_msg(scene(), "mono8")
+    publish_until(pub, good, features)
     short = image_msg(scene(), "mono8")
     short.data = short.data[:1000]
     bad_encoding = image_msg(scene(), "mono8")
@@ -314,10 +298,11 @@ def test_malformed_image_counted_node_alive(ros):
         pub.publish(msg)
         time.sleep(0.2)  # one at a time: the worker keeps only the newest
     wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) >= 3)
+    count = len(features)
     pub.publish(good)
-    assert next_features(features, 0) is not None
+    next_features(features, count)
     values = wait_for_diagnostics(diagnostics, "extractor",
-                                  lambda v: int(v.get("processed", 0)) >= 1)
+                                  lambda v: int(v.get("processed", 0)) >= 2)
     assert int(values["malformed"]) == 3 and values["variant"] == "A48"
     assert values["device"] == "cpu" and values["backend"] == "torch"
 
@@ -334,10 +319,12 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
                         else qos_profile_sensor_data)
     ros.wait_for_publisher("features")
     image = scene(240, 320)
+    publish_until(pub, image_msg(image, "mono8", sec=0), features)
     start = time.perf_counter()
     pub.publish(image_msg(image, "mono8", sec=0))
-    next_features(features, 0)
+    next_features(features, 1)
     single = time.perf_counter() - start
+    primed = len(features)
     burst = [image_msg(image, "mono8", sec=i) for i in range(1, 101)]
     start = time.perf_counter()
     for msg in burst:
@@ -348,11 +335,13 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     newest_latency = time.perf_counter() - start - published
     values = wait_for_diagnostics(
         diagnostics, "extractor",
-        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == 101
+        lambda v: int(v.get("processed", 0)) == len(features)
         and int(v.get("processed", 0)) + int(v.get("dropped", 0)) == int(v["received"]))
-    processed = int(values["processed"])
-    assert processed == len(features) < 101
-    assert int(values["dropped"]) + int(values["lost_in_transport"]) == 101 - processed > 0
+    # Every image after the first received one is accounted for: processed, dropped or lost.
+    assert int(values["received"]) + int(values["lost_in_transport"]) == primed + 100
+    processed = len(features) - primed
+    assert processed < 100
+    assert int(values["dropped"]) + int(values["lost_in_transport"]) == 100 - processed
     if reliability == "reliable":
         assert int(values["lost_in_transport"]) == 0 and int(values["dropped"]) > 0
     # Newest-only: the last image waits at most for the frame in progress, never for a queue.
@@ -364,17 +353,31 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
 
 # ------------------------------------------------------------------------- matcher
 
+def refuse_pairs(left, right, diagnostics: list, frame0, frame1, refusals: int = 3):
+    """Publish incompatible pairs (keypoints, descriptors, variant) until the matcher reports
+    ``refusals`` of them; returns its diagnostics values."""
+    deadline = time.monotonic() + TIMEOUT
+    sec = 0
+    while int(diagnostics_values(diagnostics, "matcher").get("incompatible", 0)) < refusals:
+        assert time.monotonic() < deadline, diagnostics_values(diagnostics, "matcher")
+        sec += 1
+        left.publish(features_msg(*frame0, sec=sec))
+        right.publish(features_msg(*frame1, sec=sec))
+        time.sleep(0.3)
+    return diagnostics_values(diagnostics, "matcher")
+
+
 def test_matcher_sequential_shifted_crop(ros):
     matcher(ros)
     matches = ros.collect(PointCloud2, "matches")
     pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
     ros.wait_for_publisher("matches")
     (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
-    pub.publish(features_msg(kp0, d0, "A48", sec=1))
-    time.sleep(0.3)
+    publish_until(pub, features_msg(kp0, d0, "A48", sec=1), matches)  # frame 0 with itself
+    count = len(matches)
     pub.publish(features_msg(kp1, d1, "A48", sec=2))
-    assert wait_until(lambda: len(matches) == 1)
-    decoded = pointcloud2_to_matches(matches[0])
+    assert wait_until(lambda: len(matches) > count)
+    decoded = pointcloud2_to_matches(matches[-1])
     assert decoded.stamp0 == (1, 0) and decoded.stamp1 == (2, 0)
     assert len(decoded.confidence) >= 250  # 300 shared points
     np.testing.assert_allclose(decoded.keypoints0 - decoded.keypoints1,
@@ -389,17 +392,18 @@ def test_matcher_pair_refuses_mismatched_dimensions(ros, capfd):
     left = ros.publisher(PointCloud2, "features0", qos_profile_sensor_data)
     right = ros.publisher(PointCloud2, "features1", qos_profile_sensor_data)
     (kp0, d0), (kp1, d1) = shifted_crops(dim=64)
-    for sec in range(1, 4):  # 48-D left, 64-D right: three refusals, one warning
-        left.publish(features_msg(kp0, d0[:, :48], "A48", sec=sec))
-        right.publish(features_msg(kp1, d1, "N64", sec=sec))
-        time.sleep(0.3)
-    values = wait_for_diagnostics(diagnostics, "matcher",
-                                  lambda v: int(v.get("incompatible", 0)) == 3)
+    values = refuse_pairs(left, right, diagnostics, (kp0, d0[:, :48], "A48"), (kp1, d1, "N64"))
     assert matches == [] and int(values["matched"]) == 0
-    left.publish(features_msg(kp0, d0, "N64", sec=10))
-    right.publish(features_msg(kp1, d1, "N64", sec=10))
-    assert wait_until(lambda: len(matches) == 1), "the matcher stopped working"
-    assert len(pointcloud2_to_matches(matches[0]).confidence) >= 250
+    left_ok = features_msg(kp0, d0, "N64", sec=1000)
+    right_ok = features_msg(kp1, d1, "N64", sec=1000)
+
+    class Both:  # publish_until on the pair
+        def publish(self, _):
+            left.publish(left_ok)
+            right.publish(right_ok)
+
+    publish_until(Both(), None, matches)
+    assert len(pointcloud2_to_matches(matches[-1]).confidence) >= 250
     assert node.matcher.settings.method == "mnn"
     assert capfd.readouterr().err.count("descriptor dimensions differ") == 1
 

@@ -19,16 +19,17 @@ from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
     Ros,
-    features_msg,
     image_msg,
     next_features,
+    publish_until,
+    refuse_pairs,
     scene,
     shifted_crops,
     wait_for_diagnostics,
     wait_until,
 )
 
-from msg_adapters import pointcloud2_to_matches  # noqa: E402
+from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -139,8 +140,8 @@ def test_extractor_process_remap_namespace_params_file(ros, spawn):
     pub = ros.publisher(Image, "/cam/image_raw", qos_profile_sensor_data)
     ros.wait_for_publisher("/robot/features")
     bgr = np.repeat(scene()[:, :, None], 3, axis=2)
-    pub.publish(image_msg(bgr, "bgr8", sec=3, frame_id="cam"))
-    decoded = next_features(features, 0)
+    publish_until(pub, image_msg(bgr, "bgr8", sec=3, frame_id="cam"), features)
+    decoded = pointcloud2_to_features(features[-1])
     assert decoded.stamp == (3, 500) and decoded.frame_id == "cam"
     assert 0 < len(decoded.keypoints) <= 100 and decoded.descriptors.shape[1] == 48
 
@@ -162,6 +163,8 @@ def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("features")
     image = scene(240, 320)
+    publish_until(pub, image_msg(image, "mono8", sec=0), features)
+    primed = len(features)
     rss = []
     for burst in range(3):  # the first burst warms up; RSS after it is the reference
         first = 100 * burst + 1
@@ -172,7 +175,7 @@ def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
         rss.append(node.rss_kib())
     values = wait_for_diagnostics(
         diagnostics, "extractor",
-        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == 300)
+        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == primed + 300)
     assert int(values["dropped"]) + int(values["lost_in_transport"]) > 0
     assert int(values["processed"]) < 300
     assert rss[2] - rss[0] < 20 * 1024, f"RSS grew: {rss} KiB"
@@ -187,14 +190,15 @@ def test_extractor_and_matcher_processes_chain(ros, spawn):
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("matches")
-    assert wait_until(lambda: ros.probe.count_subscribers("features") >= 2)
+    assert wait_until(lambda: ros.probe.count_subscribers("features") >= 1)
+    publish_until(pub, image_msg(scene(seed=1), "mono8", sec=1), matches)
     bad = image_msg(scene(), "mono8")
     bad.encoding = "16UC7"
     pub.publish(bad)
-    for sec in (1, 2):
-        time.sleep(0.5)
-        pub.publish(image_msg(scene(seed=sec), "mono8", sec=sec))
-    assert wait_until(lambda: len(matches) >= 1), matcher.output()
+    time.sleep(0.5)
+    count = len(matches)
+    pub.publish(image_msg(scene(seed=2), "mono8", sec=2))
+    assert wait_until(lambda: len(matches) > count), matcher.output()
     decoded = pointcloud2_to_matches(matches[-1])
     assert decoded.stamp0 == (1, 500) and decoded.stamp1 == (2, 500)
     wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) == 1)
@@ -210,11 +214,41 @@ def test_matcher_process_warns_once_on_mismatched_dimensions(ros, spawn):
     left = ros.publisher(PointCloud2, "features0", qos_profile_sensor_data)
     right = ros.publisher(PointCloud2, "features1", qos_profile_sensor_data)
     (kp0, d0), (kp1, d1) = shifted_crops(dim=64)
-    for sec in range(1, 5):
-        left.publish(features_msg(kp0, d0[:, :48], "A48", sec=sec))
-        right.publish(features_msg(kp1, d1, "N64", sec=sec))
-        time.sleep(0.2)
-    wait_for_diagnostics(diagnostics, "matcher", lambda v: int(v.get("incompatible", 0)) == 4)
+    refuse_pairs(left, right, diagnostics, (kp0, d0[:, :48], "A48"), (kp1, d1, "N64"))
     assert matches == [] and matcher.proc.poll() is None
     assert matcher.stop() == 0
     assert matcher.output().count("descriptor dimensions differ") == 1, matcher.output()
+
+
+def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
+    """The demo end to end on a small generated planar bag (random weights: the shipped
+    ones may not exist yet; `make demo` itself insists on them)."""
+    from clidd_ros.tools import fixtures
+
+    bag = fixtures.generate("planar_flight", tmp_path / "bag", frames=6, rate_hz=5.0)
+    out = tmp_path / "demo"
+    done = subprocess.run([sys.executable, "-m", "clidd_ros.tools.demo", "--bag", str(bag),
+                           "--out", str(out), "--weights", "random"], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "summary" in done.stdout and "frames in 6" in done.stdout
+    assert str(out.resolve()) in done.stdout
+    assert "frame   1:" in done.stdout and "keypoints" in done.stdout
+    assert (out / "features_matches" / "metadata.yaml").is_file()
+    from clidd_ros.bagio import BagReader
+
+    with BagReader(out / "features_matches") as reader:
+        counts = {name: summary.count for name, summary in reader.topics().items()}
+    assert counts["/clidd_demo/features"] >= 1
+    if counts.get("/clidd_demo/matches", 0):
+        assert (out / "matches.png").is_file()
+
+
+def test_demo_refuses_without_shipped_weights(ros_domain_id):
+    from clidd_ros.model.weights import shipped_path
+
+    if shipped_path("A48").is_file():
+        pytest.skip("shipped A48 weights are present")
+    done = subprocess.run([sys.executable, "-m", "clidd_ros.tools.demo"], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and str(shipped_path("A48")) in done.stderr

@@ -48,7 +48,7 @@ class Intrinsics:
     rate_hz: float | None = None
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsics matrix
+    def K(self) -> np.ndarray:  # the usual name of the intrinsics matrix
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 

@@ -344,19 +344,20 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
     """The body of each node's ``main``: --help, rclpy.init(args), spin, clean shutdown."""
     args = list(sys.argv if args is None else args)
     ros_start = args.index("--ros-args") if "--ros-args" in args else len(args)
-    if any(a in ("-h", "--help") for a in args[1:ros_start]):
+    if any(a in ("-h", "--help") for a in args[:ros_start]):
         print(help_text)
         return 0
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
-    context = rclpy.Context()
-    rclpy.init(args=args, context=context)  # installs SIGINT/SIGTERM handlers: shutdown
+    rclpy.init(args=args)  # the default context: SIGINT/SIGTERM handlers shut it down
+    context = rclpy.get_default_context()
     node = None
     try:
         try:
             node = make_node(context)
-        except (StartupError, ValueError) as exc:
+        except (StartupError, ValueError, ParameterException) as exc:
             print(f"{prog}: cannot start: {exc}", file=sys.stderr)
             return 2
         # Two threads: parameter services (which may load weights) never stall the

@@ -32,11 +32,11 @@ class Camera:
     @classmethod
     def from_fov(cls, width: int, height: int, horizontal_fov_deg: float) -> Camera:
         """Square pixels, principal point at the image centre."""
-        focal = 0.5 * width / np.tan(np.radians(horizontal_fov_deg) / 2)
+        focal = float(0.5 * width / np.tan(np.radians(horizontal_fov_deg) / 2))
         return cls(width, height, focal, focal, (width - 1) / 2, (height - 1) / 2)
 
     @property
-    def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the intrinsics matrix
+    def K(self) -> np.ndarray:  # the usual name of the intrinsics matrix
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import signal
 import sys
 import threading
@@ -281,14 +282,17 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     from ..bagio import BagError
-    from ..model.weights import WeightsError
 
     stop = StopFlag()
     stop.install()
     try:
         return COMMANDS[args.command](args, stop)
-    # ValueError: settings the extractor refuses; RuntimeError: e.g. device=cuda without CUDA.
-    except (BagError, CliError, WeightsError, ValueError, RuntimeError) as exc:
+    except BrokenPipeError:  # output piped into e.g. `head`, which exited: not an error
+        sys.stdout = open(os.devnull, "w")  # stays open until exit
+        return 0
+    # ValueError: settings the extractor refuses; RuntimeError: WeightsError (missing or
+    # corrupt weights) and device=cuda without CUDA.
+    except (BagError, CliError, ValueError, RuntimeError) as exc:
         print(f"clidd-bag {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
 

@@ -4,8 +4,8 @@ bag). The only module of the bag tools that imports rclpy.
 Messages travel serialized both ways (rclpy publishes and receives raw CDR), so nothing is
 deserialized: a bag message is published byte for byte and a received one written as is.
 Images (Image, CompressedImage, CameraInfo) are published with sensor-data QoS (best effort,
-keep last 5); other topics reliable, keep last 10. The recorder matches each topic's
-publishers: best effort if any publisher is, else reliable.
+keep last 5); other topics reliable, keep last 10. The recorder subscribes best effort to
+those types and to any topic with a best-effort publisher, else reliable.
 """
 from __future__ import annotations
 
@@ -134,6 +134,8 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
     """Record live ``topics`` into an MCAP bag until stopped, ``duration`` seconds after
     subscribing, or ``idle_timeout`` seconds without a message once one has arrived."""
     rclpy = _init_rclpy()
+    from rclpy.qos import ReliabilityPolicy
+
     try:
         node = rclpy.create_node("clidd_bag_record")
         types = _discover(node, rclpy, topics, discovery_timeout, stop)
@@ -142,8 +144,9 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             last = [None]
             for topic in topics:
                 connection = bag.add_topic(topic, types[topic])
-                best_effort = any("BEST_EFFORT" in str(info.qos_profile.reliability)
-                                  for info in node.get_publishers_info_by_topic(topic))
+                best_effort = types[topic] in SENSOR_TYPES or any(
+                    info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+                    for info in node.get_publishers_info_by_topic(topic))
 
                 def write(raw: bytes, connection=connection) -> None:
                     bag.write(connection, time.time_ns(), raw)

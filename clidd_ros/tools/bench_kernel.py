@@ -22,6 +22,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -161,25 +162,26 @@ def run(args: argparse.Namespace) -> int:
     label = torch.cuda.get_device_name(device) if device.type == "cuda" else \
         f"cpu ({torch.get_num_threads()} threads)"
     rows = []
-    for variant in args.variants:
-        for count in args.n:
-            inputs, max_offset = make_inputs(variant, count, tuple(args.image_size), device,
-                                             dtype)
-            for impl in impls:
-                call = lambda fn=available[impl]: fn(*inputs, max_offset=max_offset)
-                with torch.no_grad():
-                    seconds = latency_s(call, device, args.repeat)
-                    peak = peak_bytes(call, device)
-                row = {"variant": get_config(variant).name, "impl": impl, "device": label,
-                       "n": count, "latency_ms": round(seconds * 1e3, 3),
-                       "keypoints_per_s": round(count / seconds, 1),
-                       "peak_mib": round(peak / 2**20, 3)}
-                rows.append(row)
-                print(",".join(str(row[f]) for f in FIELDS), flush=True)
-    with open(out / "kernel.csv", "w", newline="") as handle:
+    with open(out / "kernel.csv", "w", newline="") as handle:  # row by row: partial runs count
         writer = csv.DictWriter(handle, fieldnames=FIELDS)
         writer.writeheader()
-        writer.writerows(rows)
+        for variant in args.variants:
+            for count in args.n:
+                inputs, max_offset = make_inputs(variant, count, tuple(args.image_size),
+                                                 device, dtype)
+                for impl in impls:
+                    call = partial(available[impl], *inputs, max_offset=max_offset)
+                    with torch.no_grad():
+                        seconds = latency_s(call, device, args.repeat)
+                        peak = peak_bytes(call, device)
+                    row = {"variant": get_config(variant).name, "impl": impl, "device": label,
+                           "n": count, "latency_ms": round(seconds * 1e3, 3),
+                           "keypoints_per_s": round(count / seconds, 1),
+                           "peak_mib": round(peak / 2**20, 3)}
+                    rows.append(row)
+                    writer.writerow(row)
+                    handle.flush()
+                    print(",".join(str(row[f]) for f in FIELDS), flush=True)
     plot(rows, out / "kernel.png")
     print(f"wrote {out / 'kernel.csv'} and {out / 'kernel.png'}")
     return 0

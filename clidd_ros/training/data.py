@@ -20,6 +20,7 @@ class HomographyRanges:
     max_perspective: float = 0.0015  # |h31|, |h32| in 1/px for a 256 px crop
     max_translation: float = 0.15  # fraction of the crop size
     max_shear: float = 0.15
+    max_log_aspect: float = 0.1  # anisotropic scale, log of the x/y ratio
 
 
 def list_images(folder: str | Path) -> list[Path]:
@@ -64,7 +65,7 @@ def random_homography(size: int, ranges: HomographyRanges, rng: np.random.Genera
     to_centre = np.array([[1, 0, -centre], [0, 1, -centre], [0, 0, 1]], dtype=np.float64)
     angle = np.deg2rad(rng.uniform(-ranges.max_rotation_deg, ranges.max_rotation_deg))
     scale = np.exp(rng.uniform(np.log(ranges.scale[0]), np.log(ranges.scale[1])))
-    aspect = np.exp(rng.uniform(-0.1, 0.1))
+    aspect = np.exp(rng.uniform(-ranges.max_log_aspect, ranges.max_log_aspect))
     shear = rng.uniform(-ranges.max_shear, ranges.max_shear)
     cos, sin = np.cos(angle), np.sin(angle)
     linear = np.array([[cos, -sin], [sin, cos]]) @ np.array([[scale * aspect, shear],

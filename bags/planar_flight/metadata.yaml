@@ -1,0 +1,73 @@
+rosbag2_bagfile_information:
+  compression_format: ''
+  compression_mode: ''
+  custom_data:
+    description: camera flying over a textured plane; homographies to frame 0
+    generator: clidd-bag generate (clidd_ros.tools.fixtures)
+    supersample: '3'
+  duration:
+    nanoseconds: 1900000000
+  files:
+  - duration:
+      nanoseconds: 1900000000
+    message_count: 120
+    path: planar_flight.mcap
+    starting_time:
+      nanoseconds_since_epoch: 1700000000000000000
+  message_count: 120
+  relative_file_paths:
+  - planar_flight.mcap
+  ros_distro: rosbags
+  starting_time:
+    nanoseconds_since_epoch: 1700000000000000000
+  storage_identifier: mcap
+  topics_with_message_count:
+  - message_count: 20
+    topic_metadata:
+      name: /camera/image_mono
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/Image
+      type_description_hash: 
+        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+  - message_count: 20
+    topic_metadata:
+      name: /camera/image_color/compressed
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/CompressedImage
+      type_description_hash: 
+        RIHS01_15640771531571185e2efc8a100baf923961a4d15d5569652e6cb6691e8e371a
+  - message_count: 20
+    topic_metadata:
+      name: /camera/camera_info
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/CameraInfo
+      type_description_hash: 
+        RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275
+  - message_count: 20
+    topic_metadata:
+      name: /camera/pose
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: geometry_msgs/msg/PoseStamped
+      type_description_hash: 
+        RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
+  - message_count: 20
+    topic_metadata:
+      name: /camera/image_color
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: sensor_msgs/msg/Image
+      type_description_hash: 
+        RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
+  - message_count: 20
+    topic_metadata:
+      name: /ground_truth/homography_to_first
+      offered_qos_profiles: []
+      serialization_format: cdr
+      type: std_msgs/msg/Float64MultiArray
+      type_description_hash: 
+        RIHS01_1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
+  version: 9

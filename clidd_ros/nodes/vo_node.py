@@ -1,0 +1,225 @@
+"""clidd vo node: matches PointCloud2 + CameraInfo -> nav_msgs/Odometry and PoseStamped.
+
+Thin rclpy glue over :class:`clidd_ros.vo.MatchesOdometry` (the same object that
+``clidd-bag process --vo`` runs). Every matches message is processed in arrival order in the
+subscription callback (a chained trajectory cannot skip a step, so nothing is dropped on
+purpose); a message that cannot give a pose is a counted failure and the pose stays put.
+TF (odom -> camera) is published only when tf2_msgs is installed.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+
+from ..vo import (
+    FAILURE_REASONS,
+    GroundTruthScale,
+    MatchesOdometry,
+    VOSettings,
+    odometry_message,
+    pose_stamped_message,
+    transform_message,
+)
+from .common import (
+    DIAGNOSTICS_PARAMS,
+    QOS_PARAMS,
+    Diagnostics,
+    Health,
+    Param,
+    StartupError,
+    check_params,
+    declare_params,
+    qos_profile,
+    run_node,
+    usage,
+)
+
+NODE_NAME = "clidd_vo"
+SUMMARY = ("Monocular visual odometry from CLIDD matches: essential matrix (USAC_MAGSAC) and "
+           "recoverPose per frame pair, chained into odom -> camera. Translation is unit-norm "
+           "per step (monocular scale is unknown) unless `scale` or `ground_truth_topic` says.")
+TOPICS = (
+    "sub  matches              sensor_msgs/PointCloud2      (msg_adapters layout)",
+    "sub  camera_info          sensor_msgs/CameraInfo       (K, D of the matched image)",
+    "sub  <ground_truth_topic> geometry_msgs/PoseStamped    (only when set: step lengths)",
+    "pub  odom                 nav_msgs/Odometry            (odom_frame_id -> camera frame)",
+    "pub  pose                 geometry_msgs/PoseStamped    (camera in odom_frame_id)",
+    "pub  /tf                  tf2_msgs/TFMessage           (publish_tf, if tf2_msgs exists)",
+    "pub  /diagnostics         diagnostic_msgs/DiagnosticArray",
+)
+
+# A chained trajectory must not lose steps: matches are subscribed reliable, keep last 10.
+_QOS = {"qos_depth": (10, "Subscription history depth of `matches` (keep last N)."),
+        "qos_reliability": ("reliable", None)}
+PARAMS = (
+    Param("odom_frame_id", "odom", "Fixed frame of the trajectory: the first camera's position "
+          "with REP-103 axes (x forward, y left, z up).", read_only=True),
+    Param("child_frame_id", "", "Frame whose pose is published; empty = the matches' "
+          "header frame_id (the camera optical frame).", read_only=True),
+    Param("publish_tf", True, "Also broadcast odom -> child on /tf (needs tf2_msgs; "
+          "without it the node logs that and publishes no TF).", read_only=True),
+    Param("rectified", False, "The matches come from rectified images: use CameraInfo P "
+          "(left 3x3) and no distortion instead of K and D.", read_only=True),
+    Param("min_matches", 20, "Fewer matches than this: the step fails (pose kept).",
+          int_range=(5, 100000)),
+    Param("min_inliers", 15, "Fewer essential-matrix inliers passing the cheirality check: "
+          "the step fails (pose kept).", int_range=(5, 100000)),
+    Param("threshold_px", 1.0, "USAC_MAGSAC inlier threshold in pixels (also the Sampson "
+          "distance that selects the inliers the pose is refined on).",
+          float_range=(0.01, 100.0)),
+    Param("confidence", 0.999, "USAC_MAGSAC confidence.", float_range=(0.5, 0.999999)),
+    Param("max_iterations", 1000, "USAC_MAGSAC iterations at most.", int_range=(1, 1000000)),
+    Param("scale", 1.0, "Length of each step's translation (monocular VO cannot observe it; "
+          "1 = unit-norm steps).", float_range=(0.0, 1e6)),
+    Param("ground_truth_topic", "", "Evaluation only: a PoseStamped topic whose positions at "
+          "the frames' stamps give each step's length (else `scale` is used).",
+          read_only=True),
+    *(replace(p, default=_QOS[p.name][0], description=_QOS[p.name][1] or p.description)
+      for p in QOS_PARAMS),
+    *DIAGNOSTICS_PARAMS,
+)
+DEFAULT_CHILD_FRAME = "camera"
+
+HELP = usage("clidd-vo", SUMMARY, PARAMS, TOPICS)
+
+
+def _tf_message_class():
+    try:
+        from tf2_msgs.msg import TFMessage
+    except ImportError:
+        return None
+    return TFMessage
+
+
+def _node_class():
+    from geometry_msgs.msg import PoseStamped
+    from nav_msgs.msg import Odometry
+    from rcl_interfaces.msg import SetParametersResult
+    from rclpy.node import Node
+    from sensor_msgs.msg import CameraInfo, PointCloud2
+
+    class VoNode(Node):
+        """The vo node (see the module docstring)."""
+
+        def __init__(self, context=None, **kwargs):
+            super().__init__(NODE_NAME, context=context, **kwargs)
+            values = declare_params(self, PARAMS)
+            settings = VOSettings().updated(values)
+            reason = settings.problem()
+            if reason:
+                raise StartupError(reason)
+            self._odom_frame = values["odom_frame_id"]
+            self._child_frame = values["child_frame_id"]
+            ground_truth = GroundTruthScale() if values["ground_truth_topic"] else None
+            self.tracker = MatchesOdometry(settings, values["rectified"], ground_truth)
+            self.health = Health(self.get_logger(), ("received", "tracked", "failures",
+                                                     "gaps"), warn_on=("failures", "gaps"))
+            self._last_step = None
+
+            self._odom_pub = self.create_publisher(Odometry, "odom", 10)
+            self._pose_pub = self.create_publisher(PoseStamped, "pose", 10)
+            self._tf_cls = _tf_message_class() if values["publish_tf"] else None
+            self._tf_pub = None
+            if self._tf_cls is not None:
+                self._tf_pub = self.create_publisher(self._tf_cls, "/tf", 100)
+            elif values["publish_tf"]:
+                self.get_logger().info("tf2_msgs is not installed: publishing no TF "
+                                       "(odom and pose are published)")
+            qos = qos_profile(values["qos_depth"], values["qos_reliability"])
+            self._subscriptions_kept = [
+                self.create_subscription(PointCloud2, "matches", self._on_matches, qos),
+                self.create_subscription(CameraInfo, "camera_info",
+                                         self.tracker.set_camera_info,
+                                         qos_profile(1, "best_effort")),
+            ]
+            if ground_truth is not None:
+                self._subscriptions_kept.append(self.create_subscription(
+                    PoseStamped, values["ground_truth_topic"], self._on_ground_truth,
+                    qos_profile(100, "reliable")))
+            # Callbacks, timer and parameter services share the node's default (mutually
+            # exclusive) group, so diagnostics never read the tracker mid-step.
+            self.diagnostics = Diagnostics(self, "vo", lambda: "monocular",
+                                           self._diagnostic_values,
+                                           values["diagnostics_period"], rate_key="tracked")
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        def _on_ground_truth(self, msg) -> None:
+            p = msg.pose.position
+            self.tracker.ground_truth.add((msg.header.stamp.sec, msg.header.stamp.nanosec),
+                                          (p.x, p.y, p.z))
+
+        def _on_matches(self, msg) -> None:
+            received = time.perf_counter()
+            self.health.counters.add("received")
+            try:
+                self._track(msg)
+            except Exception as exc:  # the node must outlive any single message
+                self.health.failed(exc)
+                return
+            self.health.latency.add((time.perf_counter() - received) * 1e3)
+
+        def _track(self, msg) -> None:
+            gaps = self.tracker.gaps
+            record = self.tracker.process(msg)
+            self._last_step = record.step
+            if self.tracker.gaps > gaps:
+                self.health.counters.add("gaps")
+                self.health.warn("a matches message is missing (its frame 0 is not the "
+                                 "previous message's frame 1): the trajectory skips a step")
+            if not record.step.ok:
+                self.health.counters.add("failures")
+                detail = f": {self.tracker.camera_error}" if self.tracker.camera_error else ""
+                self.health.warn(f"no pose for this frame pair ({record.step.reason}, "
+                                 f"{record.step.matches} matches, {record.step.inliers} "
+                                 f"inliers){detail}; keeping the last pose")
+                return
+            self.health.counters.add("tracked")
+            child = self._child_frame or record.frame_id or DEFAULT_CHILD_FRAME
+            self._odom_pub.publish(odometry_message(record, Odometry, self._odom_frame, child))
+            self._pose_pub.publish(pose_stamped_message(record, PoseStamped, self._odom_frame))
+            if self._tf_pub is not None:
+                self._tf_pub.publish(transform_message(record, self._tf_cls, self._odom_frame,
+                                                       child))
+
+        def _on_set_parameters(self, changes) -> SetParametersResult:
+            reason = check_params(PARAMS, changes)
+            settings = self.tracker.vo.settings.updated({c.name: c.value for c in changes})
+            reason = reason or settings.problem()
+            if reason:
+                return SetParametersResult(successful=False, reason=reason)
+            self.tracker.vo.settings = settings
+            return SetParametersResult(successful=True)
+
+        def _diagnostic_values(self):
+            level, message, values = self.health.report()
+            step = self._last_step
+            vo = self.tracker.vo
+            values = {**values, "inliers": step.inliers if step else 0,
+                      "inlier_ratio": float(step.inlier_ratio) if step else float("nan"),
+                      "matches": step.matches if step else 0,
+                      **{f"failures_{reason}": vo.failures[reason] for reason in
+                         FAILURE_REASONS},
+                      "camera_info": ("unusable" if self.tracker.camera_error else
+                                      "none yet" if self.tracker.camera is None else "ok"),
+                      "tf": "on" if self._tf_pub is not None else "off"}
+            if self.tracker.camera_error:
+                level, message = 2, f"camera_info unusable: {self.tracker.camera_error}"
+            return level, message, values
+
+        def close(self) -> None:
+            """Nothing runs outside the executor; here for run_node's shutdown protocol."""
+
+    return VoNode
+
+
+def make_node(context=None, **kwargs):
+    """A VoNode in ``context`` (rclpy must be initialised); kwargs go to rclpy Node."""
+    return _node_class()(context=context, **kwargs)
+
+
+def main(args=None) -> int:
+    return run_node(args, "clidd-vo", HELP, make_node)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

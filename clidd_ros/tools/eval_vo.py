@@ -1,0 +1,335 @@
+"""`clidd-eval vo`: the monocular VO front end (clidd_ros.vo) fed by each feature method.
+
+Every method (CLIDD variants, ORB) detects on every frame, matches consecutive frames by
+mutual nearest neighbours (the evaluation protocol of clidd_ros.evaluation.methods), and its
+matches go through the same path as the vo node: a matches PointCloud2 (msg_adapters layout)
+and CameraInfo into :func:`clidd_ros.vo.odometry_records`.
+
+* Bags with ground truth (geometry_msgs/PoseStamped world-from-camera, as bags/textured_room):
+  per-pair rotation error and translation-direction error (median, 90th percentile), failures,
+  inliers; a trajectory plot (PNG, top view, step lengths from the ground truth).
+* Image sequences without ground truth (../shared/data/sequences/*: images + intrinsics.yaml):
+  inliers, inlier ratio, failures.
+
+  clidd-eval vo [--bag bags/textured_room] [--sequences DIR] [--methods A48,M64,U128,ORB]
+                [--weights random] [--max-keypoints 1024] [--out DIR]
+
+Exit status: 0 done; 2 bad arguments or unreadable input.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from msg_adapters import image_to_numpy, matches_to_pointcloud2, to_extractor_input
+
+from ..bagio import BagError, BagReader
+from ..bagio import messages as m
+from ..model.config import VARIANTS
+from ..model.weights import WeightsError, load_manifest, shipped_path
+from ..render import quaternion_to_rotation
+from ..vo import (
+    BODY_FROM_OPTICAL,
+    GroundTruthScale,
+    VOSettings,
+    direction_error_deg,
+    make_pose,
+    odometry_records,
+    rotation_error_deg,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_BAG = REPO / "bags" / "textured_room"
+DEFAULT_SEQUENCES = REPO.parent / "shared" / "data" / "sequences"
+DEFAULT_METHODS = ("A48", "M64", "U128", "ORB")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+POINTCLOUD2 = m.TYPES["sensor_msgs/msg/PointCloud2"]
+POINT_FIELD = m.TYPES["sensor_msgs/msg/PointField"]
+
+
+@dataclass
+class Frames:
+    """Frames of one source: RGB images, header stamps, CameraInfo, optional ground truth."""
+
+    name: str
+    images: list[np.ndarray]
+    headers: list
+    camera_info: object
+    truth: list[np.ndarray] | None = None  # world-from-camera 4x4 per frame
+
+
+@dataclass
+class Row:
+    source: str
+    method: str
+    pairs: int
+    failures: int
+    failure_reasons: dict[str, int]
+    inliers: float  # mean over successful steps
+    inlier_ratio: float
+    rotation_median: float = math.nan
+    rotation_p90: float = math.nan
+    direction_median: float = math.nan
+    direction_p90: float = math.nan
+    trajectory: list[list[float]] = field(default_factory=list, repr=False)  # world x, y, z
+
+
+def _stats(values: list[float]) -> tuple[float, float]:
+    if not values:
+        return math.nan, math.nan
+    return float(np.median(values)), float(np.percentile(values, 90))
+
+
+# ----------------------------------------------------------------------------- sources
+
+def read_bag(path: Path, image_topic: str | None = None) -> Frames:
+    """Images (the first Image topic, or ``image_topic``), CameraInfo and PoseStamped ground
+    truth (if the bag has a PoseStamped topic) of a rosbag2 bag."""
+    with BagReader(path) as reader:
+        topics = reader.topics()
+        image_topic = image_topic or next(
+            (t for t in reader.image_topics() if topics[t].msgtype == "sensor_msgs/msg/Image"),
+            None)
+        if image_topic is None:
+            raise BagError(f"{path}: no sensor_msgs/Image topic to evaluate on")
+        info_topic = next((t for t, s in topics.items()
+                           if s.msgtype == "sensor_msgs/msg/CameraInfo"), None)
+        pose_topic = next((t for t, s in topics.items()
+                           if s.msgtype == "geometry_msgs/msg/PoseStamped"), None)
+        if info_topic is None:
+            raise BagError(f"{path}: no sensor_msgs/CameraInfo topic (the VO needs intrinsics)")
+        images, headers, info, poses = [], [], None, {}
+        wanted = [t for t in (image_topic, info_topic, pose_topic) if t]
+        for conn, _, raw in reader.messages(reader.connections_for(wanted)):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == image_topic:
+                rgb = to_extractor_input(image_to_numpy(msg), msg.encoding)
+                images.append(cv2.cvtColor(rgb, cv2.COLOR_GRAY2RGB) if rgb.ndim == 2 else rgb)
+                headers.append(msg.header)
+            elif conn.topic == info_topic:
+                info = info or msg
+            else:
+                q, p = msg.pose.orientation, msg.pose.position
+                poses[m.header_ns(msg.header)] = make_pose(
+                    quaternion_to_rotation([q.x, q.y, q.z, q.w]), [p.x, p.y, p.z])
+    truth = None
+    if pose_topic:
+        truth = [poses.get(m.header_ns(h)) for h in headers]
+        if any(t is None for t in truth):
+            raise BagError(f"{path}: {pose_topic} has no pose at some image stamps")
+    return Frames(Path(path).name, images, headers, info, truth)
+
+
+def read_sequence(folder: Path) -> Frames:
+    """A folder of images (file-name order) with intrinsics.yaml; stamps from rate_hz."""
+    intrinsics = m.load_intrinsics(folder / "intrinsics.yaml")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if len(files) < 2:
+        raise BagError(f"{folder}: fewer than two images")
+    period_ns = round(1e9 / (intrinsics.rate_hz or 10.0))
+    images, headers = [], []
+    for index, path in enumerate(files):
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise BagError(f"{path}: OpenCV cannot read this image")
+        images.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+        headers.append(m.header(index * period_ns, "camera"))
+    return Frames(folder.name, images, headers, m.camera_info(intrinsics, headers[0]))
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+def evaluate(method, frames: Frames, settings: VOSettings) -> Row:
+    """Detect, match and run the VO over ``frames``; errors against its ground truth."""
+    features = [method.detect(image) for image in frames.images]
+    messages = []
+    for k in range(len(features) - 1):
+        (kp0, desc0), (kp1, desc1) = features[k], features[k + 1]
+        idx0, idx1 = method.match(desc0, desc1)
+        messages.append(matches_to_pointcloud2(
+            kp0[idx0], kp1[idx1], np.ones(len(idx0), np.float32), idx0, idx1,
+            frames.headers[k], frames.headers[k + 1], POINTCLOUD2, POINT_FIELD))
+    truth = frames.truth
+    scale = None
+    if truth is not None:
+        scale = GroundTruthScale(len(truth))
+        for header, pose in zip(frames.headers, truth):
+            scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
+    records = list(odometry_records(((msg, frames.camera_info) for msg in messages),
+                                    settings, ground_truth=scale))
+    ok = [r for r in records if r.step.ok]
+    failures: dict[str, int] = {}
+    for record in records:
+        if not record.step.ok:
+            failures[record.step.reason] = failures.get(record.step.reason, 0) + 1
+    row = Row(frames.name, method.name, len(records), len(records) - len(ok), failures,
+              float(np.mean([r.step.inliers for r in ok])) if ok else 0.0,
+              float(np.mean([r.step.inlier_ratio for r in ok])) if ok else 0.0)
+    if truth is None:
+        return row
+    rotation_errors, direction_errors = [], []
+    for k, record in enumerate(records):
+        if record.step.ok:
+            relative = np.linalg.inv(truth[k]) @ truth[k + 1]
+            rotation_errors.append(rotation_error_deg(record.step.motion[:3, :3],
+                                                      relative[:3, :3]))
+            direction_errors.append(direction_error_deg(record.step.motion[:3, 3],
+                                                        relative[:3, 3]))
+    row.rotation_median, row.rotation_p90 = _stats(rotation_errors)
+    row.direction_median, row.direction_p90 = _stats(direction_errors)
+    optical_from_odom = make_pose(BODY_FROM_OPTICAL.T, np.zeros(3))
+    row.trajectory = [truth[0][:3, 3].tolist()] + [
+        (truth[0] @ optical_from_odom @ r.pose)[:3, 3].tolist() for r in records]
+    return row
+
+
+def plot_trajectories(frames: Frames, rows: Sequence[Row], path: Path) -> None:
+    """Top view (world x, y) of the ground truth and each method's trajectory."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(6.5, 5))
+    truth = np.array([pose[:3, 3] for pose in frames.truth])
+    axes.plot(truth[:, 0], truth[:, 1], "k-", linewidth=2.5, label="ground truth")
+    for row in rows:
+        xyz = np.array(row.trajectory)
+        axes.plot(xyz[:, 0], xyz[:, 1], ".-", linewidth=1, markersize=3,
+                  label=f"{row.method} (rot {row.rotation_median:.2f}°, "
+                        f"dir {row.direction_median:.1f}°)")
+    axes.set(xlabel="world x (m)", ylabel="world y (m)", aspect="equal",
+             title=f"{frames.name}: monocular VO, step lengths from ground truth")
+    axes.grid(True, alpha=0.3)
+    axes.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+
+
+# ----------------------------------------------------------------------------- methods
+
+def shipped_weights_available(variant: str) -> bool:
+    return variant in load_manifest().get("variants", {}) and shipped_path(variant).is_file()
+
+
+def build_methods(names: Sequence[str], weights: str | None, max_keypoints: int
+                  ) -> tuple[list, list[str]]:
+    """(methods, notes on rows skipped): CLIDD rows without shipped weights are skipped
+    unless ``weights`` (a path or 'random') is given."""
+    from ..evaluation.methods import clidd_method, opencv_method
+
+    methods, skipped = [], []
+    for name in names:
+        if name.upper() in ("ORB", "SIFT"):
+            methods.append(opencv_method(name.upper(), max_keypoints))
+        elif name in VARIANTS:
+            if weights is None and not shipped_weights_available(name):
+                skipped.append(f"CLIDD-{name}: no shipped weights in clidd_ros/weights "
+                               "(manifest.json); row skipped (pass --weights to use others)")
+                continue
+            methods.append(clidd_method(name, weights, max_keypoints))
+        else:
+            raise ValueError(f"unknown method {name!r}: a CLIDD variant "
+                             f"({', '.join(VARIANTS)}), ORB or SIFT")
+    return methods, skipped
+
+
+# ----------------------------------------------------------------------------- report
+
+def _fmt(value: float, digits: int) -> str:
+    return "-" if math.isnan(value) else f"{value:.{digits}f}"
+
+
+def format_table(rows: Sequence[Row]) -> list[str]:
+    lines = [f"{'source':<16}{'method':<24}{'pairs':>6}{'fail':>5}{'inl':>7}{'ratio':>7}"
+             f"{'rot med':>9}{'rot p90':>9}{'dir med':>9}{'dir p90':>9}"]
+    for r in rows:
+        lines.append(f"{r.source:<16}{r.method:<24}{r.pairs:>6}{r.failures:>5}"
+                     f"{r.inliers:>7.0f}{r.inlier_ratio:>7.2f}"
+                     f"{_fmt(r.rotation_median, 3):>9}{_fmt(r.rotation_p90, 3):>9}"
+                     f"{_fmt(r.direction_median, 2):>9}{_fmt(r.direction_p90, 2):>9}")
+    return lines
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="clidd-eval vo", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bag", action="append", type=Path, default=None,
+                        help=f"bag(s) to evaluate (default {DEFAULT_BAG.relative_to(REPO)}); "
+                             "ground truth from its PoseStamped topic when present")
+    parser.add_argument("--image-topic", default=None,
+                        help="image topic of the bag(s) (default: the first sensor_msgs/Image)")
+    parser.add_argument("--sequences", type=Path, default=DEFAULT_SEQUENCES,
+                        help="folder of image sequences, each with intrinsics.yaml (default "
+                             "../shared/data/sequences; skipped when absent)")
+    parser.add_argument("--no-sequences", action="store_true", help="bags only")
+    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+                        help="comma-separated rows: CLIDD variants and/or ORB, SIFT "
+                             f"(default {','.join(DEFAULT_METHODS)})")
+    parser.add_argument("--weights", default=None,
+                        help="weights for every CLIDD row: a file or 'random' (default: shipped)")
+    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--max-frames", type=int, default=None, help="first N frames only")
+    parser.add_argument("--threshold-px", type=float, default=VOSettings.threshold_px,
+                        help="USAC_MAGSAC threshold in pixels")
+    parser.add_argument("--out", type=Path, default=REPO / "runs" / "vo_eval",
+                        help="results.json and <bag>_trajectory.png go here")
+    return parser
+
+
+def run(args) -> tuple[list[Row], list[str]]:
+    """Evaluate every method on every source; returns (rows, notes)."""
+    settings = VOSettings(threshold_px=args.threshold_px)
+    reason = settings.problem()
+    if reason:
+        raise ValueError(reason)
+    names = [n.strip() for n in args.methods.split(",") if n.strip()]
+    methods, notes = build_methods(names, args.weights, args.max_keypoints)
+    sources = [read_bag(bag, args.image_topic) for bag in (args.bag or [DEFAULT_BAG])]
+    if not args.no_sequences:
+        if args.sequences.is_dir():
+            sources += [read_sequence(folder) for folder in sorted(args.sequences.iterdir())
+                        if (folder / "intrinsics.yaml").is_file()]
+        else:
+            notes.append(f"{args.sequences}: absent; KITTI/TUM sequences skipped")
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for source in sources:
+        if args.max_frames:
+            source.images, source.headers = (source.images[:args.max_frames],
+                                             source.headers[:args.max_frames])
+            source.truth = source.truth and source.truth[:args.max_frames]
+        source_rows = [evaluate(method, source, settings) for method in methods]
+        rows += source_rows
+        if source.truth is not None and source_rows:
+            plot = args.out / f"{source.name}_trajectory.png"
+            plot_trajectories(source, source_rows, plot)
+            notes.append(f"trajectory plot: {plot}")
+    (args.out / "results.json").write_text(json.dumps(
+        [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rows], indent=2))
+    return rows, notes
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        rows, notes = run(args)
+    except (BagError, WeightsError, ValueError, OSError) as exc:
+        print(f"clidd-eval vo: {exc}", file=sys.stderr)
+        return 2
+    print(f"monocular VO front end: MNN matches, USAC_MAGSAC essential matrix "
+          f"({args.threshold_px} px), recoverPose; {args.max_keypoints} keypoints; "
+          "errors in degrees")
+    print("\n".join(format_table(rows)))
+    for note in notes:
+        print(f"note: {note}")
+    return 0

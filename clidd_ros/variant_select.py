@@ -1,0 +1,295 @@
+"""`variant: auto`: the most accurate CLIDD variant that meets a latency budget on this machine.
+
+ROS-free. ``select_variant`` times candidate variants on the actual device, backend and image
+size (random weights: speed does not depend on their values), at most ``time_limit_s``
+(default 10 s) in all, and caches the timings per machine/device/backend/size in a user
+cache file, so a restart does not time again. Candidates are timed from the least to the
+most accurate (which is also the paper's speed order); timing stops at the first variant
+whose p90 latency misses the budget, since every more accurate one is slower, and a variant
+is not started when its warm-up and one call (extrapolated from the previous variant by the
+paper's GFLOPs ratio) would end past the time limit.
+
+The choice: the most accurate timed variant whose p90 meets the budget; when none does, the
+fastest timed one, with ``met=False`` and a reason saying so.
+
+Accuracy order: MHA@3 from the shipped manifest (``clidd_ros/weights/manifest.json``, key
+"variants" -> {V: {"metrics": {"MHA@3": ...}}}) when every candidate has it, otherwise the
+paper's order (``PAPER_ORDER``).
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .model.config import PAPER_GFLOPS, VARIANTS
+from .timing import Clock, percentile, time_calls
+
+PAPER_ORDER = ("A48", "N64", "T64", "S64", "M64", "L64", "G128", "E128", "U128")
+ACCURACY_METRIC = "MHA@3"
+CACHE_ENV = "CLIDD_VARIANT_CACHE"
+DEFAULT_TIME_LIMIT_S = 10.0
+RUNS_PER_VARIANT = 10
+CACHE_VERSION = 1
+
+Runner = Callable[[], object]  # one extraction of the timing image
+
+
+@dataclass
+class VariantTiming:
+    variant: str
+    p50_ms: float
+    p90_ms: float
+    runs: int
+    cached: bool = False
+
+
+@dataclass
+class Decision:
+    """What ``select_variant`` chose, and the table it chose from (for logs and diagnostics)."""
+
+    variant: str
+    budget_ms: float
+    met: bool
+    reason: str
+    table: list[VariantTiming]
+    order: list[str]  # candidates, least to most accurate
+    order_source: str  # "manifest MHA@3" or "paper"
+    key: str  # cache key: machine, device, backend, size, keypoints
+    elapsed_s: float
+    untimed: list[str] = field(default_factory=list)  # candidates left out, with why
+
+    def table_lines(self) -> list[str]:
+        lines = [f"variant auto: budget p90 <= {self.budget_ms:.1f} ms on {self.key}",
+                 f"  {'variant':<8}{'p50 ms':>9}{'p90 ms':>9}{'runs':>6}  source"]
+        for row in self.table:
+            mark = "  <- chosen" if row.variant == self.variant else ""
+            lines.append(f"  {row.variant:<8}{row.p50_ms:>9.1f}{row.p90_ms:>9.1f}{row.runs:>6}  "
+                         f"{'cache' if row.cached else 'timed'}{mark}")
+        lines += [f"  {note}" for note in self.untimed]
+        lines.append(f"  {self.reason}")
+        return lines
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def budget_ms(target_fps: float | None = None, latency_budget_ms: float | None = None) -> float:
+    """The latency budget: ``latency_budget_ms`` if given (> 0), else 1000 / ``target_fps``."""
+    if latency_budget_ms is not None and latency_budget_ms > 0:
+        return float(latency_budget_ms)
+    if target_fps is not None and target_fps > 0:
+        return 1000.0 / float(target_fps)
+    raise ValueError("variant 'auto' needs target_fps > 0 or latency_budget_ms > 0 "
+                     f"(got target_fps={target_fps}, latency_budget_ms={latency_budget_ms})")
+
+
+def accuracy_order(candidates: Sequence[str], manifest: dict | None = None
+                   ) -> tuple[list[str], str]:
+    """Candidates from least to most accurate, and where the order came from."""
+    unknown = [v for v in candidates if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variant(s) {unknown}; choose among {', '.join(VARIANTS)}")
+    if manifest is None:
+        from .model.weights import load_manifest
+        manifest = load_manifest()
+    entries = manifest.get("variants", {})
+    scores = {v: entries.get(v, {}).get("metrics", {}).get(ACCURACY_METRIC) for v in candidates}
+    if candidates and all(isinstance(s, (int, float)) for s in scores.values()):
+        return sorted(candidates, key=lambda v: (scores[v], PAPER_ORDER.index(v))), \
+            f"manifest {ACCURACY_METRIC}"
+    return sorted(candidates, key=PAPER_ORDER.index), "paper"
+
+
+def default_candidates(manifest: dict | None = None) -> list[str]:
+    """The variants with shipped weights, or all nine when nothing is shipped yet."""
+    if manifest is None:
+        from .model.weights import load_manifest
+        manifest = load_manifest()
+    shipped = [v for v in manifest.get("variants", {}) if v in VARIANTS]
+    return shipped or list(VARIANTS)
+
+
+def choose(table: Sequence[VariantTiming], order: Sequence[str], budget: float
+           ) -> tuple[str, bool, str]:
+    """(variant, met, reason): the most accurate row with p90 <= budget, else the fastest."""
+    if not table:
+        raise ValueError("no variant could be timed")
+    rank = {v: i for i, v in enumerate(order)}
+    within = [row for row in table if row.p90_ms <= budget]
+    if within:
+        best = max(within, key=lambda row: rank[row.variant])
+        return best.variant, True, (f"chose {best.variant}: the most accurate variant with "
+                                    f"p90 {best.p90_ms:.1f} ms <= {budget:.1f} ms")
+    fastest = min(table, key=lambda row: row.p90_ms)
+    return fastest.variant, False, (f"budget NOT met: no variant has p90 <= {budget:.1f} ms; "
+                                    f"took the fastest, {fastest.variant} "
+                                    f"(p90 {fastest.p90_ms:.1f} ms)")
+
+
+def cache_file() -> Path:
+    """``$CLIDD_VARIANT_CACHE``, else ``$XDG_CACHE_HOME/clidd_ros/variant_timings.json``."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "clidd_ros" / "variant_timings.json"
+
+
+def _read_cache(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}  # absent or unreadable: time again (and rewrite it)
+    return data if isinstance(data, dict) and data.get("version") == CACHE_VERSION else {}
+
+
+def _write_cache(path: Path, data: dict) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+        tmp.replace(path)
+    except OSError:
+        pass  # a read-only home only costs re-timing next start-up
+
+
+def _entries(cache: dict, key: str) -> dict[str, dict]:
+    """The well-formed cached timings under ``key`` (anything else is timed again)."""
+    entries = cache.get("entries", {}).get(key, {})
+    if not isinstance(entries, dict):
+        return {}
+    fields = ("p50_ms", "p90_ms", "runs")
+    return {v: {f: e[f] for f in fields} for v, e in entries.items()
+            if v in VARIANTS and isinstance(e, dict)
+            and all(isinstance(e.get(f), (int, float)) for f in fields)}
+
+
+def _call_estimate_s(previous: VariantTiming, variant: str) -> float:
+    """One call of ``variant``, extrapolated from the previous row by the paper's GFLOPs ratio
+    (an over-estimate: fixed per-call costs do not grow with the network)."""
+    growth = max(1.0, PAPER_GFLOPS[variant] / PAPER_GFLOPS[previous.variant])
+    return previous.p90_ms / 1e3 * growth
+
+
+def cache_key(device: str, backend: str, image_size: tuple[int, int], max_keypoints: int,
+              nms_radius: int) -> str:
+    import torch
+
+    host = platform.node() or "host"
+    if device.startswith("cuda"):
+        hardware = torch.cuda.get_device_name(torch.device(device))
+    else:
+        hardware = f"{platform.processor() or platform.machine()} x{os.cpu_count()}"
+    height, width = image_size
+    return (f"{host}/{hardware}/{device}/{backend}/{height}x{width}/kp{max_keypoints}/"
+            f"nms{nms_radius}/torch{torch.__version__}")
+
+
+def timing_image(image_size: tuple[int, int]) -> np.ndarray:
+    """A deterministic textured RGB image (blurred noise) with plenty of keypoints."""
+    import cv2
+
+    height, width = image_size
+    noise = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    return cv2.GaussianBlur(noise, (0, 0), 1.5)
+
+
+def extractor_runner(device: str, backend: str, image_size: tuple[int, int],
+                     max_keypoints: int, nms_radius: int) -> Callable[[str], Runner]:
+    """Factory of real runners: variant -> a call doing one extraction of the timing image."""
+    from .extractor import Extractor
+
+    image = timing_image(image_size)
+
+    def make(variant: str) -> Runner:
+        extractor = Extractor(variant, weights="random", device=device, backend=backend,
+                              max_keypoints=max_keypoints, nms_radius=nms_radius)
+        return lambda: extractor(image)
+
+    return make
+
+
+def select_variant(
+    *,
+    target_fps: float | None = None,
+    latency_budget_ms: float | None = None,
+    device: str = "auto",
+    backend: str = "auto",
+    image_size: tuple[int, int] = (480, 640),
+    max_keypoints: int = 1024,
+    nms_radius: int = 2,
+    candidates: Sequence[str] | None = None,
+    time_limit_s: float = DEFAULT_TIME_LIMIT_S,
+    use_cache: bool = True,
+    cache_path: str | Path | None = None,
+    manifest: dict | None = None,
+    make_runner: Callable[[str], Runner] | None = None,
+    clock: Clock = time.monotonic,
+    key: str | None = None,
+) -> Decision:
+    """Time the candidates (or read their cached timings) and choose; see the module doc.
+
+    ``image_size`` is the (height, width) the extractor will get. ``make_runner`` and
+    ``clock`` are injectable (tests); by default real extractors are timed. ``key``
+    overrides the cache key (tests); by default it names host, CPU/GPU, device, backend,
+    size, keypoints, NMS radius and torch version.
+    """
+    started = clock()
+    budget = budget_ms(target_fps, latency_budget_ms)
+    if manifest is None:
+        from .model.weights import load_manifest
+        manifest = load_manifest()
+    order, order_source = accuracy_order(
+        list(candidates) if candidates else default_candidates(manifest), manifest)
+    if make_runner is None or key is None:
+        from .extractor import resolve_device
+        from .kernels import resolve_backend
+
+        resolved = resolve_device(device)
+        backend = resolve_backend(backend, resolved)
+        device = str(resolved)
+    key = key or cache_key(device, backend, image_size, max_keypoints, nms_radius)
+    make_runner = make_runner or extractor_runner(device, backend, image_size, max_keypoints,
+                                                  nms_radius)
+    path = Path(cache_path) if cache_path else cache_file()
+    cache = _read_cache(path) if use_cache else {}
+    cached = _entries(cache, key)
+
+    deadline = started + time_limit_s
+    table: list[VariantTiming] = []
+    untimed: list[str] = []
+    measured_any = False
+    for i, variant in enumerate(order):
+        if variant in cached:
+            row = VariantTiming(variant, **cached[variant], cached=True)
+        elif table and clock() + 2 * _call_estimate_s(table[-1], variant) > deadline:
+            untimed.append(f"{variant}: not timed (time limit {time_limit_s:g} s)")
+            continue
+        else:
+            latencies = time_calls(make_runner(variant), RUNS_PER_VARIANT, deadline=deadline,
+                                   clock=clock)
+            row = VariantTiming(variant, percentile(latencies, 50), percentile(latencies, 90),
+                                len(latencies))
+            cached[variant] = {"p50_ms": row.p50_ms, "p90_ms": row.p90_ms, "runs": row.runs}
+            measured_any = True
+        table.append(row)
+        if row.p90_ms > budget:
+            untimed += [f"{v}: not timed (slower than {variant}, which already misses the "
+                        "budget)" for v in order[i + 1:]]
+            break
+    variant, met, reason = choose(table, order, budget)
+    if use_cache and measured_any:
+        cache = {"version": CACHE_VERSION, "entries": {**cache.get("entries", {}), key: cached}}
+        _write_cache(path, cache)
+    return Decision(variant, budget, met, reason, table, order, order_source, key,
+                    clock() - started, untimed)
+
+
+__all__ = ["Decision", "VariantTiming", "PAPER_ORDER", "accuracy_order", "budget_ms",
+           "cache_file", "choose", "default_candidates", "select_variant"]

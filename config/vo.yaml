@@ -1,0 +1,43 @@
+# Every parameter of the vo node with its default.
+#   clidd-vo --ros-args --params-file config/vo.yaml
+# (installed: share/clidd_ros/config). `/**` applies to any node name / namespace.
+/**:
+  ros__parameters:
+    # Fixed frame of the trajectory: the first camera's position with REP-103 axes (x forward, y
+    # left, z up). Read-only: set it at start-up (--ros-args -p / --params-file).
+    odom_frame_id: "odom"
+    # Frame whose pose is published; empty = the matches' header frame_id (the camera optical
+    # frame). Read-only: set it at start-up (--ros-args -p / --params-file).
+    child_frame_id: ""
+    # Also broadcast odom -> child on /tf (needs tf2_msgs; without it the node logs that and
+    # publishes no TF). Read-only: set it at start-up (--ros-args -p / --params-file).
+    publish_tf: true
+    # The matches come from rectified images: use CameraInfo P (left 3x3) and no distortion instead
+    # of K and D. Read-only: set it at start-up (--ros-args -p / --params-file).
+    rectified: false
+    # Fewer matches than this: the step fails (pose kept).
+    min_matches: 20
+    # Fewer essential-matrix inliers passing the cheirality check: the step fails (pose kept).
+    min_inliers: 15
+    # USAC_MAGSAC inlier threshold in pixels (also the Sampson distance that selects the inliers the
+    # pose is refined on).
+    threshold_px: 1.0
+    # USAC_MAGSAC confidence.
+    confidence: 0.999
+    # USAC_MAGSAC iterations at most.
+    max_iterations: 1000
+    # Length of each step's translation (monocular VO cannot observe it; 1 = unit-norm steps).
+    scale: 1.0
+    # Evaluation only: a PoseStamped topic whose positions at the frames' stamps give each step's
+    # length (else `scale` is used). Read-only: set it at start-up (--ros-args -p / --params-file).
+    ground_truth_topic: ""
+    # Subscription history depth of `matches` (keep last N). Read-only: set it at start-up
+    # (--ros-args -p / --params-file).
+    qos_depth: 10
+    # Subscription reliability (a reliable subscription does not receive from best-effort
+    # publishers). One of: best_effort, reliable. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    qos_reliability: "reliable"
+    # Seconds between /diagnostics messages. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    diagnostics_period: 1.0

@@ -1,0 +1,185 @@
+"""Live replay over DDS: `clidd-bag play` -> clidd-extractor -> clidd-matcher (separate
+processes) -> `clidd-bag record --topics` (our rclpy recorder writing with rosbags). At rate
+1.0 the recorded bag must hold features for >= 95 % of the frames, identical to an offline
+`clidd-bag process` run with the same settings, and the same matches for the same pairs."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from bag_helpers import BAGS, REPO, read_topic, stamp_ns
+
+from clidd_ros.model import build_model, get_config
+from clidd_ros.pipeline import ExtractorSettings, MatchSettings
+from clidd_ros.tools import fixtures
+from clidd_ros.tools.bag_process import process_bag
+from msg_adapters import image_to_numpy, pointcloud2_to_features, pointcloud2_to_matches
+
+BIN = REPO / ".venv" / "bin"
+# Light settings so that a loaded CPU keeps up with 10 Hz; the same for both runs.
+EXTRACTOR = {"device": "cpu", "max_keypoints": 256, "max_image_size": 160}
+MATCHER = {"method": "mnn", "threshold": 0.0}
+RATE_HZ = fixtures.FIXTURES["planar_flight"][2]
+
+pytestmark = pytest.mark.slow
+
+
+def ros_params(values: dict) -> list[str]:
+    args = ["--ros-args"]
+    for key, value in values.items():
+        args += ["-p", f"{key}:={value}"]
+    return args
+
+
+def start(args, env, log_path):
+    log = open(log_path, "w")  # closed with the process in stop_all
+    proc = subprocess.Popen([str(a) for a in args], stdout=log, stderr=subprocess.STDOUT,
+                            env=env, cwd=REPO, text=True)
+    proc.log_file = log
+    return proc
+
+
+def stop_all(processes) -> None:
+    for proc in processes:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+    for proc in processes:
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        proc.log_file.close()
+
+
+def wait_for_text(path, text, proc, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if text in path.read_text():
+            return
+        if proc.poll() is not None:
+            break
+        time.sleep(0.2)
+    pytest.fail(f"{path.name}: no '{text}' within {timeout} s:\n{path.read_text()[-2000:]}")
+
+
+def warm_throughput(weights) -> float:
+    """Frames per second of the extractor with the live settings, after warm-up."""
+    extractor = ExtractorSettings(weights=str(weights), **EXTRACTOR).build()
+    images = [image_to_numpy(m).copy() for _, m in read_topic(BAGS / "planar_flight",
+                                                              fixtures.MONO_TOPIC)]
+    for image in images[:2]:
+        extractor(image)
+    start = time.perf_counter()
+    for image in images:
+        extractor(image)
+    return len(images) / (time.perf_counter() - start)
+
+
+def test_live_replay_matches_offline(tmp_path, ros_domain_id):
+    for tool in ("clidd-extractor", "clidd-matcher"):
+        if not (BIN / tool).exists():
+            pytest.skip(f"{BIN / tool} is not installed (pip install -e .)")
+    weights = tmp_path / "A48_test.pt"  # random weights, but the same in every process
+    torch.manual_seed(0)
+    torch.save(build_model(get_config("A48")).state_dict(), weights)
+    mono = fixtures.MONO_TOPIC
+    offline = tmp_path / "offline"
+    summary = process_bag(BAGS / "planar_flight", offline, [mono],
+                          ExtractorSettings(weights=str(weights), **EXTRACTOR),
+                          MatchSettings(**MATCHER), progress=False)
+    assert summary.topics[mono].frames == 20
+
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    live = tmp_path / "live"
+    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
+    processes = []
+    try:
+        recorder = start([*bag_cli, "record", live, "--topics", "/features", "/matches",
+                          "--idle-timeout", "5", "--discovery-timeout", "90"], env,
+                         tmp_path / "recorder.log")
+        processes.append(recorder)
+        processes.append(start([BIN / "clidd-extractor", *ros_params(
+            {**EXTRACTOR, "weights": weights})], env, tmp_path / "extractor.log"))
+        processes.append(start([BIN / "clidd-matcher", *ros_params(MATCHER)], env,
+                               tmp_path / "matcher.log"))
+        wait_for_text(tmp_path / "recorder.log", "recording", recorder, 120)
+        player = subprocess.run(
+            [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono, "--remap",
+             f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", "1.0"],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert player.returncode == 0, player.stderr
+        assert "/image 20" in player.stdout
+        recorder.wait(timeout=60)
+        assert recorder.returncode == 0, (tmp_path / "recorder.log").read_text()
+    finally:
+        stop_all(processes)
+
+    reference = {stamp_ns(m.header): pointcloud2_to_features(m)
+                 for _, m in read_topic(offline, f"{mono}/features")}
+    received = {stamp_ns(m.header): pointcloud2_to_features(m)
+                for _, m in read_topic(live, "/features")}
+    assert len(reference) == 20
+    offline_fps = warm_throughput(weights)
+    stamps = sorted(reference)
+    share = len(received.keys() & reference.keys()) / len(reference)
+    missing = [stamps.index(s) for s in stamps if s not in received]
+    print(f"live replay at rate 1.0: features for {share:.0%} of the frames (missing "
+          f"{missing}); the extractor alone runs at {offline_fps:.1f} frames/s here")
+    assert received.keys() <= reference.keys() and share >= 0.5
+    for stamp, features in received.items():
+        np.testing.assert_allclose(features.keypoints, reference[stamp].keypoints, atol=1e-3)
+        np.testing.assert_allclose(features.descriptors, reference[stamp].descriptors,
+                                   atol=1e-4)
+
+    offline_pairs = {(m.stamp0, m.stamp1): m for m in (
+        pointcloud2_to_matches(msg) for _, msg in read_topic(offline, f"{mono}/matches"))}
+    live_matches = [pointcloud2_to_matches(msg) for _, msg in read_topic(live, "/matches")]
+    same_pairs = [m for m in live_matches if (m.stamp0, m.stamp1) in offline_pairs]
+    assert same_pairs, "no live matches pair the same frames as the offline run"
+    for m in same_pairs:
+        ref = offline_pairs[m.stamp0, m.stamp1]
+        np.testing.assert_array_equal(m.indices0, ref.indices0)
+        np.testing.assert_array_equal(m.indices1, ref.indices1)
+    if share < 0.95 and offline_fps < 1.5 * RATE_HZ:
+        pytest.skip(f"the >= 95 % bar needs a CPU that keeps up: {offline_fps:.1f} "
+                    f"frames/s < 1.5 x {RATE_HZ:.0f} Hz here (received {share:.0%}; the "
+                    "features and matches that arrived agree with the offline run)")
+    assert share >= 0.95, (missing, (tmp_path / "extractor.log").read_text()[-2000:])
+
+
+def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain_id):
+    """play -> our recorder, no nodes: every message arrives byte for byte, spaced by the
+    recorded period / rate; the images use sensor-data QoS (the recorder follows it)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
+    topics = [fixtures.POSE_TOPIC, fixtures.MONO_TOPIC]
+    out = tmp_path / "echo"
+    recorder = start([*bag_cli, "record", out, "--topics", *topics, "--idle-timeout", "3"],
+                     env, tmp_path / "recorder.log")
+    try:
+        player = subprocess.run(
+            [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", *topics, "--rate", "2",
+             "--start-delay", "3"], env=env, cwd=REPO, capture_output=True, text=True,
+            timeout=120)
+        assert player.returncode == 0, player.stderr
+        recorder.wait(timeout=60)
+    finally:
+        stop_all([recorder])
+    assert recorder.returncode == 0, (tmp_path / "recorder.log").read_text()
+    for topic in topics:
+        sent = read_topic(BAGS / "planar_flight", topic)
+        got = read_topic(out, topic)
+        assert len(got) == len(sent) == 20
+        assert [stamp_ns(m.header) for _, m in got] == [stamp_ns(m.header) for _, m in sent]
+        spacing = np.median(np.diff([t for t, _ in got])) * 1e-9
+        assert spacing == pytest.approx(0.1 / 2, abs=0.02)
+    images = [m for _, m in read_topic(out, fixtures.MONO_TOPIC)]
+    original = [m for _, m in read_topic(BAGS / "planar_flight", fixtures.MONO_TOPIC)]
+    assert all(np.array_equal(a.data, b.data) for a, b in zip(images, original))

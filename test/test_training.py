@@ -1,0 +1,112 @@
+"""Training losses against their definitions, the pair generator, and a short real run."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from clidd_ros.training.data import HomographyRanges, make_pair, random_homography, warp_points
+from clidd_ros.training.losses import (
+    dual_softmax_loss,
+    orthogonal_procrustes_loss,
+    procrustes_targets,
+    unfold_softmax_loss,
+)
+
+
+def test_dual_softmax_loss_matches_definition():
+    torch.manual_seed(0)
+    a = F.normalize(torch.randn(50, 16), dim=1)
+    b = F.normalize(a + 0.3 * torch.randn(50, 16), dim=1)
+    visible = torch.rand(50) > 0.2
+    s = 20.0 * a[visible] @ b[visible].t()
+    p = s.softmax(dim=1) * s.softmax(dim=0)
+    expected = -torch.log(p.diagonal()).mean()
+    assert torch.allclose(dual_softmax_loss(a, b, visible), expected, atol=1e-5)
+    assert dual_softmax_loss(a, a, visible) < dual_softmax_loss(a, b, visible)
+
+
+def test_procrustes_loss_is_zero_for_a_rotated_low_rank_teacher():
+    torch.manual_seed(1)
+    teacher = F.normalize(torch.randn(400, 128), dim=1)
+    target = procrustes_targets(teacher, 48)
+    rotation, _ = torch.linalg.qr(torch.randn(48, 48))
+    aligned_student = target @ rotation
+    assert orthogonal_procrustes_loss(aligned_student, teacher) < 1e-8
+    random_student = F.normalize(torch.randn(400, 48), dim=1)
+    assert orthogonal_procrustes_loss(random_student, teacher) > 0.1
+
+
+def test_unfold_softmax_prefers_peaks_at_teacher_keypoints():
+    keypoints = torch.tensor([[10.0, 12.0], [30.0, 40.0], [50.0, 7.0]])
+    flat = torch.zeros(1, 1, 64, 64)
+    peaked = torch.full((1, 1, 64, 64), -10.0)
+    for x, y in keypoints.long().tolist():
+        peaked[0, 0, y, x] = 6.0
+    wrong = torch.full((1, 1, 64, 64), -10.0)
+    wrong[0, 0, 20, 20] = 6.0
+    loss_flat = unfold_softmax_loss(flat, [keypoints])
+    loss_peaked = unfold_softmax_loss(peaked, [keypoints])
+    assert loss_peaked < 0.1 < loss_flat
+    assert unfold_softmax_loss(wrong, [keypoints]) > loss_peaked
+
+
+def test_pairs_warp_keypoints_consistently():
+    rng = np.random.default_rng(0)
+    crop = (rng.random((128, 128, 3)) * 255).astype(np.uint8)
+    crop[40:60, 70:90] = 255
+    corner = np.array([[70.0, 40.0]], np.float32)
+    _, image_b, kps_b, visible, homography = make_pair(crop, corner, HomographyRanges(), rng)
+    assert image_b.shape == crop.shape and image_b.dtype == np.uint8
+    np.testing.assert_allclose(kps_b, warp_points(corner, homography), atol=1e-4)
+    identity = random_homography(128, HomographyRanges(0, (1, 1), 0, 0, 0, 0), rng)
+    np.testing.assert_allclose(identity, np.eye(3), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
+    from clidd_ros import Extractor
+    from clidd_ros.training.trainer import TrainConfig, train
+
+    rng = np.random.default_rng(0)
+    crops, counts, keypoints, descriptors = [], [], [], []
+    for _ in range(4):  # synthetic crops with blob-like structure; keypoints at the blobs
+        crop = np.zeros((64, 64, 3), np.uint8)
+        points = rng.uniform(8, 56, (40, 2)).astype(np.float32)
+        for x, y in points.astype(int):
+            crop[y - 2:y + 3, x - 2:x + 3] = rng.integers(80, 255, 3)
+        crops.append(crop)
+        counts.append(len(points))
+        keypoints.append(points)
+        descriptors.append(F.normalize(torch.randn(40, 128), dim=1).numpy().astype(np.float16))
+    cache = tmp_path / "cache.npz"
+    np.savez(cache, crops=np.stack(crops), counts=np.array(counts),
+             keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
+             crop_size=64, seed=0)
+    out = tmp_path / "run"
+    cfg = TrainConfig(variant="A48", cache=str(cache), out=str(out), iterations=60,
+                      batch_size=2, checkpoint_every=30, threads=1)
+    exported = train(cfg)
+    log = np.genfromtxt(out / "log.csv", delimiter=",", names=True)
+    assert len(log) == 60
+    assert log["us"][-10:].mean() < log["us"][:10].mean()
+    assert (out / "loss_curve.png").stat().st_size > 0
+    extractor = Extractor("A48", weights=exported, device="cpu")
+    assert extractor(crops[0]).descriptors.shape[1] == 48
+    # Resuming continues from the checkpoint instead of starting over.
+    cfg.iterations = 70
+    train(cfg, resume=True)
+    assert len(np.genfromtxt(out / "log.csv", delimiter=",", names=True)) == 70
+
+
+def test_teacher_loads_and_detects(shared_dir):
+    from clidd_ros.training.data import list_images, load_rgb
+    from clidd_ros.training.teacher import load_aliked, run_teacher
+
+    teacher = load_aliked(shared_dir / "weights/teacher/aliked-n32.pth", max_keypoints=256)
+    image = load_rgb(list_images(shared_dir / "data/images/val")[0])[:256, :256]
+    kps, desc = run_teacher(teacher, np.ascontiguousarray(image))
+    assert 0 < len(kps) <= 256 and desc.shape == (len(kps), 128)
+    assert (kps >= 0).all() and (kps[:, 0] <= image.shape[1] - 1).all()
+    np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-4)

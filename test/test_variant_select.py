@@ -1,0 +1,186 @@
+"""`variant: auto` selection logic, with a fake clock and injected per-variant latencies."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from clidd_ros.model.config import PAPER_GFLOPS
+from clidd_ros.variant_select import (
+    PAPER_ORDER,
+    VariantTiming,
+    accuracy_order,
+    budget_ms,
+    choose,
+    select_variant,
+)
+
+NO_MANIFEST = {"variants": {}}
+KEY = "test-machine/cpu/torch/480x640"
+
+
+class FakeMachine:
+    """A clock and runners whose every call of variant V takes ``seconds[V]`` of fake time."""
+
+    def __init__(self, seconds: dict[str, float]):
+        self.seconds = seconds
+        self.now = 0.0
+        self.calls: dict[str, int] = {}
+
+    def clock(self) -> float:
+        return self.now
+
+    def make_runner(self, variant: str):
+        def run():
+            self.calls[variant] = self.calls.get(variant, 0) + 1
+            self.now += self.seconds[variant]
+        return run
+
+
+def linear_latencies(step_ms: float = 10.0) -> dict[str, float]:
+    """A48 10 ms, N64 20 ms, T64 30 ms, ... (seconds)."""
+    return {v: (i + 1) * step_ms / 1e3 for i, v in enumerate(PAPER_ORDER)}
+
+
+def select(machine: FakeMachine, tmp_path, **kwargs):
+    kwargs.setdefault("cache_path", tmp_path / "timings.json")
+    return select_variant(make_runner=machine.make_runner, clock=machine.clock, key=KEY,
+                          manifest=NO_MANIFEST, **kwargs)
+
+
+def test_budget_between_two_variants_picks_the_slower_one_within_budget(tmp_path):
+    machine = FakeMachine(linear_latencies())
+    decision = select(machine, tmp_path, latency_budget_ms=35.0)
+    assert decision.variant == "T64"  # 30 ms <= 35 ms < 40 ms (S64)
+    assert decision.met
+    assert [row.variant for row in decision.table] == ["A48", "N64", "T64", "S64"]
+    assert decision.table[2].p90_ms == pytest.approx(30.0)
+    # S64 already misses the budget: the slower ones are never built or timed.
+    assert "M64" not in machine.calls and "U128" not in machine.calls
+    assert any(note.startswith("M64: not timed") for note in decision.untimed)
+    assert decision.order_source == "paper"
+
+
+def test_target_fps_sets_the_budget(tmp_path):
+    decision = select(FakeMachine(linear_latencies()), tmp_path, target_fps=40.0)  # 25 ms
+    assert decision.budget_ms == pytest.approx(25.0)
+    assert decision.variant == "N64"
+
+
+def test_impossible_budget_takes_the_fastest_and_says_so(tmp_path):
+    decision = select(FakeMachine(linear_latencies()), tmp_path, latency_budget_ms=5.0)
+    assert decision.variant == "A48"
+    assert not decision.met
+    assert "NOT met" in decision.reason and "A48" in decision.reason
+    assert any("<- chosen" in line for line in decision.table_lines())
+    json.dumps(decision.as_dict())  # diagnostics-ready
+
+
+def test_choose_takes_fastest_even_when_it_is_not_least_accurate():
+    table = [VariantTiming("N64", 9.0, 12.0, 5), VariantTiming("A48", 10.0, 15.0, 5)]
+    variant, met, _ = choose(table, ["N64", "A48"], budget=5.0)
+    assert (variant, met) == ("N64", False)
+    variant, met, _ = choose(table, ["N64", "A48"], budget=20.0)
+    assert (variant, met) == ("A48", True)  # most accurate in the given order
+
+
+def test_cache_hit_avoids_retiming(tmp_path):
+    first = FakeMachine(linear_latencies())
+    decided = select(first, tmp_path, latency_budget_ms=35.0)
+    assert not any(row.cached for row in decided.table)
+
+    second = FakeMachine(linear_latencies())
+    again = select(second, tmp_path, latency_budget_ms=35.0)
+    assert second.calls == {}  # nothing timed
+    assert again.variant == decided.variant == "T64"
+    assert all(row.cached for row in again.table)
+    assert again.elapsed_s == 0.0
+
+
+def test_cache_is_per_key_and_a_corrupt_file_is_ignored(tmp_path):
+    path = tmp_path / "timings.json"
+    select(FakeMachine(linear_latencies()), tmp_path, latency_budget_ms=35.0)
+    other = FakeMachine(linear_latencies())
+    select_variant(make_runner=other.make_runner, clock=other.clock, key="another-size",
+                   manifest=NO_MANIFEST, cache_path=path, latency_budget_ms=35.0)
+    assert other.calls  # another key: timed again
+    assert set(json.loads(path.read_text())["entries"]) == {KEY, "another-size"}
+
+    path.write_text("{not json")
+    corrupt = FakeMachine(linear_latencies())
+    assert select(corrupt, tmp_path, latency_budget_ms=35.0).variant == "T64"
+    assert corrupt.calls
+
+
+def test_use_cache_false_always_times(tmp_path):
+    select(FakeMachine(linear_latencies()), tmp_path, latency_budget_ms=35.0)
+    machine = FakeMachine(linear_latencies())
+    select(machine, tmp_path, latency_budget_ms=35.0, use_cache=False)
+    assert machine.calls
+
+
+@pytest.mark.parametrize("seconds", [
+    {v: PAPER_GFLOPS[v] for v in PAPER_ORDER},  # grows like the paper's GFLOPs
+    {v: 1.5 for v in PAPER_ORDER},  # every variant as slow
+])
+def test_time_limit_is_respected(tmp_path, seconds):
+    machine = FakeMachine(seconds)
+    decision = select(machine, tmp_path, latency_budget_ms=1e9, time_limit_s=10.0)
+    assert machine.now <= 10.0
+    assert decision.elapsed_s <= 10.0
+    assert decision.met
+    timed = [row.variant for row in decision.table]
+    assert timed == list(PAPER_ORDER[:len(timed)])
+    assert any("time limit" in note for note in decision.untimed)
+    assert decision.variant == timed[-1]
+
+
+def test_first_variant_is_always_timed_even_past_the_limit(tmp_path):
+    machine = FakeMachine({v: 30.0 for v in PAPER_ORDER})
+    decision = select(machine, tmp_path, latency_budget_ms=1e9, time_limit_s=10.0)
+    assert [row.variant for row in decision.table] == ["A48"]
+    assert decision.table[0].runs == 1
+
+
+def test_manifest_accuracy_order_when_every_candidate_has_it():
+    manifest = {"variants": {"A48": {"metrics": {"MHA@3": 60.0}},
+                             "N64": {"metrics": {"MHA@3": 55.0}},
+                             "T64": {"metrics": {"MHA@3": 70.0}}}}
+    order, source = accuracy_order(["T64", "A48", "N64"], manifest)
+    assert order == ["N64", "A48", "T64"] and source == "manifest MHA@3"
+    order, source = accuracy_order(["T64", "A48", "N64", "S64"], manifest)
+    assert order == ["A48", "N64", "T64", "S64"] and source == "paper"
+
+
+def test_candidates_default_to_the_shipped_variants(tmp_path):
+    manifest = {"variants": {"A48": {"sha256": "x"}, "N64": {"sha256": "y"}}}
+    machine = FakeMachine(linear_latencies())
+    decision = select_variant(make_runner=machine.make_runner, clock=machine.clock, key=KEY,
+                              manifest=manifest, cache_path=tmp_path / "c.json",
+                              latency_budget_ms=1e6)
+    assert decision.order == ["A48", "N64"] and decision.variant == "N64"
+
+
+def test_bad_requests_are_clear_errors():
+    with pytest.raises(ValueError, match="target_fps"):
+        budget_ms()
+    with pytest.raises(ValueError, match="unknown variant"):
+        accuracy_order(["A48", "Z99"], NO_MANIFEST)
+
+
+def test_env_var_overrides_the_cache_file(tmp_path, monkeypatch):
+    path = tmp_path / "env.json"
+    monkeypatch.setenv("CLIDD_VARIANT_CACHE", str(path))
+    machine = FakeMachine(linear_latencies())
+    select_variant(make_runner=machine.make_runner, clock=machine.clock, key=KEY,
+                   manifest=NO_MANIFEST, latency_budget_ms=15.0)
+    assert KEY in json.loads(path.read_text())["entries"]
+
+
+def test_real_extractors_on_a_small_image(tmp_path):
+    decision = select_variant(latency_budget_ms=1e6, device="cpu", backend="torch",
+                              image_size=(64, 96), candidates=["A48", "N64"],
+                              cache_path=tmp_path / "real.json", manifest=NO_MANIFEST)
+    assert decision.variant == "N64" and decision.met
+    assert "cpu/torch/64x96" in decision.key
+    assert all(row.runs >= 1 and row.p90_ms > 0 for row in decision.table)

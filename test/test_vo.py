@@ -1,0 +1,234 @@
+"""The ROS-free VO front end (clidd_ros.vo) on synthetic correspondences with known motion."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from clidd_ros.render import quaternion_to_rotation, rotation_about
+from clidd_ros.vo import (
+    BAD_CAMERA_INFO,
+    MALFORMED,
+    NO_CAMERA_INFO,
+    NO_MODEL,
+    TOO_FEW_MATCHES,
+    CameraError,
+    CameraModel,
+    GroundTruthScale,
+    VisualOdometry,
+    VOSettings,
+    direction_error_deg,
+    make_pose,
+    odometry_message,
+    odometry_records,
+    rotation_error_deg,
+)
+from msg_adapters import matches_to_pointcloud2
+
+TYPES = get_typestore(Stores.ROS2_JAZZY).types
+K = np.array([[400.0, 0.0, 320.0], [0.0, 410.0, 240.0], [0.0, 0.0, 1.0]])
+TUM_DISTORTION = np.array([0.2312, -0.7849, -0.0033, -0.0001, 0.9172])
+
+
+def motion(axis=(0.1, 1.0, 0.05), degrees=3.0, translation=(0.3, 0.05, 0.2)) -> np.ndarray:
+    """Pose of camera 1 in camera 0 (X0 = R X1 + t)."""
+    return make_pose(rotation_about(axis, np.radians(degrees)), translation)
+
+
+def project(points_cam0: np.ndarray, pose: np.ndarray, distortion=None) -> np.ndarray:
+    """Pixels of camera-0 points seen from the camera at ``pose`` (in camera 0)."""
+    inverse = np.linalg.inv(pose)
+    rvec = cv2.Rodrigues(inverse[:3, :3])[0]
+    pixels, _ = cv2.projectPoints(points_cam0, rvec, inverse[:3, 3], K,
+                                  np.zeros(5) if distortion is None else distortion)
+    return pixels.reshape(-1, 2)
+
+
+def correspondences(step: np.ndarray, count=400, noise_px=0.3, outliers=0.0, seed=0,
+                    distortion=None):
+    rng = np.random.default_rng(seed)
+    points = rng.uniform([-3, -2, 4], [3, 2, 12], (count, 3))
+    pixels0 = project(points, np.eye(4), distortion) + rng.normal(0, noise_px, (count, 2))
+    pixels1 = project(points, step, distortion) + rng.normal(0, noise_px, (count, 2))
+    bad = rng.random(count) < outliers
+    pixels1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
+    return pixels0, pixels1, bad
+
+
+def errors(result, truth) -> tuple[float, float]:
+    return (rotation_error_deg(result.motion[:3, :3], truth[:3, :3]),
+            direction_error_deg(result.motion[:3, 3], truth[:3, 3]))
+
+
+@pytest.mark.parametrize("step", [
+    motion(),
+    motion(degrees=0.0, translation=(0.0, 0.0, 0.5)),  # straight ahead
+    motion(axis=(0, 0, 1), degrees=5.0, translation=(-0.4, 0.1, 0.0)),  # sideways, rolling
+])
+def test_recovers_known_motion(step):
+    vo = VisualOdometry()
+    pixels0, pixels1, _ = correspondences(step)
+    result = vo.step(pixels0, pixels1, CameraModel(K))
+    assert result.ok and vo.failure_count == 0
+    rotation_error, direction_error = errors(result, step)
+    assert rotation_error < 0.1
+    assert direction_error < 2.0
+    assert np.linalg.norm(result.motion[:3, 3]) == pytest.approx(1.0)  # unit norm by default
+    assert result.inliers >= 0.9 * len(pixels0)
+
+
+def test_outliers_are_rejected():
+    step = motion()
+    pixels0, pixels1, bad = correspondences(step, count=600, outliers=0.4, seed=3)
+    result = VisualOdometry().step(pixels0, pixels1, CameraModel(K))
+    rotation_error, direction_error = errors(result, step)
+    assert rotation_error < 0.15 and direction_error < 3.0
+    good = int((~bad).sum())
+    assert 0.85 * good <= result.inliers <= good + 0.02 * len(bad)
+    assert result.inlier_ratio == pytest.approx(result.inliers / 600)
+
+
+def test_too_few_matches_is_a_counted_failure_that_keeps_the_pose():
+    vo = VisualOdometry(VOSettings(min_matches=20))
+    camera = CameraModel(K)
+    pixels0, pixels1, _ = correspondences(motion())
+    assert vo.step(pixels0, pixels1, camera).ok
+    pose = vo.pose.copy()
+    result = vo.step(pixels0[:12], pixels1[:12], camera)
+    assert not result.ok and result.reason == TOO_FEW_MATCHES and result.matches == 12
+    empty = vo.step(np.zeros((0, 2)), np.zeros((0, 2)), camera)
+    assert empty.reason == TOO_FEW_MATCHES
+    nan = pixels1.copy()
+    nan[0] = np.nan
+    assert vo.step(pixels0, nan, camera).reason == NO_MODEL
+    np.testing.assert_array_equal(vo.pose, pose)
+    assert vo.failures == {TOO_FEW_MATCHES: 2, NO_MODEL: 1} and vo.steps == 4
+
+
+def test_chained_trajectory_with_given_scale():
+    """Five steps with ground-truth lengths: the chained pose is the true final pose."""
+    steps = [motion(axis=(0.2 * k, 1, 0), degrees=2.0 + k, translation=(0.1 * k, 0.0, 0.4))
+             for k in range(5)]
+    vo, truth = VisualOdometry(), np.eye(4)
+    rng = np.random.default_rng(5)
+    camera = CameraModel(K)
+    for k, step in enumerate(steps):
+        points_cam0 = rng.uniform([-4, -3, 5], [4, 3, 14], (400, 3))  # in this step's camera 0
+        pixels0 = project(points_cam0, np.eye(4)) + rng.normal(0, 0.2, (400, 2))
+        pixels1 = project(points_cam0, step) + rng.normal(0, 0.2, (400, 2))
+        assert vo.step(pixels0, pixels1, camera, scale=np.linalg.norm(step[:3, 3])).ok, k
+        truth = truth @ step
+    assert rotation_error_deg(vo.pose[:3, :3], truth[:3, :3]) < 0.3
+    assert np.linalg.norm(vo.pose[:3, 3] - truth[:3, 3]) < 0.05 * np.linalg.norm(truth[:3, 3])
+
+
+def test_distortion_is_undone():
+    step = motion()
+    pixels0, pixels1, _ = correspondences(step, distortion=TUM_DISTORTION, noise_px=0.2, seed=1)
+    distorted = CameraModel(K, TUM_DISTORTION, "plumb_bob")
+    rotation_error, direction_error = errors(VisualOdometry().step(pixels0, pixels1, distorted),
+                                             step)
+    assert rotation_error < 0.1 and direction_error < 2.0
+    ignored = VisualOdometry().step(pixels0, pixels1, CameraModel(K))
+    assert not ignored.ok or max(errors(ignored, step)) > 3 * max(rotation_error,
+                                                                  direction_error)
+
+
+@pytest.mark.parametrize("model, coefficients, project_points", [
+    ("plumb_bob", TUM_DISTORTION, cv2.projectPoints),
+    ("rational_polynomial", np.array([0.1, -0.05, 0.001, 0.002, 0.01, 0.02, -0.01, 0.005]),
+     cv2.projectPoints),
+    ("equidistant", np.array([0.05, -0.01, 0.002, -0.0005]), cv2.fisheye.projectPoints),
+])
+def test_normalise_inverts_the_projection(model, coefficients, project_points):
+    rng = np.random.default_rng(2)
+    normalised = rng.uniform(-0.6, 0.6, (200, 2))
+    points = np.concatenate([normalised, np.ones((200, 1))], axis=1).reshape(-1, 1, 3)
+    pixels, _ = project_points(points, np.zeros(3), np.zeros(3), K, coefficients)
+    recovered = CameraModel(K, coefficients, model).normalise(pixels.reshape(-1, 2))
+    np.testing.assert_allclose(recovered, normalised, atol=1e-6)
+
+
+def test_camera_model_errors_are_clear():
+    with pytest.raises(CameraError, match="calibrated"):
+        CameraModel(np.zeros((3, 3)))
+    with pytest.raises(CameraError, match="not supported"):
+        CameraModel(K, [0.1, 0, 0, 0], "kannala")
+    assert CameraModel(K, np.zeros(5), "").distortion.size == 0  # zeros: no distortion
+    with pytest.raises(ValueError, match="min_matches"):
+        VisualOdometry(VOSettings(min_matches=3))
+
+
+# ----------------------------------------------------------------------------- messages
+
+def header(sec: int, frame_id: str = "camera_optical"):
+    return TYPES["std_msgs/msg/Header"](
+        stamp=TYPES["builtin_interfaces/msg/Time"](sec=sec, nanosec=0), frame_id=frame_id)
+
+
+def matches_msg(pixels0, pixels1, sec0: int, sec1: int):
+    count = len(pixels0)
+    return matches_to_pointcloud2(
+        np.asarray(pixels0, np.float32), np.asarray(pixels1, np.float32),
+        np.ones(count, np.float32), np.arange(count), np.arange(count), header(sec0),
+        header(sec1), msg_cls=TYPES["sensor_msgs/msg/PointCloud2"],
+        field_cls=TYPES["sensor_msgs/msg/PointField"])
+
+
+def camera_info(k=K, d=(), model="plumb_bob"):
+    p = np.zeros((3, 4))
+    p[:, :3] = k
+    roi = TYPES["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
+                                                    do_rectify=False)
+    return TYPES["sensor_msgs/msg/CameraInfo"](
+        header=header(0), height=480, width=640, distortion_model=model,
+        d=np.asarray(d, float), k=np.asarray(k, float).ravel(), r=np.eye(3).ravel(),
+        p=p.ravel(), binning_x=0, binning_y=0, roi=roi)
+
+
+def test_offline_twin_records_failures_gaps_and_odom_axes():
+    forward = motion(degrees=0.0, translation=(0.0, 0.0, 0.5))
+    pixels0, pixels1, _ = correspondences(forward)
+    malformed = matches_msg(pixels0, pixels1, 3, 4)
+    malformed.fields = [f for f in malformed.fields if f.name != "x1"]
+    truth = GroundTruthScale()
+    for sec, position in ((1, (0, 0, 0)), (2, (0, 0, 0.5)), (5, (0, 0, 0.75))):
+        truth.add((sec, 0), position)
+    records = list(odometry_records([
+        (matches_msg(pixels0, pixels1, 0, 1), None),  # no calibration yet
+        (matches_msg(pixels0, pixels1, 1, 2), camera_info()),
+        (malformed, None),
+        (matches_msg(pixels0[:5], pixels1[:5], 4, 5), None),  # gap: frame 2 -> 4 missing
+        (matches_msg(pixels0, pixels1, 5, 6), camera_info(np.zeros((3, 3)))),
+    ], ground_truth=truth))
+    assert [r.step.reason for r in records] == [NO_CAMERA_INFO, "", MALFORMED,
+                                               TOO_FEW_MATCHES, BAD_CAMERA_INFO]
+    assert [r.gap for r in records] == [False, False, False, True, False]
+    assert records[1].step.ok and records[1].dt == pytest.approx(1.0)
+    # Forward along the optical axis is +x in the REP-103 odom frame; 0.5 m from the truth.
+    np.testing.assert_allclose(records[1].pose[:3, 3], [0.5, 0, 0], atol=0.02)
+    for later in records[2:]:  # failures keep the pose
+        np.testing.assert_array_equal(later.pose, records[1].pose)
+    odom = odometry_message(records[1], TYPES["nav_msgs/msg/Odometry"], "odom", "cam")
+    assert (odom.header.frame_id, odom.child_frame_id, odom.header.stamp.sec) == ("odom", "cam", 2)
+    assert odom.pose.pose.position.x == pytest.approx(0.5, abs=0.02)
+    # The camera's optical axis (z) points along odom x, its x axis (right) along odom -y.
+    q = odom.pose.pose.orientation
+    rotation = quaternion_to_rotation([q.x, q.y, q.z, q.w])
+    np.testing.assert_allclose(rotation[:, 2], [1, 0, 0], atol=0.01)
+    np.testing.assert_allclose(rotation[:, 0], [0, -1, 0], atol=0.01)
+    assert odom.twist.twist.linear.z == pytest.approx(0.5, abs=0.02)  # 0.5 m in 1 s, camera z
+
+
+def test_config_file_lists_every_node_parameter_with_its_default():
+    import yaml
+
+    from clidd_ros.nodes.vo_node import PARAMS
+
+    config = yaml.safe_load((Path(__file__).resolve().parents[1] / "config/vo.yaml").read_text())
+    values = config["/**"]["ros__parameters"]
+    assert values == {p.name: p.default for p in PARAMS}
+    assert VOSettings().updated(values) == VOSettings()  # the node's defaults are the core's

@@ -1,0 +1,59 @@
+"""`clidd-eval vo`: the VO front end on bags/textured_room (ground truth) and ../shared."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from clidd_ros.tools import eval_vo
+from clidd_ros.vo import VOSettings
+
+
+def test_textured_room_bars_with_shipped_a48():
+    if not eval_vo.shipped_weights_available("A48"):
+        pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
+    from clidd_ros.evaluation.methods import clidd_method, opencv_method
+
+    frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
+    a48 = eval_vo.evaluate(clidd_method("A48"), frames, VOSettings())
+    orb = eval_vo.evaluate(opencv_method("ORB"), frames, VOSettings())
+    print("\n".join(eval_vo.format_table([a48, orb])))
+    assert a48.pairs == len(frames.images) - 1 == orb.pairs
+    assert a48.failures == 0, a48.failure_reasons
+    assert a48.rotation_median <= 0.5
+    assert a48.direction_median <= 5.0
+
+
+def test_cli_on_the_bag_writes_table_json_and_plot(tmp_path, capsys):
+    code = eval_vo.main(["--methods", "ORB", "--max-frames", "6", "--no-sequences",
+                         "--out", str(tmp_path)])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "textured_room" in out and "ORB" in out
+    rows = json.loads((tmp_path / "results.json").read_text())
+    assert [(r["source"], r["method"], r["pairs"]) for r in rows] == [("textured_room", "ORB", 5)]
+    assert rows[0]["rotation_median"] < 5.0  # a sanity bound; the bars are for CLIDD
+    assert (tmp_path / "textured_room_trajectory.png").stat().st_size > 10_000
+
+
+def test_cli_skips_clidd_rows_without_weights_and_refuses_unknown_methods(tmp_path, capsys):
+    if eval_vo.shipped_weights_available("U128"):
+        pytest.skip("U128 weights are shipped: nothing to skip")
+    assert eval_vo.main(["--methods", "U128", "--no-sequences", "--out", str(tmp_path)]) == 0
+    assert "CLIDD-U128: no shipped weights" in capsys.readouterr().out
+    assert eval_vo.main(["--methods", "FAST", "--out", str(tmp_path)]) == 2
+    assert "unknown method 'FAST'" in capsys.readouterr().err
+
+
+@pytest.mark.shared
+def test_cli_on_shared_sequences_reports_inliers(shared_dir, tmp_path):
+    sequences = shared_dir / "data" / "sequences"
+    if not sequences.is_dir():
+        pytest.skip(f"{sequences} is absent")
+    code = eval_vo.main(["--methods", "ORB", "--max-frames", "3", "--bag", "bags/textured_room",
+                         "--sequences", str(sequences), "--out", str(tmp_path)])
+    assert code == 0
+    rows = {r["source"]: r for r in json.loads((tmp_path / "results.json").read_text())}
+    for name in ("kitti_000100", "tum_fr2_desk"):
+        assert rows[name]["pairs"] == 2 and rows[name]["failures"] == 0
+        assert rows[name]["inliers"] > 50 and 0 < rows[name]["inlier_ratio"] <= 1

@@ -1,0 +1,106 @@
+"""The vo node in this process with real rclpy and DDS: CameraInfo + matches in, Odometry and
+PoseStamped out; bad messages are counted failures and the node keeps going."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import CameraInfo, PointCloud2  # noqa: E402
+from test_nodes import Ros, wait_for_diagnostics, wait_until  # noqa: E402
+from test_vo import K, correspondences, motion  # noqa: E402
+
+from msg_adapters import matches_to_pointcloud2  # noqa: E402
+
+
+def header(sec: int):
+    from std_msgs.msg import Header
+
+    msg = Header(frame_id="cam_optical")
+    msg.stamp.sec = sec
+    return msg
+
+
+def matches(pixels0, pixels1, sec0: int, sec1: int) -> PointCloud2:
+    count = len(pixels0)
+    return matches_to_pointcloud2(np.float32(pixels0), np.float32(pixels1),
+                                  np.ones(count, np.float32), np.arange(count),
+                                  np.arange(count), header(sec0), header(sec1))
+
+
+def camera_info() -> CameraInfo:
+    msg = CameraInfo(header=header(0), width=640, height=480, distortion_model="plumb_bob")
+    msg.k = K.ravel().tolist()
+    msg.d = [0.0] * 5
+    return msg
+
+
+@pytest.fixture
+def ros(ros_domain_id):
+    harness = Ros(ros_domain_id)
+    yield harness
+    harness.close()
+
+
+def test_matches_in_odometry_out_and_bad_messages_counted(ros):
+    from clidd_ros.nodes.vo_node import make_node
+
+    ros.add(make_node(ros.context, parameter_overrides=[
+        Parameter("diagnostics_period", value=0.2), Parameter("scale", value=0.5),
+        Parameter("odom_frame_id", value="vo_odom")]))
+    odometry = ros.collect(Odometry, "odom")
+    poses = ros.collect(PoseStamped, "pose")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    matches_pub = ros.publisher(PointCloud2, "matches")
+    info_pub = ros.publisher(CameraInfo, "camera_info")
+    ros.wait_for_publisher("odom")
+
+    forward = motion(degrees=0.0, translation=(0.0, 0.0, 0.5))
+    pixels0, pixels1, _ = correspondences(forward)
+    matches_pub.publish(matches(pixels0, pixels1, 0, 1))  # no camera_info yet: a failure
+    wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("failures_no_camera_info") == "1")
+    # CameraInfo is best-effort, keep-last 1: publish until the node has it.
+    wait_for_diagnostics(diagnostics, "vo", lambda v: info_pub.publish(camera_info()) or
+                         v.get("camera_info") == "ok")
+    matches_pub.publish(matches(pixels0, pixels1, 1, 2))
+    assert wait_until(lambda: odometry and poses), "no Odometry / PoseStamped arrived"
+    odom, pose = odometry[-1], poses[-1]
+    assert (odom.header.frame_id, odom.child_frame_id) == ("vo_odom", "cam_optical")
+    assert (odom.header.stamp.sec, pose.header.frame_id) == (2, "vo_odom")
+    # 0.5 m straight ahead along the optical axis = +x in the REP-103 odom frame.
+    position = odom.pose.pose.position
+    np.testing.assert_allclose([position.x, position.y, position.z], [0.5, 0, 0], atol=0.02)
+    assert pose.pose.position.x == pytest.approx(position.x)
+
+    short = matches(pixels0[:6], pixels1[:6], 2, 3)
+    malformed = matches(pixels0, pixels1, 3, 4)
+    malformed.fields = [f for f in malformed.fields if f.name != "y0"]
+    truncated = matches(pixels0, pixels1, 4, 5)
+    truncated.data = truncated.data[:100]
+    for msg in (short, malformed, truncated):
+        matches_pub.publish(msg)
+    values = wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("failures") == "4")
+    assert values["failures_too_few_matches"] == "1" and values["failures_malformed"] == "2"
+    assert values["tracked"] == "1" and values["failed"] == "0"
+    matches_pub.publish(matches(pixels0, pixels1, 5, 6))  # still alive: a second step
+    assert wait_until(lambda: len(odometry) == 2)
+    np.testing.assert_allclose(odometry[-1].pose.pose.position.x, 1.0, atol=0.04)
+    values = wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("tracked") == "2")
+    assert int(values["inliers"]) > 0.9 * len(pixels0) and float(values["inlier_ratio"]) > 0.9
+
+
+def test_help_needs_no_dds():
+    script = Path(sys.executable).parent / "clidd-vo"
+    result = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60,
+                            env={"PATH": "/usr/bin:/bin"})
+    assert result.returncode == 0, result.stderr
+    assert "nav_msgs/Odometry" in result.stdout and "threshold_px" in result.stdout
