@@ -6,7 +6,7 @@ the environment's ``bin``.
 """
 from glob import glob
 
-from setuptools import setup
+from setuptools import find_packages, setup
 
 PACKAGE = "clidd_ros"
 VERSION = "0.1.0"
@@ -33,18 +33,8 @@ setup(
     description=DESCRIPTION,
     license="BSD-3-Clause",
     python_requires=">=3.10",
-    packages=[
-        "msg_adapters",
-        "clidd_ros",
-        "clidd_ros.model",
-        "clidd_ros.kernels",
-        "clidd_ros.nodes",
-        "clidd_ros.tools",
-        "clidd_ros.training",
-        "clidd_ros.render",
-        "clidd_ros.bagio",
-        "clidd_ros.weights",
-    ],
+    packages=find_packages(include=["clidd_ros", "clidd_ros.*", "msg_adapters",
+                                    "msg_adapters.*"]),
     package_data={"clidd_ros.weights": ["*.pt", "manifest.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),

@@ -65,6 +65,7 @@ class ExtractorSettings:
     nms_radius: int = 2
     score_threshold: float = float("-inf")
     max_image_size: int = 0
+    subpixel: bool = False
 
     def problem(self) -> str | None:
         """Why these settings cannot work (checked before anything is loaded), or None."""
@@ -100,6 +101,7 @@ class ExtractorSettings:
             score_threshold=(self.score_threshold if math.isfinite(self.score_threshold)
                              else None),
             max_image_size=self.max_image_size or None,
+            subpixel=self.subpixel,
         )
 
     @classmethod

@@ -232,6 +232,8 @@ def estimate_motion(points0: np.ndarray, points1: np.ndarray, settings: VOSettin
     rotation, translation, inliers = refine_motion(rotation, translation.ravel(), p0, p1,
                                                    mask.ravel() > 0,
                                                    settings.threshold_px / focal)
+    if inliers < settings.min_inliers:  # the refined model's inliers
+        return StepResult(count, inliers, reason=TOO_FEW_INLIERS)
     # recoverPose's convention is X1 = R X0 + t with |t| = 1; camera 1 in camera 0 is its
     # inverse.
     length = settings.scale if scale is None else scale
@@ -344,9 +346,6 @@ class VisualOdometry:
     @property
     def failure_count(self) -> int:
         return sum(self.failures.values())
-
-    def reset(self) -> None:
-        self.pose = np.eye(4)
 
 
 # ----------------------------------------------------------------------------- messages in

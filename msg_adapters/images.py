@@ -205,7 +205,8 @@ def decode_compressed(msg) -> tuple[np.ndarray, str]:
     ``format`` is either a bare codec ("jpeg", "png", ...) or image_transport's
     "<original encoding>; <codec> compressed <transport encoding>" (e.g.
     "rgb8; jpeg compressed bgr8"). With an original encoding the array is converted back to
-    it (channel order and count); a bare codec gives OpenCV's mono8/mono16/bgr8/bgra8.
+    it (channel order and count); a bare codec gives OpenCV's mono8/mono16/bgr8/bgra8, or
+    for other depths a codec may hold (TIFF, HDR, PFM) the OpenCV name such as ``32FC1``.
     """
     image_format = msg.format
     if not isinstance(image_format, str):
@@ -223,6 +224,8 @@ def decode_compressed(msg) -> tuple[np.ndarray, str]:
     decoded_channels = 1 if decoded.ndim == 2 else decoded.shape[2]
     decoded_order = {1: _GRAY, 3: _BGR, 4: _BGRA}[decoded_channels]
     if original is None:
+        if decoded.dtype not in (np.uint8, np.uint16):  # e.g. TIFF, HDR, PFM: name the depth
+            return decoded, default_encoding(decoded)
         bits = 16 if decoded.dtype == np.uint16 else 8
         names = {_GRAY: f"mono{bits}", _BGR: f"bgr{bits}", _BGRA: f"bgra{bits}"}
         return decoded, names[decoded_order]

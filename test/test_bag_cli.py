@@ -236,3 +236,25 @@ def test_process_takes_a_ros_params_file_and_flags_override_it(tmp_path, capsys)
     else:
         assert code == 2 and "weights" in err and "Traceback" not in err
         assert not (tmp_path / "shipped").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["play", "/no/such/bag"], "no such bag"),
+    (["play", str(BAGS / "planar_flight"), "--topics", "/nope"], "no topic '/nope'"),
+    (["play", str(BAGS / "planar_flight"), "--rate", "0"], "--rate must be positive"),
+    (["play", str(BAGS / "planar_flight"), "--remap", "/a=/b"], "expected FROM:=TO"),
+    (["info", "/no/such/bag"], "no such bag"),
+])
+def test_play_and_info_errors(capsys, args, needle):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+
+
+def test_live_record_without_publishers_times_out_cleanly(tmp_path, capsys, ros_domain_id):
+    out = tmp_path / "bag"
+    assert main(["record", str(out), "--topics", "/nobody_publishes_this",
+                 "--discovery-timeout", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "no publisher appeared on /nobody_publishes_this" in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []

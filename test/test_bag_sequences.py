@@ -14,7 +14,7 @@ from clidd_ros.bagio.messages import load_intrinsics
 from clidd_ros.tools.bag_cli import main
 from msg_adapters import pointcloud2_to_matches
 
-pytestmark = pytest.mark.shared
+pytestmark = [pytest.mark.shared, pytest.mark.slow]
 SEQUENCES = {"kitti_000100": "rate", "tum_fr2_desk": "filenames"}
 TOPIC = "/camera/image_raw"
 

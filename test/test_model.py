@@ -248,3 +248,13 @@ def test_cuda_without_gpu_is_a_clear_error():
         pytest.skip("a GPU is present")
     with pytest.raises(RuntimeError, match="CUDA is not available"):
         Extractor("A48", weights="random", device="cuda")
+
+
+@pytest.mark.parametrize("radius", [1, 2, 4])
+def test_nms_window_max_equals_max_pool(radius):
+    logits = torch.randn(2, 1, 37, 53)
+    logits[0, 0, 5:9, 5:9] = 3.0  # a plateau: every pixel of it equals its window max
+    pooled = torch.nn.functional.max_pool2d(logits, 2 * radius + 1, stride=1, padding=radius)
+    from clidd_ros.model.postprocess import window_max
+
+    assert torch.equal(window_max(logits, radius), pooled)

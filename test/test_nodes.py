@@ -419,3 +419,15 @@ def test_matcher_parameters(ros):
                                         Parameter("ratio", value=0.9)])
     assert result.successful and node.matcher.settings.ratio == 0.9
     assert node.matcher.settings.method == "mnn"
+
+
+@pytest.mark.parametrize("name", ["extractor", "matcher"])
+def test_config_files_hold_every_default(name):
+    import yaml
+
+    from clidd_ros.nodes import extractor_node, matcher_node
+
+    params = (extractor_node if name == "extractor" else matcher_node).PARAMS
+    config = yaml.safe_load((Path(__file__).parents[1] / "config" / f"{name}.yaml").read_text())
+    values = config["/**"]["ros__parameters"]
+    assert values == {p.name: p.default for p in params}

@@ -25,6 +25,7 @@ from clidd_ros.vo import (
     odometry_message,
     odometry_records,
     rotation_error_deg,
+    transform_message,
 )
 from msg_adapters import matches_to_pointcloud2
 
@@ -221,6 +222,11 @@ def test_offline_twin_records_failures_gaps_and_odom_axes():
     np.testing.assert_allclose(rotation[:, 2], [1, 0, 0], atol=0.01)
     np.testing.assert_allclose(rotation[:, 0], [0, -1, 0], atol=0.01)
     assert odom.twist.twist.linear.z == pytest.approx(0.5, abs=0.02)  # 0.5 m in 1 s, camera z
+    tf = transform_message(records[1], TYPES["tf2_msgs/msg/TFMessage"], "odom", "cam")
+    (transform,) = tf.transforms
+    assert (transform.header.frame_id, transform.child_frame_id) == ("odom", "cam")
+    assert transform.transform.translation.x == odom.pose.pose.position.x
+    assert transform.transform.rotation == odom.pose.pose.orientation
 
 
 def test_config_file_lists_every_node_parameter_with_its_default():
@@ -232,3 +238,15 @@ def test_config_file_lists_every_node_parameter_with_its_default():
     values = config["/**"]["ros__parameters"]
     assert values == {p.name: p.default for p in PARAMS}
     assert VOSettings().updated(values) == VOSettings()  # the node's defaults are the core's
+
+
+def test_camera_info_rectified_uses_p_and_ignores_distortion():
+    info = camera_info(d=TUM_DISTORTION)
+    rectified_k = np.array([[380.0, 0, 300.0], [0, 380.0, 230.0], [0, 0, 1]])
+    info.p = np.concatenate([rectified_k, np.zeros((3, 1))], axis=1).ravel()
+    raw = CameraModel.from_camera_info(info)
+    np.testing.assert_array_equal(raw.K, K)
+    np.testing.assert_array_equal(raw.distortion, TUM_DISTORTION)
+    rectified = CameraModel.from_camera_info(info, rectified=True)
+    np.testing.assert_array_equal(rectified.K, rectified_k)
+    assert rectified.distortion.size == 0

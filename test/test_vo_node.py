@@ -2,6 +2,7 @@
 PoseStamped out; bad messages are counted failures and the node keeps going."""
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,7 @@ from sensor_msgs.msg import CameraInfo, PointCloud2  # noqa: E402
 from test_nodes import Ros, wait_for_diagnostics, wait_until  # noqa: E402
 from test_vo import K, correspondences, motion  # noqa: E402
 
+from clidd_ros.nodes.vo_node import tf_message_class  # noqa: E402
 from msg_adapters import matches_to_pointcloud2  # noqa: E402
 
 
@@ -104,3 +106,27 @@ def test_help_needs_no_dds():
                             env={"PATH": "/usr/bin:/bin"})
     assert result.returncode == 0, result.stderr
     assert "nav_msgs/Odometry" in result.stdout and "threshold_px" in result.stdout
+
+
+def test_process_with_params_file_stops_cleanly_and_refuses_bad_values(ros, tmp_path):
+    script = str(Path(sys.executable).parent / "clidd-vo")
+    config = str(Path(__file__).resolve().parents[1] / "config" / "vo.yaml")
+    log = tmp_path / "vo.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([script, "--ros-args", "--params-file", config, "-p",
+                                 "publish_tf:=true"], stdout=out, stderr=subprocess.STDOUT)
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    try:  # diagnostics come from the spinning node: start-up is over
+        values = wait_for_diagnostics(diagnostics, "vo", lambda v: "tf" in v)
+        assert values["camera_info"] == "none yet"
+        tf2 = tf_message_class() is not None
+        assert values["tf"] == ("on" if tf2 else "off")
+        assert tf2 or "tf2_msgs is not installed: publishing no TF" in log.read_text()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=20) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    bad = subprocess.run([script, "--ros-args", "-p", "min_matches:=2"], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "min_matches" in bad.stderr, bad.stderr

@@ -103,12 +103,12 @@ def _predict_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
 
 @triton.jit
 def _offsets_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, w_ptr, b_ptr, out_ptr,
-                    n, p_count, scale_x, scale_y, max_offset,
+                    n, n_bucket, p_count, scale_x, scale_y, max_offset,
                     C1: tl.constexpr, C2: tl.constexpr, C3: tl.constexpr,
                     PRED_LEVELS: tl.constexpr, HAS_BIAS: tl.constexpr, P_PAD: tl.constexpr,
-                    N_BUCKET: tl.constexpr, BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr):
+                    BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr):
     """Clamped offsets (B, N, P) for a block of keypoints; w_ptr: the (C_in, P) transposed
-    predictor weight. N_BUCKET only keys the autotuner."""
+    predictor weight. n_bucket (log2 of N, clipped) only keys the autotuner."""
     pid = tl.program_id(0)
     batch = tl.program_id(1)
     ks = pid * BLOCK_K + tl.arange(0, BLOCK_K)
@@ -172,15 +172,15 @@ def _aggregate_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
 
 @triton.jit
 def _descriptor_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, off_ptr, w_ptr, b_ptr,
-                       out_ptr, n, p_count, c_sum, d_count, scale_x, scale_y,
+                       out_ptr, n, n_bucket, p_count, c_sum, d_count, scale_x, scale_y,
                        C1: tl.constexpr, C2: tl.constexpr, C3: tl.constexpr, M: tl.constexpr,
                        SHARED: tl.constexpr, HAS_BIAS: tl.constexpr, NORMALIZE: tl.constexpr,
-                       D_PAD: tl.constexpr, N_BUCKET: tl.constexpr, BLOCK_K: tl.constexpr,
+                       D_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
                        BLOCK_M: tl.constexpr, BLOCK_C1: tl.constexpr, BLOCK_C2: tl.constexpr,
                        BLOCK_C3: tl.constexpr):
     """Descriptors (B, N, D) fp32 for a block of keypoints, from the offsets of kernel 1;
-    w_ptr: the (M, C_sum, D) aggregation weight (fp16 for fp16 maps). N_BUCKET only keys
-    the autotuner."""
+    w_ptr: the (M, C_sum, D) aggregation weight (fp16 for fp16 maps). n_bucket only keys the
+    autotuner."""
     pid = tl.program_id(0)
     batch = tl.program_id(1)
     ks = pid * BLOCK_K + tl.arange(0, BLOCK_K)
@@ -254,7 +254,7 @@ _offsets_tuned = triton.autotune(
     configs=[triton.Config({"BLOCK_K": bk, "BLOCK_C": bc}, num_warps=warps)
              for bk, bc, warps in ((16, 32, 2), (32, 32, 4), (32, 64, 4), (64, 64, 4),
                                    (64, 32, 8))],
-    key=["C1", "C2", "C3", "PRED_LEVELS", "P_PAD", "N_BUCKET"],
+    key=["C1", "C2", "C3", "PRED_LEVELS", "P_PAD", "n_bucket"],
     prune_configs_by={"early_config_prune": _prune_offsets},
 )(_offsets_kernel)
 
@@ -263,7 +263,7 @@ _descriptor_tuned = triton.autotune(
              for bk, bm, bc, warps in ((16, 2, 32, 2), (32, 2, 32, 4), (32, 4, 16, 4),
                                        (32, 4, 32, 4), (64, 2, 32, 4), (64, 4, 32, 8),
                                        (64, 2, 64, 8), (128, 2, 32, 8))],
-    key=["C1", "C2", "C3", "M", "SHARED", "D_PAD", "N_BUCKET"],
+    key=["C1", "C2", "C3", "M", "SHARED", "D_PAD", "n_bucket"],
     prune_configs_by={"early_config_prune": _prune_descriptors},
 )(_descriptor_kernel)
 
@@ -335,14 +335,14 @@ def _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
     height, width = image_size
     sizes = [dim for f in features for dim in f.shape[2:]]
     channels = [f.shape[1] for f in features]
-    shape = dict(C1=channels[0], C2=channels[1], C3=channels[2],
-                 N_BUCKET=min(max(count.bit_length(), 8), 15))
-    offsets_args = (*maps, *sizes, kp, pred_w, pred_b, offsets, count, p_count,
+    shape = dict(C1=channels[0], C2=channels[1], C3=channels[2])
+    n_bucket = min(max(count.bit_length(), 8), 15)
+    offsets_args = (*maps, *sizes, kp, pred_w, pred_b, offsets, count, n_bucket, p_count,
                     2.0 / width, 2.0 / height, float(max_offset))
     offsets_meta = dict(PRED_LEVELS=pred_levels, HAS_BIAS=predictor_bias is not None,
                         P_PAD=_pad(p_count), **shape)
-    descriptor_args = (*maps, *sizes, kp, offsets, agg_w, agg_b, out, count, p_count, c_sum,
-                       c_desc, 2.0 / width, 2.0 / height)
+    descriptor_args = (*maps, *sizes, kp, offsets, agg_w, agg_b, out, count, n_bucket, p_count,
+                       c_sum, c_desc, 2.0 / width, 2.0 / height)
     descriptor_meta = dict(M=m, SHARED=sets == 1, HAS_BIAS=aggregation_bias is not None,
                            NORMALIZE=normalize, D_PAD=_pad(c_desc), **shape)
     if INTERPRETED:

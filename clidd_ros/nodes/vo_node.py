@@ -83,7 +83,7 @@ DEFAULT_CHILD_FRAME = "camera"
 HELP = usage("clidd-vo", SUMMARY, PARAMS, TOPICS)
 
 
-def _tf_message_class():
+def tf_message_class():
     try:
         from tf2_msgs.msg import TFMessage
     except ImportError:
@@ -118,7 +118,7 @@ def _node_class():
 
             self._odom_pub = self.create_publisher(Odometry, "odom", 10)
             self._pose_pub = self.create_publisher(PoseStamped, "pose", 10)
-            self._tf_cls = _tf_message_class() if values["publish_tf"] else None
+            self._tf_cls = tf_message_class() if values["publish_tf"] else None
             self._tf_pub = None
             if self._tf_cls is not None:
                 self._tf_pub = self.create_publisher(self._tf_cls, "/tf", 100)

@@ -327,8 +327,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clidd-eval vo: {exc}", file=sys.stderr)
         return 2
     print(f"monocular VO front end: MNN matches, USAC_MAGSAC essential matrix "
-          f"({args.threshold_px} px), recoverPose; {args.max_keypoints} keypoints; "
-          "errors in degrees")
+          f"({args.threshold_px} px), recoverPose, Sampson refinement; {args.max_keypoints} "
+          "keypoints; errors in degrees")
     print("\n".join(format_table(rows)))
     for note in notes:
         print(f"note: {note}")
