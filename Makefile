@@ -27,6 +27,18 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/clidd-bench all --out docs/bench
 
+# Coverage-guided fuzzing (atheris) of the image and PointCloud2 decoders, FUZZ_SECONDS per
+# target, from the committed seeds in fuzz/corpus; new inputs and crashes go to FUZZ_WORK.
+FUZZ_SECONDS ?= 600
+FUZZ_WORK ?= /tmp/clidd-fuzz
+fuzz: $(STAMP)
+	$(PY) -m pip install --quiet -r requirements/fuzz.txt
+	for target in image pointcloud; do \
+		mkdir -p $(FUZZ_WORK)/$$target && \
+		$(PY) fuzz/fuzz_$$target.py $(FUZZ_WORK)/$$target fuzz/corpus/$$target \
+			-max_total_time=$(FUZZ_SECONDS) -artifact_prefix=$(FUZZ_WORK)/$$target- || exit 1; \
+	done
+
 lint: $(STAMP)
 	$(VENV)/bin/ruff check clidd_ros msg_adapters test
 

@@ -10,8 +10,9 @@ from setuptools import find_packages, setup
 
 PACKAGE = "clidd_ros"
 VERSION = "0.1.0"
-DESCRIPTION = ("CLIDD local features (keypoints and descriptors) for ROS 2: extractor, matcher "
-               "and visual-odometry front-end nodes, Triton fused kernel on GPU, torch path on CPU.")
+DESCRIPTION = ("CLIDD local features (keypoints and descriptors) for ROS 2: extractor, "
+               "matcher and visual-odometry front-end nodes, Triton fused kernel on GPU, "
+               "torch path on CPU.")
 
 # ros2-run names (lib/clidd_ros in a colcon install) and user-facing commands.
 SCRIPTS = {

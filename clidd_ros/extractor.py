@@ -67,11 +67,12 @@ def image_to_tensor(image: np.ndarray) -> torch.Tensor:
     height, width = image.shape[:2]
     if height < MIN_SIDE or width < MIN_SIDE:
         raise ValueError(f"image is {width}x{height} px; both sides must be at least {MIN_SIDE}")
-    tensor = torch.from_numpy(np.ascontiguousarray(image)).float()
+    # A float32 copy: the input may be a read-only view of a message buffer.
+    tensor = torch.from_numpy(np.array(image, dtype=np.float32))
     if scale != 1.0:
-        tensor = tensor / scale
+        tensor /= scale
     else:
-        tensor = torch.nan_to_num(tensor).clamp_(0.0, 1.0)
+        tensor = torch.nan_to_num_(tensor).clamp_(0.0, 1.0)
     tensor = tensor[None, None].expand(1, 3, height, width) if image.ndim == 2 else \
         tensor.permute(2, 0, 1)[None]
     return tensor.contiguous()

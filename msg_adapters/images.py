@@ -199,6 +199,28 @@ def to_extractor_input(array: np.ndarray, encoding: str) -> np.ndarray:
     return cv2.cvtColor(pixels, getattr(cv2, f"COLOR_{order}2RGB"))
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_png_chunks(data: np.ndarray, image_format: str) -> None:
+    """Refuse a PNG with a chunk that claims more bytes than the data holds.
+
+    OpenCV's PNG reader allocates a chunk's declared length before reading it, so a 100-byte
+    message declaring a 4 GB chunk costs 4 GB (found by fuzz/fuzz_image.py).
+    """
+    buffer = memoryview(data)
+    position = len(_PNG_SIGNATURE)
+    while position + 8 <= len(buffer):
+        length = int.from_bytes(buffer[position: position + 4], "big")
+        if position + 12 + length > len(buffer):
+            raise AdapterError(f"data: PNG chunk at byte {position} declares {length} bytes, "
+                               f"more than the {len(buffer)} bytes of the image (format "
+                               f"{image_format!r})")
+        if buffer[position + 4: position + 8] == b"IEND":
+            return
+        position += 12 + length
+
+
 def decode_compressed(msg) -> tuple[np.ndarray, str]:
     """Decode a sensor_msgs/CompressedImage; returns (array, encoding of that array).
 
@@ -217,6 +239,8 @@ def decode_compressed(msg) -> tuple[np.ndarray, str]:
     data = data_view(msg.data)
     if data.size == 0:
         raise AdapterError(f"data: empty compressed image (format {image_format!r})")
+    if data[: len(_PNG_SIGNATURE)].tobytes() == _PNG_SIGNATURE:
+        _check_png_chunks(data, image_format)
     decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if decoded is None:
         raise AdapterError(

@@ -23,7 +23,8 @@ def ros_domain_id(monkeypatch) -> int:
     """A ROS_DOMAIN_ID of this test's own, exported for subprocesses too."""
     domain = next_domain_id()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
-    monkeypatch.setenv("RMW_IMPLEMENTATION", os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"))
+    monkeypatch.setenv("RMW_IMPLEMENTATION",
+                       os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"))
     return domain
 
 

@@ -187,3 +187,35 @@ def test_real_extractors_on_a_small_image(tmp_path, monkeypatch):
     assert decision.variant == "N64" and decision.met, decision.table_lines()
     assert "cpu/torch/64x96" in decision.key
     assert all(row.runs >= 1 and row.p90_ms > 0 for row in decision.table)
+
+
+PRESETS = ("embedded_fast", "balanced", "accurate", "dense_nms_free")
+AUTO_PARAMS = {"target_fps": float, "latency_budget_ms": float}
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_are_extractor_params_files(name):
+    import math
+    from pathlib import Path
+
+    import yaml
+
+    from clidd_ros.model.config import VARIANTS
+    from clidd_ros.nodes.extractor_node import PARAMS
+
+    path = Path(__file__).resolve().parents[1] / "config" / "presets" / f"{name}.yaml"
+    params = yaml.safe_load(path.read_text())["/**"]["ros__parameters"]
+    declared = {p.name: p for p in PARAMS}
+    for key, value in params.items():
+        if key in AUTO_PARAMS:
+            assert isinstance(value, AUTO_PARAMS[key]), key
+            continue
+        assert key in declared, f"{name}: {key} is not an extractor parameter"
+        default = declared[key].default
+        assert type(value) is type(default), f"{name}: {key}={value!r} vs {default!r}"
+        if declared[key].choices and key != "variant":
+            assert value in declared[key].choices, f"{name}: {key}={value!r}"
+    assert params["variant"] in (*VARIANTS, "auto")
+    if params["variant"] == "auto":
+        assert budget_ms(params.get("target_fps"), params.get("latency_budget_ms")) > 0
+    assert math.isinf(params["score_threshold"])

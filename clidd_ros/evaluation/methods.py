@@ -46,7 +46,9 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
         features = extractor(rgb)
         return features.keypoints, features.descriptors
 
-    label = f"CLIDD-{variant}" if weights is None else f"CLIDD-{variant} ({Path(str(weights)).name})"
+    label = f"CLIDD-{variant}"
+    if weights is not None:
+        label += f" ({Path(str(weights)).name})"
     return Method(label, detect)
 
 
