@@ -11,6 +11,7 @@ they accept any producer that names the fields the same way.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ INT8_SCALE = 127.0
 _INT8_RANGE_TOLERANCE = 1e-3
 
 MARKER_PREFIX = "clidd:"
+_STAMP = re.compile(r"(-?[0-9]+)\.([0-9]{9})")
 VARIANT_KEY, STAMP0_KEY, FRAME_ID0_KEY = "variant", "stamp0", "frame_id0"
 
 FEATURE_FIELDS = ("x", "y", "z", "score")
@@ -305,11 +307,12 @@ def pointcloud2_to_features(msg) -> FeaturesMessage:
 
 
 def _parse_stamp(text: str | None) -> tuple[int, int]:
-    sec, _, nanosec = (text or "").partition(".")
-    if not (sec.lstrip("-").isdigit() and nanosec.isdigit() and len(nanosec) == 9):
+    # ASCII digits only: str.isdigit() also accepts e.g. '²', which int() refuses.
+    parts = _STAMP.fullmatch(text or "")
+    if parts is None:
         raise AdapterError(f"fields: marker '{MARKER_PREFIX}{STAMP0_KEY}' is {text!r}, "
                            "expected '<sec>.<nanosec, 9 digits>'")
-    return int(sec), int(nanosec)
+    return int(parts.group(1)), int(parts.group(2))
 
 
 def pointcloud2_to_matches(msg) -> MatchesMessage:

@@ -8,7 +8,11 @@ Case counts are printed (``pytest -s``) and recorded in docs/reliability.md.
 from __future__ import annotations
 
 import collections
+import importlib.util
+import re
+import time
 import types
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -280,6 +284,80 @@ def test_fuzzed_compressed_image_decodes_or_raises_adapter_error(payload):
         return
     check_extractor_input(extractor_input, *decoded.shape[:2])
     OUTCOMES["compressed: extractor input"] += 1
+
+
+# --------------------------------------------------------- crashes found by fuzz/ (atheris)
+
+FUZZ = Path(__file__).resolve().parents[1] / "fuzz"
+
+
+def load_fuzz_targets():
+    """fuzz/targets.py (not a package: the fuzz scripts import it from their folder)."""
+    spec = importlib.util.spec_from_file_location("fuzz_targets", FUZZ / "targets.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+FUZZ_INPUTS = [(target, path) for target in ("image", "pointcloud")
+               for path in [*sorted((FUZZ / "corpus" / target).iterdir()),
+                            *sorted((FUZZ / "regressions").glob(f"{target}-*"))]]
+
+
+@pytest.mark.parametrize("target,path", FUZZ_INPUTS, ids=lambda v: getattr(v, "name", v)[:20])
+def test_fuzz_seeds_and_regressions_replay(target, path):
+    """Every committed seed and every crash the fuzzers found (fuzz/regressions, named
+    <target>-<what>) passes the targets' checks, quickly."""
+    check = getattr(load_fuzz_targets(), f"{target}_input")
+    start = time.perf_counter()
+    check(path.read_bytes())
+    assert time.perf_counter() - start < 5.0
+
+
+def test_png_chunk_longer_than_the_data_is_refused_before_decoding():
+    """fuzz/regressions/image-oom-png-chunk-length: 99 bytes of PNG whose IEND chunk declares
+    4 GB made cv2.imdecode allocate 4 GB (39 s here) before failing."""
+    targets = load_fuzz_targets()
+    raw = (FUZZ / "regressions" / "image-oom-png-chunk-length").read_bytes()
+    msg = targets.TYPESTORE.deserialize_cdr(raw[1:], targets.IMAGE_TYPES[1])
+    with pytest.raises(ma.AdapterError, match="PNG chunk at byte 83 declares 4177526783 bytes"):
+        ma.decode_compressed(msg)
+    good = cv2.imencode(".png", np.zeros((4, 4), np.uint8))[1].tobytes()
+    for cut in (len(good) - 1, 40):  # truncated inside a chunk: refused the same way
+        msg = BagCompressedImage(header=header(), format="png",
+                                 data=np.frombuffer(good[:cut], np.uint8))
+        with pytest.raises(ma.AdapterError, match="PNG chunk"):
+            ma.decode_compressed(msg)
+
+
+def matches_cloud(stamp0: str):
+    msg = ma.matches_to_pointcloud2(np.zeros((1, 2)), np.zeros((1, 2)), np.ones(1), [0], [0],
+                                    header(1), header(2), msg_cls=TYPESTORE.types[
+                                        "sensor_msgs/msg/PointCloud2"],
+                                    field_cls=TYPESTORE.types["sensor_msgs/msg/PointField"])
+    for field in msg.fields:
+        if field.name.startswith(ma.MARKER_PREFIX + "stamp0="):
+            field.name = f"{ma.MARKER_PREFIX}stamp0={stamp0}"
+    return msg
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.one_of(st.from_regex(r"-?[0-9]{1,10}\.[0-9]{9}", fullmatch=True),
+                 st.text(alphabet="-.0123456789²١٣", max_size=14), st.text(max_size=14)))
+@example("--5.000000000")  # both were a ValueError from int(), not an AdapterError
+@example("\u00b2.000000000")
+def test_fuzzed_stamp0_marker_parses_or_raises_adapter_error(stamp0):
+    msg = matches_cloud(stamp0)
+    reference = re.fullmatch(r"(-?[0-9]+)\.([0-9]{9})", stamp0, flags=re.ASCII)
+    try:
+        decoded = ma.pointcloud2_to_matches(msg)
+    except ma.AdapterError as exc:
+        assert reference is None and "stamp0" in str(exc)
+        OUTCOMES["stamp0 marker: refused"] += 1
+        return
+    assert reference is not None
+    assert decoded.stamp0 == (int(reference.group(1)), int(reference.group(2)))
+    OUTCOMES["stamp0 marker: parsed"] += 1
 
 
 def test_zz_report_case_counts():

@@ -80,6 +80,9 @@ def _add_process(sub) -> None:
         p.add_argument(flag, dest=dest, type=kind, default=None, help=text)
     p.add_argument("--descriptor-encoding", dest="descriptor_encoding", default=None,
                    help="float32 (default) or int8 descriptors in the features messages")
+    p.add_argument("--vo", action="store_true",
+                   help="also write T/odom (nav_msgs/Odometry): the vo node's front end on T's "
+                   "matches with the CameraInfo beside T")
     p.add_argument("--overwrite", action="store_true", help="replace OUTPUT_BAG if it exists")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
 
@@ -213,9 +216,14 @@ def _run_process(args, stop) -> int:
     from .bag_process import process_bag
 
     extractor, matching, encoding = _settings(args)
+    vo = None
+    if args.vo:
+        from ..vo import VOSettings
+
+        vo = VOSettings()
     summary = process_bag(args.input_bag, args.output_bag, args.topic, extractor, matching,
                           encoding, overwrite=args.overwrite, progress=not args.no_progress,
-                          stop=stop)
+                          stop=stop, vo=vo)
     print("\n".join(summary.lines()))
     if summary.interrupted:
         return 128 + (stop.signum or 2)

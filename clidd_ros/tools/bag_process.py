@@ -3,8 +3,10 @@
 Per image topic T the output gains ``T/features`` (one PointCloud2 per image, the image's
 header) and ``T/matches`` (each frame against the previous one of T, header of the newer
 frame). The work per frame is :mod:`clidd_ros.pipeline`'s, the same objects the extractor and
-matcher nodes run, so offline and live results agree. Every input message is copied
-unchanged, at its original log time; the new messages take the log time of their image.
+matcher nodes run, so offline and live results agree. With ``vo=True`` it also gains ``T/odom``
+(nav_msgs/Odometry from :class:`clidd_ros.vo.MatchesOdometry`, the vo node's own code, with the
+CameraInfo beside T). Every input message is copied unchanged, at its original log time; the
+new messages take the log time of their image.
 """
 from __future__ import annotations
 
@@ -28,8 +30,11 @@ from ..pipeline import (
     SequentialPairs,
     decode_features,
 )
+from ..vo import MatchesOdometry, VOSettings, odometry_message
+from .bag_record import camera_info_topic
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+ODOMETRY = "nav_msgs/msg/Odometry"
 
 
 def features_topic(image_topic: str) -> str:
@@ -40,6 +45,20 @@ def matches_topic(image_topic: str) -> str:
     return f"{image_topic.rstrip('/')}/matches"
 
 
+def odom_topic(image_topic: str) -> str:
+    return f"{image_topic.rstrip('/')}/odom"
+
+
+@dataclass
+class TopicOdometry:
+    """The offline vo node of one image topic: its tracker, calibration topic and output."""
+
+    tracker: MatchesOdometry
+    camera_info_topic: str
+    connection: object
+    camera_info: object = None
+
+
 @dataclass
 class TopicStats:
     frames: int = 0
@@ -47,6 +66,8 @@ class TopicStats:
     match_messages: int = 0
     matches: int = 0
     skipped: int = 0
+    odometry: int = 0
+    odometry_failures: int = 0
 
 
 @dataclass
@@ -72,19 +93,22 @@ class ProcessSummary:
             lines.append(f"  {topic}: {s.frames} features messages (mean {mean_kp:.0f} "
                          f"keypoints), {s.match_messages} matches messages (mean {mean_m:.0f} "
                          f"matches), {s.skipped} frames skipped")
+            if s.odometry or s.odometry_failures:
+                lines.append(f"  {topic}: {s.odometry} odometry messages, "
+                             f"{s.odometry_failures} VO failures (pose kept)")
         return lines
 
 
 def process_bag(input_path: str | Path, output_path: str | Path, topics: list[str] | None,
                 extractor: ExtractorSettings, matching: MatchSettings,
                 descriptor_encoding: str = "float32", overwrite: bool = False,
-                progress: bool = True, stop: Callable[[], bool] = lambda: False
-                ) -> ProcessSummary:
+                progress: bool = True, stop: Callable[[], bool] = lambda: False,
+                vo: VOSettings | None = None) -> ProcessSummary:
     """Process ``input_path`` into ``output_path`` (see the module docstring).
 
     BagError for a bad input or output; ValueError / WeightsError / RuntimeError for bad
     settings, before the output is created. ``stop()`` is polled between messages: when it
-    turns true the output is closed with what was processed so far.
+    turns true the output is closed with what was processed so far. ``vo`` adds ``T/odom``.
     """
     features_cls = TYPES[POINTCLOUD2]
     with BagReader(input_path) as reader:
@@ -107,6 +131,11 @@ def process_bag(input_path: str | Path, output_path: str | Path, topics: list[st
                                                 qos=conn.ext.offered_qos_profiles)
             outputs = {t: (bag.add_topic(features_topic(t), POINTCLOUD2),
                            bag.add_topic(matches_topic(t), POINTCLOUD2)) for t in image_topics}
+            odometry = {} if vo is None else {
+                t: TopicOdometry(MatchesOdometry(vo), camera_info_topic(t),
+                                 bag.add_topic(odom_topic(t), ODOMETRY))
+                for t in image_topics}
+            calibrations = {o.camera_info_topic: o for o in odometry.values()}
             with tqdm(total=total, unit="frame", disable=not progress, file=sys.stderr,
                       desc="process") as bar:
                 for conn, timestamp, raw in reader.messages():
@@ -114,17 +143,36 @@ def process_bag(input_path: str | Path, output_path: str | Path, topics: list[st
                         summary.interrupted = True
                         break
                     bag.write(copies[conn.id], timestamp, raw)
+                    if conn.topic in calibrations:
+                        calibrations[conn.topic].camera_info = reader.deserialize(raw,
+                                                                                   conn.msgtype)
                     if conn.topic not in outputs:
                         continue
-                    _process_frame(reader.deserialize(raw, conn.msgtype), conn.topic,
-                                   timestamp, pipeline, matcher, pairs, bag,
-                                   outputs[conn.topic], summary.topics[conn.topic], bar)
+                    matched = _process_frame(reader.deserialize(raw, conn.msgtype), conn.topic,
+                                             timestamp, pipeline, matcher, pairs, bag,
+                                             outputs[conn.topic], summary.topics[conn.topic],
+                                             bar)
+                    if matched is not None and conn.topic in odometry:
+                        _write_odometry(matched, odometry[conn.topic], bag, timestamp,
+                                        summary.topics[conn.topic])
                     bar.update()
         summary.seconds = time.perf_counter() - start
     return summary
 
 
+def _write_odometry(matches_msg, odometry: TopicOdometry, bag, timestamp, stats) -> None:
+    record = odometry.tracker.process(matches_msg, odometry.camera_info)
+    if not record.step.ok:
+        stats.odometry_failures += 1
+        return
+    bag.write_message(odometry.connection, timestamp,
+                      odometry_message(record, TYPES[ODOMETRY], "odom", record.frame_id))
+    stats.odometry += 1
+
+
 def _process_frame(msg, topic, timestamp, pipeline, matcher, pairs, bag, outputs, stats, bar):
+    """Features (and matches against the previous frame) of one image; returns the matches
+    message written, or None."""
     features_conn, matches_conn = outputs
     try:
         result = pipeline.process(msg)
@@ -132,18 +180,19 @@ def _process_frame(msg, topic, timestamp, pipeline, matcher, pairs, bag, outputs
         stats.skipped += 1
         bar.write(f"warning: {topic}: skipped the frame at {timestamp} ns: {exc}",
                   file=sys.stderr)
-        return
+        return None
     bag.write_message(features_conn, timestamp, result.message)
     stats.frames += 1
     stats.keypoints += len(result.features)
     pair = pairs.push(decode_features(result.message), source=topic)
     if pair is None:
-        return
+        return None
     matched = matcher.match(*pair)
     if isinstance(matched, Incompatible):
         if matched.warn:
             bar.write(f"warning: {topic}: {matched.reason}", file=sys.stderr)
-        return
+        return None
     bag.write_message(matches_conn, timestamp, matched.message)
     stats.match_messages += 1
     stats.matches += len(matched.idx0)
+    return matched.message
