@@ -4,10 +4,12 @@ Messages are duck-typed (rclpy or rosbags classes; msg_adapters converts both), 
 never imports rclpy:
 
 * :class:`ExtractorSettings` - the extractor parameters in their ROS form (``weights: ""`` =
-  shipped, ``score_threshold: -.inf`` = none, ``max_image_size: 0`` = no cap), validated and
-  turned into an :class:`~clidd_ros.extractor.Extractor`;
+  shipped, ``score_threshold: -.inf`` = none, ``max_image_size: 0`` = no cap, ``variant:
+  auto`` = chosen from ``target_fps`` / ``latency_budget_ms``), validated and turned into an
+  :class:`~clidd_ros.extractor.Extractor`;
 * :class:`FeaturePipeline` - image message -> extractor input -> Features -> features
-  PointCloud2, with an extractor that can be replaced atomically while frames flow;
+  PointCloud2, with an extractor that can be replaced atomically while frames flow, and
+  ``variant: auto`` resolved at the first image's size;
 * :class:`MatchSettings`, :class:`FrameMatcher` - features message pairs -> matches message,
   refusing incompatible descriptors with one warning per change;
 * :class:`SequentialPairs` and :class:`ApproximateSync` - which features messages to pair;
@@ -34,10 +36,12 @@ from msg_adapters import (
     pointcloud2_to_features,
 )
 
-from .extractor import Extractor, Features
+from .extractor import Extractor, Features, network_size
 from .matching import METHODS, match
 from .model.config import VARIANTS
+from .variant_select import PAPER_ORDER, Decision, select_variant
 
+AUTO_VARIANT = "auto"  # the variant chosen by clidd_ros.variant_select on the first image
 DEVICES = ("auto", "cpu", "cuda")
 BACKENDS = ("auto", "torch", "triton")
 DESCRIPTOR_ENCODINGS = ("float32", "int8")
@@ -66,11 +70,23 @@ class ExtractorSettings:
     score_threshold: float = float("-inf")
     max_image_size: int = 0
     subpixel: bool = False
+    target_fps: float = 0.0  # variant auto: budget 1000 / target_fps ms; 0 = unset
+    latency_budget_ms: float = 0.0  # variant auto: wins over target_fps when > 0
 
     def problem(self) -> str | None:
         """Why these settings cannot work (checked before anything is loaded), or None."""
-        if self.variant not in VARIANTS:
-            return f"variant {self.variant!r} is unknown; choose one of {', '.join(VARIANTS)}"
+        if self.variant not in VARIANTS and self.variant != AUTO_VARIANT:
+            return (f"variant {self.variant!r} is unknown; choose {AUTO_VARIANT} or one of "
+                    f"{', '.join(VARIANTS)}")
+        if not (self.target_fps >= 0 and self.latency_budget_ms >= 0):
+            return (f"target_fps and latency_budget_ms must be >= 0 (0 = unset), got "
+                    f"{self.target_fps} and {self.latency_budget_ms}")
+        if self.variant == AUTO_VARIANT and not (self.target_fps > 0
+                                                 or self.latency_budget_ms > 0):
+            return f"variant {AUTO_VARIANT!r} needs target_fps > 0 or latency_budget_ms > 0"
+        if self.variant == AUTO_VARIANT and self.weights not in (WEIGHTS_SHIPPED, "random"):
+            return (f"variant {AUTO_VARIANT!r} needs the shipped or random weights; a weights "
+                    f"file ({self.weights}) fixes the variant")
         if self.device not in DEVICES and not self.device.startswith("cuda:"):
             return f"device {self.device!r} is not one of auto, cpu, cuda, cuda:N"
         if self.backend not in BACKENDS:
@@ -124,6 +140,7 @@ class FrameResult:
     features: Features
     message: Any  # the features PointCloud2
     variant: str
+    decision: Decision | None = None  # variant auto: the choice made on this frame
 
 
 class FeaturePipeline:
@@ -131,21 +148,36 @@ class FeaturePipeline:
 
     ``swap`` builds the new extractor before replacing the reference, so a failed load leaves
     the running one untouched and a frame in flight finishes on the extractor it started with.
+
+    Settings with ``variant: auto`` run the fastest variant (``PAPER_ORDER[0]``) until the
+    next image: ``process`` then calls ``select`` (default
+    :func:`~clidd_ros.variant_select.select_variant`, which blocks up to ~10 s on the
+    caller's thread; tests pass one with fake timings) at that image's size, swaps the chosen
+    variant in and returns the decision with that frame; ``decision`` keeps it until the next
+    ``swap``.
     """
 
     def __init__(self, settings: ExtractorSettings, descriptor_encoding: str = "float32",
-                 features_cls=None):
+                 features_cls=None, select=None):
         if descriptor_encoding not in DESCRIPTOR_ENCODINGS:
             raise ValueError(f"descriptor_encoding must be one of {DESCRIPTOR_ENCODINGS}, "
                              f"got {descriptor_encoding!r}")
         self.descriptor_encoding = descriptor_encoding
         self._features_cls = features_cls
+        self._select = select or select_variant
         self._lock = threading.Lock()
-        self._state = (settings, self._load(settings))
+        self._state: tuple[ExtractorSettings, Extractor, Decision | None] = (
+            settings, self._load(settings), None)
 
     @staticmethod
-    def _load(settings: ExtractorSettings) -> Extractor:
-        """Build and run once on a blank image, so the first real frame pays no lazy set-up."""
+    def _load(settings: ExtractorSettings, variant: str = PAPER_ORDER[0]) -> Extractor:
+        """Build (``variant`` where the settings say auto) and run once on a blank image, so
+        the first real frame pays no lazy set-up."""
+        reason = settings.problem()
+        if reason:
+            raise ValueError(reason)
+        if settings.variant == AUTO_VARIANT:
+            settings = replace(settings, variant=variant)
         extractor = settings.build()
         extractor(np.zeros((WARM_UP_SIDE, WARM_UP_SIDE), np.uint8))
         return extractor
@@ -158,11 +190,35 @@ class FeaturePipeline:
     def extractor(self) -> Extractor:
         return self._state[1]
 
+    @property
+    def decision(self) -> Decision | None:
+        """The ``variant: auto`` decision for the current settings; None before the first
+        image after they were set, or when the variant is not auto."""
+        return self._state[2]
+
     def swap(self, settings: ExtractorSettings) -> Extractor:
         """Load ``settings`` aside and switch to them; on any error nothing changes."""
         with self._lock:
-            self._state = (settings, self._load(settings))
+            self._state = (settings, self._load(settings), None)
             return self._state[1]
+
+    def _resolve_auto(self, state, image_size: tuple[int, int]
+                      ) -> tuple[Extractor, Decision | None]:
+        """Choose the variant at ``image_size`` and swap it in, unless a ``swap`` came
+        meanwhile (the newer settings win; their own selection waits for the next image)."""
+        settings, extractor, _ = state
+        decision = self._select(
+            target_fps=settings.target_fps, latency_budget_ms=settings.latency_budget_ms,
+            device=str(extractor.device), backend=extractor.backend, image_size=image_size,
+            max_image_size=settings.max_image_size, max_keypoints=settings.max_keypoints,
+            nms_radius=settings.nms_radius)
+        if decision.variant != extractor.variant:
+            extractor = self._load(settings, decision.variant)
+        with self._lock:
+            if self._state is not state:
+                return self._state[1], None
+            self._state = (settings, extractor, decision)
+        return extractor, decision
 
     def set_descriptor_encoding(self, encoding: str) -> None:
         if encoding not in DESCRIPTOR_ENCODINGS:
@@ -175,11 +231,19 @@ class FeaturePipeline:
         MalformedInput for a message that cannot be converted or is too small; any other
         exception (e.g. CUDA out of memory) is a failure of this frame only.
         """
-        _, extractor = self._state  # one consistent (settings, extractor) for this frame
+        state = self._state  # one consistent (settings, extractor, decision) for this frame
+        settings, extractor, decision = state
         try:
             image = image_msg_to_extractor_input(image_msg)
         except AdapterError as exc:
             raise MalformedInput(str(exc)) from exc
+        made = None
+        if settings.variant == AUTO_VARIANT and decision is None:
+            try:  # an image too small for the network says nothing about the camera's size
+                network_size(*image.shape[:2], settings.max_image_size or None)
+            except ValueError as exc:
+                raise MalformedInput(str(exc)) from exc
+            extractor, made = self._resolve_auto(state, image.shape[:2])
         try:
             features = extractor(image)
         except ValueError as exc:  # the extractor's checks: size, dtype, layout
@@ -187,7 +251,7 @@ class FeaturePipeline:
         message = features_to_pointcloud2(
             features.keypoints, features.scores, features.descriptors, image_msg.header,
             extractor.variant, encoding=self.descriptor_encoding, msg_cls=self._features_cls)
-        return FrameResult(image_msg.header, image, features, message, extractor.variant)
+        return FrameResult(image_msg.header, image, features, message, extractor.variant, made)
 
 
 @dataclass(frozen=True)

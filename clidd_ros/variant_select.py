@@ -177,7 +177,7 @@ def _call_estimate_s(previous: VariantTiming, variant: str) -> float:
     return previous.p90_ms / 1e3 * growth
 
 
-def cache_key(device: str, backend: str, image_size: tuple[int, int], max_keypoints: int,
+def cache_key(device: str, backend: str, net_size: tuple[int, int], max_keypoints: int,
               nms_radius: int) -> str:
     import torch
 
@@ -186,7 +186,7 @@ def cache_key(device: str, backend: str, image_size: tuple[int, int], max_keypoi
         hardware = torch.cuda.get_device_name(torch.device(device))
     else:
         hardware = f"{platform.processor() or platform.machine()} x{os.cpu_count()}"
-    height, width = image_size
+    height, width = net_size
     return (f"{host}/{hardware}/{device}/{backend}/{height}x{width}/kp{max_keypoints}/"
             f"nms{nms_radius}/torch{torch.__version__}")
 
@@ -201,7 +201,8 @@ def timing_image(image_size: tuple[int, int]) -> np.ndarray:
 
 
 def extractor_runner(device: str, backend: str, image_size: tuple[int, int],
-                     max_keypoints: int, nms_radius: int) -> Callable[[str], Runner]:
+                     max_keypoints: int, nms_radius: int, max_image_size: int | None = None
+                     ) -> Callable[[str], Runner]:
     """Factory of real runners: variant -> a call doing one extraction of the timing image."""
     from .extractor import Extractor
 
@@ -209,7 +210,8 @@ def extractor_runner(device: str, backend: str, image_size: tuple[int, int],
 
     def make(variant: str) -> Runner:
         extractor = Extractor(variant, weights="random", device=device, backend=backend,
-                              max_keypoints=max_keypoints, nms_radius=nms_radius)
+                              max_keypoints=max_keypoints, nms_radius=nms_radius,
+                              max_image_size=max_image_size)
         return lambda: extractor(image)
 
     return make
@@ -224,6 +226,7 @@ def select_variant(
     image_size: tuple[int, int] = (480, 640),
     max_keypoints: int = 1024,
     nms_radius: int = 2,
+    max_image_size: int | None = None,
     candidates: Sequence[str] | None = None,
     time_limit_s: float = DEFAULT_TIME_LIMIT_S,
     use_cache: bool = True,
@@ -235,7 +238,8 @@ def select_variant(
 ) -> Decision:
     """Time the candidates (or read their cached timings) and choose; see the module doc.
 
-    ``image_size`` is the (height, width) the extractor will get. ``make_runner`` and
+    ``image_size`` is the (height, width) of the images the extractor will get and
+    ``max_image_size`` its cap (the cache key holds the network size). ``make_runner`` and
     ``clock`` are injectable (tests); by default real extractors are timed. ``key``
     overrides the cache key (tests); by default it names host, CPU/GPU, device, backend,
     size, keypoints, NMS radius and torch version.
@@ -254,9 +258,13 @@ def select_variant(
         resolved = resolve_device(device)
         backend = resolve_backend(backend, resolved)
         device = str(resolved)
-    key = key or cache_key(device, backend, image_size, max_keypoints, nms_radius)
+    if key is None:
+        from .extractor import network_size
+
+        key = cache_key(device, backend, network_size(*image_size, max_image_size or None),
+                        max_keypoints, nms_radius)
     make_runner = make_runner or extractor_runner(device, backend, image_size, max_keypoints,
-                                                  nms_radius)
+                                                  nms_radius, max_image_size or None)
     path = Path(cache_path) if cache_path else cache_file()
     cache = _read_cache(path) if use_cache else {}
     cached = _entries(cache, key)

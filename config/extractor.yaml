@@ -7,8 +7,18 @@
     # Read-only: set it at start-up (--ros-args -p / --params-file).
     transport: "raw"
     # CLIDD variant; changing it loads the new network aside and swaps it in (descriptor dimension
-    # 48, 64 or 128). One of: A48, N64, T64, S64, M64, L64, G128, E128, U128.
+    # 48, 64 or 128). auto = the most accurate variant whose p90 latency meets the budget, timed
+    # at the first image's size (see variant_selected). One of: A48, N64, T64, S64, M64, L64,
+    # G128, E128, U128, auto.
     variant: "A48"
+    # For variant auto: the frame rate to sustain, i.e. a p90 latency budget of 1000 / target_fps
+    # ms; 0 = unset (auto needs this or latency_budget_ms).
+    target_fps: 0.0
+    # For variant auto: the p90 latency budget in ms; wins over target_fps when > 0; 0 = unset.
+    latency_budget_ms: 0.0
+    # Reported by the node (setting it is refused): the variant auto chose; empty while auto has
+    # not chosen yet, or when variant is not auto.
+    variant_selected: ""
     # Weights: empty = the shipped weights of the variant (sha256-checked), 'random' = random init
     # (tests only), or a path to a .pt/.pth state dict.
     weights: ""

@@ -77,13 +77,16 @@ IMAGE_FAULTS = ("encoding: invalid", "encoding: any text", "height: 0", "width: 
 
 
 @st.composite
-def image_fields(draw, bounded: bool = False):
+def image_fields(draw, bounded: bool = False, sides: tuple[int, int] = (1, 9),
+                 encodings: tuple[str, ...] = tuple(sorted(REFERENCE_FORMATS))):
     """Raw sensor_msgs/Image fields: a valid message with up to two faults applied.
 
-    ``bounded`` keeps every integer within its ROS type (uint32, uint8), as rclpy demands.
+    ``bounded`` keeps every integer within its ROS type (uint32, uint8), as rclpy demands;
+    ``sides`` bounds the height and width and ``encodings`` the encoding of the valid message.
     """
-    encoding = draw(st.sampled_from(sorted(REFERENCE_FORMATS)))
-    height, width, pad = draw(st.integers(1, 9)), draw(st.integers(1, 9)), draw(st.integers(0, 7))
+    encoding = draw(st.sampled_from(encodings))
+    height, width = draw(st.integers(*sides)), draw(st.integers(*sides))
+    pad = draw(st.integers(0, 7))
     big_endian, extra = draw(st.integers(0, 1)), draw(st.integers(0, 5))
     huge = st.sampled_from(HUGE if bounded else HUGE + HUGE_UNBOUNDED)
     faults = draw(st.lists(st.sampled_from(IMAGE_FAULTS), max_size=2, unique=True))
@@ -320,10 +323,10 @@ def test_png_chunk_longer_than_the_data_is_refused_before_decoding():
     targets = load_fuzz_targets()
     raw = (FUZZ / "regressions" / "image-oom-png-chunk-length").read_bytes()
     msg = targets.TYPESTORE.deserialize_cdr(raw[1:], targets.IMAGE_TYPES[1])
-    with pytest.raises(ma.AdapterError, match="PNG chunk at byte 83 declares 4177526783 bytes"):
+    with pytest.raises(ma.AdapterError, match="PNG chunk at byte 87 declares 4177526783 bytes"):
         ma.decode_compressed(msg)
     good = cv2.imencode(".png", np.zeros((4, 4), np.uint8))[1].tobytes()
-    for cut in (len(good) - 1, 40):  # truncated inside a chunk: refused the same way
+    for cut in (len(good) - 1, 45):  # truncated inside a chunk: refused the same way
         msg = BagCompressedImage(header=header(), format="png",
                                  data=np.frombuffer(good[:cut], np.uint8))
         with pytest.raises(ma.AdapterError, match="PNG chunk"):

@@ -181,11 +181,12 @@ def test_env_var_overrides_the_cache_file(tmp_path, monkeypatch):
 def test_real_extractors_on_a_small_image(tmp_path, monkeypatch):
     monkeypatch.setattr(variant_select, "RUNS_PER_VARIANT", 2)
     decision = select_variant(latency_budget_ms=1e6, device="cpu", backend="torch",
-                              image_size=(64, 96), candidates=["A48", "N64"],
+                              image_size=(100, 150), max_image_size=64,
+                              candidates=["A48", "N64"],
                               cache_path=tmp_path / "real.json", manifest=NO_MANIFEST,
                               time_limit_s=600.0)  # a loaded CI machine must not matter
     assert decision.variant == "N64" and decision.met, decision.table_lines()
-    assert "cpu/torch/64x96" in decision.key
+    assert "cpu/torch/32x64/" in decision.key  # the network size: capped, multiples of 32
     assert all(row.runs >= 1 and row.p90_ms > 0 for row in decision.table)
 
 

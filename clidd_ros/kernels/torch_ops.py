@@ -72,16 +72,20 @@ def _describe_chunk(features, keypoints, image_size, predictor_weight, predictor
                               max_offset)
     offsets = offsets.view(batch, count, -1, m, 2)
     shared = offsets.shape[2] == 1
+    c_desc = aggregation_weight.shape[0]
     descriptors = None
     start = 0
     for level, feature in enumerate(features):
         channels = feature.shape[1]
-        points = keypoints[:, :, None, :] + offsets[:, :, 0 if shared else level]
-        samples = sample_level(feature, to_grid(points, image_size))  # (B, C_l, K, M)
-        weight = aggregation_weight[:, start:start + channels, :]
-        partial = torch.einsum("bckm,dcm->bkd", samples, weight)
+        # (B, M, K, 2) grid -> (B, C_l, M, K) samples: the (C_l * M, K) view meets the
+        # (C_desc, C_l * M) weight slice in one matmul, without a copy of the samples.
+        points = keypoints[:, None, :, :] + offsets[:, :, 0 if shared else level].transpose(1, 2)
+        samples = sample_level(feature, to_grid(points, image_size))
+        weight = aggregation_weight[:, start:start + channels, :].reshape(c_desc, channels * m)
+        partial = weight @ samples.reshape(batch, channels * m, count)  # (B, C_desc, K)
         descriptors = partial if descriptors is None else descriptors + partial
         start += channels
+    descriptors = descriptors.transpose(1, 2).contiguous()
     if aggregation_bias is not None:
         descriptors = descriptors + aggregation_bias
     return descriptors

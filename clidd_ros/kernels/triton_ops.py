@@ -32,6 +32,11 @@ from . import interpreter_mode
 from .torch_ops import DEFAULT_CHUNK, describe_torch
 
 LEVELS = 3
+# Fixed when the kernels are decorated (import time), as Triton itself does.
+INTERPRETED = interpreter_mode()
+# fp32 products on GPU: three TF32 tensor-core passes (about fp32 accuracy, the 1e-4 bar);
+# the interpreter computes exact fp32 products whatever the setting.
+PRECISION = tl.constexpr("ieee" if INTERPRETED else "tf32x3")
 
 
 @triton.jit
@@ -91,13 +96,13 @@ def _predict_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
     p00, p01, p10, p11, w00, w01, w10, w11 = _corners(
         kx[:, None], ky[:, None], scale_x, scale_y, batch, height, width, C)
     outs = tl.arange(0, P_PAD)
-    for c0 in tl.static_range(0, C, BLOCK_C):
+    for c0 in range(0, C, BLOCK_C):
         chans = c0 + tl.arange(0, BLOCK_C)
         tile = _bilinear_tile(feat, chans, C, p00, p01, p10, p11, w00, w01, w10, w11)
         w_mask = (chans < C)[:, None] & (outs < p_count)[None, :]
         w = tl.load(w_ptr + (chan_start + chans)[:, None] * p_count + outs[None, :],
                     mask=w_mask, other=0.0)
-        acc += tl.dot(tl.reshape(tile, (BLOCK_K, BLOCK_C)), w, input_precision="ieee")
+        acc += tl.dot(tl.reshape(tile, (BLOCK_K, BLOCK_C)), w, input_precision=PRECISION)
     return acc
 
 
@@ -158,7 +163,7 @@ def _aggregate_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
         oy = tl.load(off_rows[:, None] + col + 1, mask=off_mask, other=0.0)
         p00, p01, p10, p11, w00, w01, w10, w11 = _corners(
             kx[:, None] + ox, ky[:, None] + oy, scale_x, scale_y, batch, height, width, C)
-        for c0 in tl.static_range(0, C, BLOCK_C):
+        for c0 in range(0, C, BLOCK_C):
             chans = c0 + tl.arange(0, BLOCK_C)
             tile = _bilinear_tile(feat, chans, C, p00, p01, p10, p11, w00, w01, w10, w11)
             w_rows = ((m0 + flat_m) * c_sum + chan_start + c0 + flat_c)[:, None] * d_count
@@ -166,7 +171,7 @@ def _aggregate_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
                 & (outs < d_count)[None, :]
             w = tl.load(w_ptr + w_rows + outs[None, :], mask=w_mask, other=0.0)
             tile = tl.reshape(tile, (BLOCK_K, BLOCK_M * BLOCK_C))
-            acc += tl.dot(tile.to(w.dtype), w, input_precision="ieee")
+            acc += tl.dot(tile.to(w.dtype), w, input_precision=PRECISION)
     return acc
 
 
@@ -267,10 +272,8 @@ _descriptor_tuned = triton.autotune(
     prune_configs_by={"early_config_prune": _prune_descriptors},
 )(_descriptor_kernel)
 
-# Fixed when the kernels are decorated (import time), as Triton itself does. Under the
-# interpreter the cost is per operation, not per element: one fixed configuration with every
-# sample and every channel of a level in one tile keeps CI runs short.
-INTERPRETED = interpreter_mode()
+# Under the interpreter the cost is per operation, not per element: one fixed configuration
+# with every sample and every channel of a level in one tile keeps CI runs short.
 _INTERPRET_BLOCK_K = 32
 
 

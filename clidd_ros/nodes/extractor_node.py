@@ -4,13 +4,21 @@ Thin rclpy glue over :class:`clidd_ros.pipeline.FeaturePipeline`. Subscription c
 hand the message to a :class:`~clidd_ros.nodes.common.NewestWorker`, which extracts on its own
 thread: when images come faster than they can be processed the newest wins and the ones it
 replaced are counted as dropped, so latency never builds up.
+
+``variant: auto`` runs the fastest variant until the first image (after start-up, or after
+``variant`` or another extractor setting was set while it is auto); the worker then times the
+candidates at that image's size (``FeaturePipeline``, up to ~10 s, before that frame),
+swaps the chosen one in, logs the table and reports the choice in ``variant_selected`` and
+/diagnostics. Without ``target_fps`` or ``latency_budget_ms`` it is a start-up error.
 """
 from __future__ import annotations
 
+import threading
 import time
 
 from ..model.config import VARIANTS
 from ..pipeline import (
+    AUTO_VARIANT,
     BACKENDS,
     DESCRIPTOR_ENCODINGS,
     ExtractorSettings,
@@ -50,7 +58,16 @@ PARAMS = (
     Param("transport", "raw", "Input: `image` (raw sensor_msgs/Image) or `image/compressed`.",
           choices=("raw", "compressed"), read_only=True),
     Param("variant", "A48", "CLIDD variant; changing it loads the new network aside and swaps "
-          "it in (descriptor dimension 48, 64 or 128).", choices=tuple(VARIANTS)),
+          "it in (descriptor dimension 48, 64 or 128). auto = the most accurate variant whose "
+          "p90 latency meets the budget, timed at the first image's size (see "
+          "variant_selected).", choices=(*VARIANTS, AUTO_VARIANT)),
+    Param("target_fps", 0.0, "For variant auto: the frame rate to sustain, i.e. a p90 latency "
+          "budget of 1000 / target_fps ms; 0 = unset (auto needs this or latency_budget_ms).",
+          float_range=(0.0, 10000.0)),
+    Param("latency_budget_ms", 0.0, "For variant auto: the p90 latency budget in ms; wins over "
+          "target_fps when > 0; 0 = unset.", float_range=(0.0, 600000.0)),
+    Param("variant_selected", "", "Reported by the node (setting it is refused): the variant "
+          "auto chose; empty while auto has not chosen yet, or when variant is not auto."),
     Param("weights", "", "Weights: empty = the shipped weights of the variant (sha256-checked), "
           "'random' = random init (tests only), or a path to a .pt/.pth state dict."),
     Param("device", "auto", "auto (CUDA if present, else CPU, logged), cpu, cuda or cuda:N."),
@@ -81,6 +98,7 @@ def _node_class():
     from rcl_interfaces.msg import SetParametersResult
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
     from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 
     from msg_adapters import numpy_to_image
@@ -88,14 +106,16 @@ def _node_class():
     class ExtractorNode(Node):
         """The extractor node (see the module docstring)."""
 
-        def __init__(self, context=None, **kwargs):
+        def __init__(self, context=None, select=None, **kwargs):
             super().__init__(NODE_NAME, context=context, **kwargs)
             values = declare_params(self, PARAMS)
             settings = ExtractorSettings.from_mapping(values)
             try:
-                self.pipeline = FeaturePipeline(settings, values["descriptor_encoding"])
+                self.pipeline = FeaturePipeline(settings, values["descriptor_encoding"],
+                                                select=select)
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
                 raise StartupError(str(exc)) from exc
+            self._selected_lock = threading.Lock()
             self._log_extractor("started with")
             self._publish_debug = values["publish_debug_image"]
             self.health = Health(self.get_logger(), ("received", "processed",
@@ -117,6 +137,8 @@ def _node_class():
                 self, "extractor", lambda: str(self.pipeline.extractor.device),
                 self._diagnostic_values, values["diagnostics_period"], rate_key="processed")
             self.add_on_set_parameters_callback(self._on_set_parameters)
+            self.add_post_set_parameters_callback(self._after_set_parameters)
+            self._report_selected()  # clears a start-up override: only the node sets it
 
         # -- frames -----------------------------------------------------------------------
         def _on_image(self, msg, info) -> None:
@@ -133,6 +155,8 @@ def _node_class():
                 self.health.counters.add("malformed")
                 self.health.warn(f"skipped a malformed image: {exc}")
                 return
+            if result.decision is not None:
+                self._log_decision(result.decision)
             self._features_pub.publish(result.message)
             self.health.latency.add((time.perf_counter() - received) * 1e3)
             self.health.counters.add("processed")
@@ -146,6 +170,11 @@ def _node_class():
             if reason:
                 return SetParametersResult(successful=False, reason=reason)
             values = {change.name: change.value for change in changes}
+            selected = self._selected()
+            if values.get("variant_selected", selected) != selected:
+                return SetParametersResult(
+                    successful=False, reason="variant_selected is read-only: it reports what "
+                    f"variant auto chose (now {selected!r})")
             current = self.pipeline.settings
             wanted = current.updated(values)
             if wanted != current:
@@ -162,26 +191,62 @@ def _node_class():
                 self._publish_debug = values["publish_debug_image"]
             return SetParametersResult(successful=True)
 
+        def _after_set_parameters(self, changes) -> None:
+            if all(change.name != "variant_selected" for change in changes):
+                self._report_selected()
+
+        # -- variant auto -----------------------------------------------------------------
+        def _selected(self) -> str:
+            decision = self.pipeline.decision
+            return decision.variant if decision is not None else ""
+
+        def _report_selected(self) -> None:
+            """Bring variant_selected in line with the pipeline (worker and parameter
+            threads both call this; the lock keeps the newest value last)."""
+            with self._selected_lock:
+                selected = self._selected()
+                if self.get_parameter("variant_selected").value != selected:
+                    self.set_parameters([Parameter("variant_selected", value=selected)])
+
+        def _log_decision(self, decision) -> None:
+            log = self.get_logger().info if decision.met else self.get_logger().warning
+            log("\n".join(decision.table_lines()))
+            self._report_selected()
+            self._log_extractor("variant auto: running")
+
         def _log_extractor(self, verb: str) -> None:
             settings, extractor = self.pipeline.settings, self.pipeline.extractor
             fallback = (" (device auto: no CUDA GPU found, falling back to CPU)"
                         if settings.device == "auto" and extractor.device.type == "cpu" else "")
+            pending = (" until variant auto has timed the candidates on the next image"
+                       if settings.variant == AUTO_VARIANT and self.pipeline.decision is None
+                       else "")
             self.get_logger().info(
                 f"{verb} {extractor.variant} (D={extractor.descriptor_dim}, weights "
                 f"{extractor.weights_source}) on {extractor.device}{fallback}, backend "
-                f"{extractor.backend}, max_keypoints {extractor.max_keypoints}")
+                f"{extractor.backend}, max_keypoints {extractor.max_keypoints}{pending}")
 
         # -- diagnostics ------------------------------------------------------------------
         def _diagnostic_values(self):
             level, message, values = self.health.report()
-            extractor = self.pipeline.extractor
-            return level, message, {
+            extractor, decision = self.pipeline.extractor, self.pipeline.decision
+            values = {
                 **values, "variant": extractor.variant,
                 "descriptor_dim": extractor.descriptor_dim, "weights": extractor.weights_source,
                 "device": str(extractor.device), "backend": extractor.backend,
                 "max_keypoints": extractor.max_keypoints,
                 "descriptor_encoding": self.pipeline.descriptor_encoding,
             }
+            if decision is not None:
+                values.update(auto_variant=decision.variant, auto_budget_ms=decision.budget_ms,
+                              auto_budget_met=decision.met, auto_reason=decision.reason)
+                if not decision.met:
+                    level = max(level, 1)
+                    message = (decision.reason if message == "ok"
+                               else f"{message}; {decision.reason}")
+            elif self.pipeline.settings.variant == AUTO_VARIANT:
+                values["auto_variant"] = "pending (the next image times the candidates)"
+            return level, message, values
 
         def close(self) -> None:
             """Stop the worker (the frame in progress finishes)."""
@@ -190,9 +255,13 @@ def _node_class():
     return ExtractorNode
 
 
-def make_node(context=None, **kwargs):
-    """An ExtractorNode in ``context`` (rclpy must be initialised); kwargs go to rclpy Node."""
-    return _node_class()(context=context, **kwargs)
+def make_node(context=None, select=None, **kwargs):
+    """An ExtractorNode in ``context`` (rclpy must be initialised); kwargs go to rclpy Node.
+
+    ``select`` replaces :func:`clidd_ros.variant_select.select_variant` for ``variant: auto``
+    (tests inject fake timings with it).
+    """
+    return _node_class()(context=context, select=select, **kwargs)
 
 
 def main(args=None) -> int:

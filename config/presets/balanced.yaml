@@ -1,7 +1,7 @@
 # Preset: the paper's runtime protocol (1024 keypoints, NMS radius 2) at 15 Hz.
 #   clidd-extractor --ros-args --params-file config/presets/balanced.yaml
 # variant "auto" picks the most accurate variant whose p90 latency on this device and image
-# size meets 1000 / target_fps ms (timed at start-up, <= 10 s, then cached).
+# size meets 1000 / target_fps ms (timed on the first image, <= 10 s, then cached).
 /**:
   ros__parameters:
     variant: "auto"
