@@ -280,9 +280,11 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"clidd demo: replaying {args.bag} ({args.topic}) into extractor + matcher; "
           f"output folder {out.resolve()}", flush=True)
+    # rcl cannot parse an empty `-p weights:=`; the node's default "" means shipped weights.
+    weights = ["-p", f"weights:={args.weights}"] if args.weights else []
     nodes = [start_node("extractor_node", ["-r", f"image:={args.topic}", "-p", "variant:=A48",
-                                           "-p", f"weights:={args.weights}",
-                                           "-p", "device:=cpu"], out / "extractor.log"),
+                                           *weights, "-p", "device:=cpu"],
+                        out / "extractor.log"),
              start_node("matcher_node", [], out / "matcher.log")]
     played, start, interrupted = None, time.perf_counter(), False
     with BagWriter(out / "features_matches", overwrite=True,
