@@ -211,7 +211,9 @@ class FeaturePipeline:
             target_fps=settings.target_fps, latency_budget_ms=settings.latency_budget_ms,
             device=str(extractor.device), backend=extractor.backend, image_size=image_size,
             max_image_size=settings.max_image_size, max_keypoints=settings.max_keypoints,
-            nms_radius=settings.nms_radius)
+            nms_radius=settings.nms_radius,
+            # random weights load for every variant; shipped ones only where shipped
+            candidates=list(VARIANTS) if settings.weights == "random" else None)
         if decision.variant != extractor.variant:
             extractor = self._load(settings, decision.variant)
         with self._lock:

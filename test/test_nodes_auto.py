@@ -29,6 +29,7 @@ from test_nodes import (  # noqa: E402
 )
 from test_variant_select import NO_MANIFEST, FakeMachine, linear_latencies  # noqa: E402
 
+from clidd_ros.model.config import VARIANTS  # noqa: E402
 from clidd_ros.nodes.common import StartupError  # noqa: E402
 from clidd_ros.variant_select import select_variant  # noqa: E402
 from msg_adapters import pointcloud2_to_features  # noqa: E402
@@ -115,6 +116,7 @@ def test_budget_between_two_variants_picks_the_slower_one_within_it(ros):
     call = select.calls[0]
     assert call["image_size"] == (120, 160) and call["latency_budget_ms"] == 65.0
     assert (call["device"], call["backend"], call["max_keypoints"]) == ("cpu", "torch", 300)
+    assert call["candidates"] == list(VARIANTS)  # random weights: every variant can load
 
     values = wait_for_diagnostics(diagnostics, "extractor",
                                   lambda v: v.get("auto_variant") == "L64")

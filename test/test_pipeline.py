@@ -25,6 +25,7 @@ from clidd_ros.pipeline import (
     draw_keypoints,
     draw_matches,
 )
+from clidd_ros.variant_select import Decision
 from msg_adapters import features_to_pointcloud2, numpy_to_image, pointcloud2_to_matches
 
 IMAGE = TYPES["sensor_msgs/msg/Image"]  # rosbags classes, as `clidd-bag process` uses
@@ -83,6 +84,9 @@ def test_pipeline_module_never_imports_rclpy():
     ({"max_keypoints": 0}, "max_keypoints"), ({"nms_radius": -1}, "nms_radius"),
     ({"score_threshold": float("nan")}, "score_threshold"),
     ({"max_image_size": 20}, "max_image_size"),
+    ({"variant": "auto"}, "target_fps > 0 or latency_budget_ms > 0"),
+    ({"variant": "auto", "target_fps": 15.0, "weights": "a48.pt"}, "weights file"),
+    ({"latency_budget_ms": float("nan")}, "latency_budget_ms"),
 ])
 def test_settings_problems(change, words):
     settings = RANDOM.updated(change)
@@ -154,6 +158,22 @@ def test_swap_is_atomic_and_failed_swaps_change_nothing(tmp_path):
         assert pipeline.extractor is before and pipeline.settings == RANDOM
     swapped = pipeline.swap(RANDOM.updated({"variant": "N64"}))
     assert pipeline.extractor is swapped and swapped.descriptor_dim == 64
+
+
+def test_auto_swap_while_timing_keeps_the_newer_settings():
+    """A parameter change during the (blocking) selection wins over the selection's result."""
+    auto = RANDOM.updated({"variant": "auto", "latency_budget_ms": 30.0})
+    newer = RANDOM.updated({"variant": "T64"})
+
+    def select(**_):
+        pipeline.swap(newer)
+        return Decision("N64", 30.0, True, "fake", [], [], "paper", "fake", 0.0)
+
+    pipeline = FeaturePipeline(auto, select=select, features_cls=CLOUD)
+    assert pipeline.extractor.variant == "A48" and pipeline.decision is None
+    result = pipeline.process(rosbags_image(scene(), "mono8"))
+    assert result.variant == "T64" and result.decision is None
+    assert pipeline.settings == newer and pipeline.decision is None
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="a GPU is present")

@@ -15,7 +15,7 @@ def test_textured_room_bars_with_shipped_a48():
     from clidd_ros.evaluation.methods import clidd_method, opencv_method
 
     frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
-    a48 = eval_vo.evaluate(clidd_method("A48"), frames, VOSettings())
+    a48 = eval_vo.evaluate(clidd_method("A48", subpixel=True), frames, VOSettings())
     orb = eval_vo.evaluate(opencv_method("ORB"), frames, VOSettings())
     print("\n".join(eval_vo.format_table([a48, orb])))
     assert a48.pairs == len(frames.images) - 1 == orb.pairs

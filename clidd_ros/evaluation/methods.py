@@ -49,6 +49,8 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
     label = f"CLIDD-{variant}"
     if weights is not None:
         label += f" ({Path(str(weights)).name})"
+    if kwargs.get("subpixel"):
+        label += " subpixel"
     return Method(label, detect)
 
 

@@ -11,11 +11,12 @@ Two launches per call, whatever the variant:
    optional L2 normalisation; only the (B, N, C_desc) descriptors are stored.
 
 No (N, C_sum * M) sample tensor and no per-level partial descriptor ever reaches global
-memory. Feature maps are read channels-last (NHWC, converted here), fp32 or fp16; sampling,
-projection and accumulation are fp32 (fp16 maps use fp16 tensor-core products with fp32
-accumulation); the output is fp32. Semantics are those of :mod:`.torch_ops`, including the
-ablations (single-level predictor, shared sampler). Backward recomputes the chunked torch
-path chunk by chunk (:class:`_DescribeTriton`), so training memory stays bounded too.
+memory. Feature maps are read channels-last (NHWC, converted here), fp32 or fp16; samples
+and accumulation are fp32, fp32 products use 3xTF32 (about fp32 accuracy), fp16 maps use fp16
+products with fp32 accumulation; the output is fp32. Semantics are those of
+:mod:`.torch_ops`, including the ablations (single-level predictor, shared sampler).
+Backward recomputes the chunked torch path chunk by chunk (:class:`_DescribeTriton`), so
+training memory stays bounded too.
 
 Under ``TRITON_INTERPRET=1`` (read when this module is imported) the kernels run on CPU
 tensors with a single block configuration; that is how CI proves equality with the torch path.

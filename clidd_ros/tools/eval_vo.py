@@ -236,7 +236,9 @@ def build_methods(names: Sequence[str], weights: str | None, max_keypoints: int
                 skipped.append(f"CLIDD-{name}: no shipped weights in clidd_ros/weights "
                                "(manifest.json); row skipped (pass --weights to use others)")
                 continue
-            methods.append(clidd_method(name, weights, max_keypoints))
+            # Sub-pixel keypoints: with parallax of a few pixels per step, translation
+            # direction needs them (docs/vo.md).
+            methods.append(clidd_method(name, weights, max_keypoints, subpixel=True))
         else:
             raise ValueError(f"unknown method {name!r}: a CLIDD variant "
                              f"({', '.join(VARIANTS)}), ORB or SIFT")
