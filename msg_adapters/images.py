@@ -221,6 +221,40 @@ def _check_png_chunks(data: np.ndarray, image_format: str) -> None:
         position += 12 + length
 
 
+# Decoded images larger than this are refused before decoding: a 300 KB PNG can declare
+# 10000 x 10000 pixels (300 MB decoded). 64 MP is well above any camera stream (4K = 8.3 MP).
+MAX_DECODED_PIXELS = 64 * 1024 * 1024
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def declared_size(data: np.ndarray) -> tuple[int, int] | None:
+    """(width, height) a PNG (IHDR) or JPEG (SOF marker) declares, without decoding; None
+    for other codecs or when the header is not found."""
+    buffer = data.tobytes() if data.size < 64 else data[: 1 << 16].tobytes()
+    if buffer.startswith(_PNG_SIGNATURE) and buffer[12:16] == b"IHDR" and len(buffer) >= 24:
+        return int.from_bytes(buffer[16:20], "big"), int.from_bytes(buffer[20:24], "big")
+    if not buffer.startswith(b"\xff\xd8"):
+        return None
+    position = 2
+    while position + 9 <= len(buffer):
+        if buffer[position] != 0xFF:
+            return None
+        marker = buffer[position + 1]
+        if marker in _JPEG_SOF:
+            height = int.from_bytes(buffer[position + 5: position + 7], "big")
+            width = int.from_bytes(buffer[position + 7: position + 9], "big")
+            return width, height
+        position += 2 + int.from_bytes(buffer[position + 2: position + 4], "big")
+    return None
+
+
+def _check_declared_size(data: np.ndarray, image_format: str) -> None:
+    size = declared_size(data)
+    if size is not None and size[0] * size[1] > MAX_DECODED_PIXELS:
+        raise AdapterError(f"data: the {image_format!r} header declares {size[0]}x{size[1]} "
+                           f"pixels, more than the {MAX_DECODED_PIXELS} this decoder accepts")
+
+
 def decode_compressed(msg) -> tuple[np.ndarray, str]:
     """Decode a sensor_msgs/CompressedImage; returns (array, encoding of that array).
 
@@ -241,6 +275,7 @@ def decode_compressed(msg) -> tuple[np.ndarray, str]:
         raise AdapterError(f"data: empty compressed image (format {image_format!r})")
     if data[: len(_PNG_SIGNATURE)].tobytes() == _PNG_SIGNATURE:
         _check_png_chunks(data, image_format)
+    _check_declared_size(data, image_format)
     decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if decoded is None:
         raise AdapterError(
