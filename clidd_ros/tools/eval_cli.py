@@ -29,6 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--images", required=True, type=Path, help="folder of photographs")
     parser.add_argument("--baselines", default="",
                         help=f"comma-separated rows among {', '.join(BASELINES)}")
+    parser.add_argument("--subpixel", action="store_true",
+                        help="add a row per CLIDD variant with sub-pixel keypoint refinement")
     parser.add_argument("--max-keypoints", type=int, default=1024)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, default=None, help="use only the first N images")
@@ -45,7 +47,11 @@ def _rows(args) -> list:
     weights = args.weights or [None] * len(variants)
     if len(weights) != len(variants):
         raise SystemExit("give one --weights per --variant (or none)")
-    methods = [clidd_method(v, w, args.max_keypoints) for v, w in zip(variants, weights)]
+    methods = []
+    for variant, path in zip(variants, weights):
+        methods.append(clidd_method(variant, path, args.max_keypoints))
+        if args.subpixel:
+            methods.append(clidd_method(variant, path, args.max_keypoints, subpixel=True))
     for name in filter(None, (b.strip() for b in args.baselines.split(","))):
         if name.upper() in ("ORB", "SIFT"):
             methods.append(opencv_method(name.upper(), args.max_keypoints))
