@@ -24,8 +24,8 @@ def _metrics_by_variant(paths: list[Path]) -> dict[str, dict]:
     for path in paths:
         for row in json.loads(path.read_text()):
             name = row["method"]
-            if name.startswith("CLIDD-"):
-                variant = name.split()[0].removeprefix("CLIDD-")
+            if name.startswith("CLIDD-") and " " not in name:  # default settings rows only
+                variant = name.removeprefix("CLIDD-")
                 found[variant] = {k: v for k, v in row.items() if k != "method"}
     return found
 
