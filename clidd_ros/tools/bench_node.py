@@ -19,7 +19,8 @@ import numpy as np
 from ..model.weights import WeightsError, shipped_state_dict
 
 
-def add_arguments(parser) -> None:
+def add_pipeline_arguments(parser) -> None:
+    """Options shared by the node benchmarks (this one and `soak`): what the nodes run."""
     parser.add_argument("--variant", default="A48")
     parser.add_argument("--weights", default=None,
                         help="default: the shipped weights, or random ones (said so) when "
@@ -28,6 +29,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--keypoints", type=int, default=1024)
+
+
+def add_arguments(parser) -> None:
+    add_pipeline_arguments(parser)
     parser.add_argument("--frames", type=int, default=200, help="frames for the overhead run")
     parser.add_argument("--rate", type=float, default=30.0, help="input rate of the rate run")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the rate run")

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_node import _image, _Probe, _spin, _wait, _weights
+from .bench_node import _image, _Probe, _spin, _wait, _weights, add_pipeline_arguments
 
 RSS_GROWTH_BAR = 0.05
 RECOVERY_BAR_S = 1.0
@@ -40,14 +40,7 @@ SUBSCRIBER_RATE_BAR = 0.9
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--variant", default="A48")
-    parser.add_argument("--weights", default=None,
-                        help="default: the shipped weights, or random ones (said so) when "
-                        "they are not there yet")
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--keypoints", type=int, default=1024)
+    add_pipeline_arguments(parser)
     parser.add_argument("--rate", type=float, default=30.0, help="input rate (Hz)")
     parser.add_argument("--seconds", type=float, default=60.0, help="length of the soak")
     parser.add_argument("--warmup", type=float, default=10.0,
