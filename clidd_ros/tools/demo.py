@@ -74,7 +74,9 @@ class Frame:
 class Record:
     frames: dict[int, Frame] = field(default_factory=dict)
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)
-    best_pair: tuple | None = None  # (matches, stamp0, stamp1, keypoints0, keypoints1)
+    # (matches, stamp0, stamp1, keypoints0, keypoints1) of every matched pair: the PNG shows
+    # the best pair whose two images the monitor also received (best-effort QoS may miss one).
+    pairs: list[tuple] = field(default_factory=list)
 
     def frame(self, stamp_ns: int) -> Frame:
         return self.frames.setdefault(stamp_ns, Frame())
@@ -194,9 +196,8 @@ class Monitor:
             frame = self.record.frame(stamp1)
             frame.matches, frame.matches_at, frame.gt_fraction = count, now, fraction
             self.last_output = time.monotonic()
-            if self.record.best_pair is None or count > self.record.best_pair[0]:
-                self.record.best_pair = (count, stamp0, stamp1, decoded.keypoints0.copy(),
-                                         decoded.keypoints1.copy())
+            self.record.pairs.append((count, stamp0, stamp1, decoded.keypoints0.copy(),
+                                      decoded.keypoints1.copy()))
             gt = f", {fraction:6.1%} within {GT_PIXELS:.0f} px" if fraction is not None else ""
             print(f"frame {self._index(stamp1):3d}: {frame.keypoints or 0:4d} keypoints, "
                   f"{count:4d} matches{gt}, latency features "
@@ -320,12 +321,13 @@ def run(args) -> int:
     print("summary" + (" (interrupted)" if interrupted else "") + ":")
     for line in summary(record, played, seconds):
         print("  " + line)
-    if record.best_pair is not None:
-        count, stamp0, stamp1, points0, points1 = record.best_pair
-        images = [record.frames[stamp].image_msg for stamp in (stamp0, stamp1)]
+    for _, stamp0, stamp1, points0, points1 in sorted(record.pairs, key=lambda p: -p[0]):
+        images = [getattr(record.frames.get(stamp), "image_msg", None)
+                  for stamp in (stamp0, stamp1)]
         if all(msg is not None for msg in images):
             image0, image1 = (image_msg_to_extractor_input(msg) for msg in images)
             cv2.imwrite(str(out / "matches.png"), draw_matches(image0, image1, points0, points1))
+            break
     print(f"wrote {out.resolve()}: features_matches/ (bag: {FEATURES}, {MATCHES}), "
           f"{'matches.png, ' if (out / 'matches.png').exists() else ''}extractor.log, "
           f"matcher.log; node exit codes {codes}")
