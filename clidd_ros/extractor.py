@@ -178,10 +178,20 @@ class Extractor:
         return [(kps, scores, descriptors[b, :len(kps)])
                 for b, (kps, scores) in enumerate(selected)]
 
-    @torch.inference_mode()
     def __call__(self, image: np.ndarray) -> Features:
-        timings = {}
+        """Features of one image: HxW gray (uint8, uint16, float32 in [0, 1]) or HxWx3 RGB.
+
+        ``timings_ms`` has the stages and ``total``, the wall time of the whole call (freeing
+        the intermediate maps included), so callers can tell their own cost from ours.
+        """
         start = time.perf_counter()
+        features = self._extract(image, start)
+        features.timings_ms["total"] = _lap(start, self.device)
+        return features
+
+    @torch.inference_mode()
+    def _extract(self, image: np.ndarray, start: float) -> Features:
+        timings = {}
         tensor = image_to_tensor(image)
         height, width = tensor.shape[-2:]
         net_h, net_w = network_size(height, width, self.max_image_size)
@@ -207,7 +217,6 @@ class Extractor:
         # Network pixel centres -> input pixel centres.
         scale = keypoints.new_tensor([width / net_w, height / net_h])
         keypoints = (keypoints + 0.5) * scale - 0.5
-        timings["total"] = _lap(start, self.device)
         return Features(
             keypoints=keypoints.float().cpu().numpy().reshape(-1, 2),
             scores=scores.float().cpu().numpy().reshape(-1),

@@ -305,6 +305,8 @@ def test_malformed_image_counted_node_alive(ros):
                                   lambda v: int(v.get("processed", 0)) >= 2)
     assert int(values["malformed"]) == 3 and values["variant"] == "A48"
     assert values["device"] == "cpu" and values["backend"] == "torch"
+    # The Extractor's own time is a part of the node's received -> published latency.
+    assert 0 < float(values["extract_p50_ms"]) <= float(values["latency_p50_ms"])
 
 
 @pytest.mark.parametrize("reliability,depth", [("best_effort", 1), ("reliable", 200)])

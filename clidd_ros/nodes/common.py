@@ -224,6 +224,9 @@ class NewestWorker:
             self._cond.notify()
         if dropped:
             self._on_drop()
+        # Release the GIL now, so the worker starts at once: otherwise the caller (an
+        # executor thread) keeps it while it rebuilds its wait set, ~0.4 ms per frame.
+        time.sleep(0)
 
     def _run(self) -> None:
         while True:
@@ -349,7 +352,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         return 0
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=args)  # the default context: SIGINT/SIGTERM handlers shut it down
     context = rclpy.get_default_context()
@@ -360,9 +363,12 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         except (StartupError, ValueError, ParameterException) as exc:
             print(f"{prog}: cannot start: {exc}", file=sys.stderr)
             return 2
-        # Two threads: parameter services (which may load weights) never stall the
-        # subscriptions, whose callbacks only hand messages to a NewestWorker.
-        executor = MultiThreadedExecutor(num_threads=2, context=context)
+        # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
+        # MultiThreadedExecutor adds milliseconds per message (p99 of hundreds under GIL
+        # contention, docs/benchmarks.md). A parameter change that loads weights holds the
+        # executor for the load; images meanwhile stay in DDS (keep last qos_depth) and the
+        # ones overwritten there are counted in lost_in_transport.
+        executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:
             executor.spin()

@@ -31,6 +31,7 @@ from .common import (
     QOS_PARAMS,
     Diagnostics,
     Health,
+    LatencyWindow,
     NewestWorker,
     Param,
     SequenceGaps,
@@ -122,6 +123,7 @@ def _node_class():
                                                      "lost_in_transport", "malformed"),
                                  warn_on=("malformed",))
             self._gaps = SequenceGaps()
+            self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
 
             self._features_pub = self.create_publisher(PointCloud2, "features", 10)
             self._debug_pub = self.create_publisher(Image, "features/debug_image", 1)
@@ -159,6 +161,7 @@ def _node_class():
                 self._log_decision(result.decision)
             self._features_pub.publish(result.message)
             self.health.latency.add((time.perf_counter() - received) * 1e3)
+            self._extract_ms.add(result.features.timings_ms["total"])
             self.health.counters.add("processed")
             if self._publish_debug or self._debug_pub.get_subscription_count() > 0:
                 canvas = draw_keypoints(result.image, result.features.keypoints)
@@ -230,8 +233,10 @@ def _node_class():
         def _diagnostic_values(self):
             level, message, values = self.health.report()
             extractor, decision = self.pipeline.extractor, self.pipeline.decision
+            extract_p50, extract_p99 = self._extract_ms.percentiles(50, 99)
             values = {
-                **values, "variant": extractor.variant,
+                **values, "extract_p50_ms": extract_p50, "extract_p99_ms": extract_p99,
+                "variant": extractor.variant,
                 "descriptor_dim": extractor.descriptor_dim, "weights": extractor.weights_source,
                 "device": str(extractor.device), "backend": extractor.backend,
                 "max_keypoints": extractor.max_keypoints,

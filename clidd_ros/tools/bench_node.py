@@ -2,14 +2,19 @@
 
 1. Overhead: the node runs in this process; images are sent one at a time (the next after the
    previous features arrived) and, per frame, overhead = end-to-end latency (image published
-   -> features received) minus the Extractor's own time for that frame.
-2. Rate: the node runs as its own process (``clidd-extractor``) and gets images at ``--rate``
-   Hz for ``--seconds``; reports frames processed per second and drops (from /diagnostics).
+   -> features received) minus the Extractor's own time for that frame (the wall time of
+   the Extractor call). Then the floor: the same cycle with an echo node that republishes a
+   features message of the same size without processing, i.e. what rclpy and DDS cost alone.
+2. The node as its own process (``clidd-extractor``): first the overhead again, one image at
+   a time (median end-to-end minus the median Extractor time the node reports in
+   /diagnostics), then images at ``--rate`` Hz for ``--seconds``: frames processed per second
+   and drops (from /diagnostics).
 """
 from __future__ import annotations
 
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -17,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
+
+STARTUP_TIMEOUT_S = 90.0
 
 
 def add_pipeline_arguments(parser) -> None:
@@ -67,7 +74,9 @@ class _Probe:
         from rclpy.qos import qos_profile_sensor_data
         from sensor_msgs.msg import Image, PointCloud2
 
-        self.node = Node("clidd_bench_probe", context=context)
+        # No parameter services: they would only enlarge the wait set the probe's executor
+        # rebuilds for every message, i.e. inflate the measured overhead.
+        self.node = Node("clidd_bench_probe", context=context, start_parameter_services=False)
         self.arrivals: dict[int, float] = {}
         self.diagnostics: dict[str, str] = {}
         self.event = threading.Event()
@@ -93,12 +102,20 @@ class _Probe:
 
 
 def _spin(context, *nodes):
-    from rclpy.executors import MultiThreadedExecutor
+    """Spin ``nodes`` on one background thread, as the node processes do (run_node)."""
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    executor = MultiThreadedExecutor(num_threads=2, context=context)
+    executor = SingleThreadedExecutor(context=context)
     for node in nodes:
         executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except ExternalShutdownException:  # the context was shut down first (error paths)
+            pass
+
+    threading.Thread(target=spin, daemon=True).start()
     return executor
 
 
@@ -111,9 +128,29 @@ def _wait(predicate, timeout: float) -> bool:
     return True
 
 
+def _one_at_a_time(probe: _Probe, image, frames: int, warmup: int = 10) -> dict[int, float]:
+    """Send ``warmup + frames`` images, each after the previous features arrived (or 2 s);
+    returns the send times of the measured ones by index."""
+    if not _wait(lambda: probe.publisher.get_subscription_count() > 0, 30):
+        raise RuntimeError("nothing subscribed to the probe's images")
+    sent: dict[int, float] = {}
+    for index in range(1, warmup + frames + 1):
+        msg = probe.message(image, index)
+        probe.event.clear()
+        sent[index] = time.perf_counter()
+        probe.publisher.publish(msg)
+        probe.event.wait(2.0)  # a frame lost before discovery settles is just skipped
+    return {i: t for i, t in sent.items() if i > warmup}
+
+
 def overhead(args, weights: str) -> dict[str, float]:
+    """Phase 1 (see the module docstring) and its floor: the same probe cycle with an echo
+    node that republishes a features message of the same size without any processing."""
     import rclpy
+    from rclpy.node import Node
     from rclpy.parameter import Parameter
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import Image, PointCloud2
 
     from ..nodes.extractor_node import make_node
 
@@ -125,64 +162,92 @@ def overhead(args, weights: str) -> dict[str, float]:
             Parameter("device", value=args.device),
             Parameter("max_keypoints", value=args.keypoints)])
         extract_ms: dict[int, float] = {}
+        last_message = []
         process = node.pipeline.process
 
         def timed(msg):  # the Extractor's own time of each frame, by stamp
             result = process(msg)
             extract_ms[msg.header.stamp.nanosec] = result.features.timings_ms["total"]
+            last_message[:] = [result.message]
             return result
 
         node.pipeline.process = timed
         probe = _Probe(context)
         executor = _spin(context, node, probe.node)
         image = _image(args)
-        if not _wait(lambda: probe.publisher.get_subscription_count() > 0, 30):
-            raise RuntimeError("the extractor node never subscribed")
-        sent: dict[int, float] = {}
-        index = 0
-        while len(sent) < args.frames + 10:  # the first 10 warm up
-            index += 1
-            msg = probe.message(image, index)
-            probe.event.clear()
-            sent[index] = time.perf_counter()
-            probe.publisher.publish(msg)
-            probe.event.wait(2.0)  # a frame lost before discovery settles is just skipped
-        overheads = [(probe.arrivals[i] - sent[i]) * 1e3 - extract_ms[i]
-                     for i in sorted(sent)[10:] if i in probe.arrivals and i in extract_ms]
-        e2e = [(probe.arrivals[i] - sent[i]) * 1e3 for i in sorted(sent)[10:]
-               if i in probe.arrivals]
-        executor.shutdown()
+        sent = _one_at_a_time(probe, image, args.frames)
+        e2e = {i: (probe.arrivals[i] - t) * 1e3 for i, t in sent.items()
+               if i in probe.arrivals}
+        overheads = [e2e[i] - extract_ms[i] for i in e2e if i in extract_ms]
+        executor.remove_node(node)
         node.close()
-        return {"frames": len(overheads), "e2e_p50": float(np.median(e2e)),
-                "extract_p50": float(np.median(list(extract_ms.values())[10:])),
+        node.destroy_node()
+
+        features = last_message[0]
+        echo = Node("clidd_bench_echo", context=context, start_parameter_services=False)
+        features_pub = echo.create_publisher(PointCloud2, "features", 10)
+
+        def republish(msg) -> None:
+            features.header = msg.header
+            features_pub.publish(features)
+
+        echo.create_subscription(Image, "image", republish, qos_profile_sensor_data)
+        executor.add_node(echo)
+        probe.arrivals.clear()
+        sent = _one_at_a_time(probe, image, args.frames)
+        floor = [(probe.arrivals[i] - t) * 1e3 for i, t in sent.items() if i in probe.arrivals]
+        executor.shutdown()
+        return {"frames": len(overheads), "e2e_p50": float(np.median(list(e2e.values()))),
+                "extract_p50": float(np.median([extract_ms[i] for i in e2e
+                                                if i in extract_ms])),
                 "overhead_p50": float(np.median(overheads)),
-                "overhead_p99": float(np.percentile(overheads, 99))}
+                "overhead_p99": float(np.percentile(overheads, 99)),
+                "floor_p50": float(np.median(floor)), "floor_p99": float(np.percentile(floor, 99)),
+                "features_bytes": len(features.data)}
     finally:
         rclpy.shutdown(context=context)
+
+
+def extractor_command(args, weights: str) -> list[str]:
+    """The extractor node process the benchmarks start (diagnostics twice a second)."""
+    command = [sys.executable, "-m", "clidd_ros.nodes.extractor_node", "--ros-args",
+               "-p", f"variant:={args.variant}", "-p", f"device:={args.device}",
+               "-p", f"max_keypoints:={args.keypoints}", "-p", "diagnostics_period:=0.5"]
+    if weights:  # rcl refuses an empty override ("weights:="); empty is the default anyway
+        command += ["-p", f"weights:={weights}"]
+    return command
 
 
 def rate_run(args, weights: str) -> dict[str, float]:
     import rclpy
 
-    command = [sys.executable, "-m", "clidd_ros.nodes.extractor_node", "--ros-args",
-               "-p", f"variant:={args.variant}", "-p", f"weights:={weights}",
-               "-p", f"device:={args.device}", "-p", f"max_keypoints:={args.keypoints}",
-               "-p", "diagnostics_period:=0.5"]
-    node = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    command = extractor_command(args, weights)
+    log = tempfile.TemporaryFile()
+    node = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
         probe = _Probe(context)
         executor = _spin(context, probe.node)
         image = _image(args)
-        if not _wait(lambda: probe.publisher.get_subscription_count() > 0, 60):
-            raise RuntimeError("the extractor process never subscribed")
-        for index in range(1, 1000):  # warm-up until a frame comes back
+        index = 0
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while not probe.event.is_set():  # until the node process answers a frame
+            if node.poll() is not None or time.monotonic() > deadline:
+                log.seek(0)
+                raise RuntimeError("the extractor process "
+                                   + (f"exited with {node.returncode}" if node.returncode
+                                      is not None else f"answered no image in "
+                                      f"{STARTUP_TIMEOUT_S:.0f} s")
+                                   + ": " + log.read().decode(errors="replace")[-2000:])
+            index += 1
             probe.publisher.publish(probe.message(image, index))
-            if probe.event.wait(1.0):
-                break
-        first = index + 1
-        time.sleep(0.5)
+            probe.event.wait(1.0)
+        sent = _one_at_a_time(probe, image, args.frames)
+        e2e = [(probe.arrivals[i] - t) * 1e3 for i, t in sent.items() if i in probe.arrivals]
+        time.sleep(1.5)  # a diagnostics report that covers these frames
+        extract_p50 = float(probe.diagnostics.get("extract_p50_ms", "nan"))
+        first = max(sent) + 1
         frames = int(args.seconds * args.rate)
         start = time.perf_counter()
         for k in range(frames):
@@ -195,11 +260,13 @@ def rate_run(args, weights: str) -> dict[str, float]:
         received = sum(1 for i in probe.arrivals if i >= first)
         executor.shutdown()
         return {"sent": frames, "processed": received, "fps_in": frames / duration,
-                "fps_out": received / duration, "diagnostics": dict(probe.diagnostics)}
+                "fps_out": received / duration, "diagnostics": dict(probe.diagnostics),
+                "e2e_p50": float(np.median(e2e)), "extract_p50": extract_p50}
     finally:
         rclpy.shutdown(context=context)
         node.send_signal(2)
         node.wait(20)
+        log.close()
 
 
 def run(args) -> int:
@@ -209,17 +276,26 @@ def run(args) -> int:
     lines = [f"node overhead ({size}, {result['frames']} frames, one at a time): median "
              f"{result['overhead_p50']:.2f} ms, p99 {result['overhead_p99']:.2f} ms "
              f"(end-to-end p50 {result['e2e_p50']:.1f} ms, Extractor p50 "
-             f"{result['extract_p50']:.1f} ms)"]
-    print(lines[-1], flush=True)
+             f"{result['extract_p50']:.1f} ms)",
+             f"transport floor (the same probe cycle, an echo node republishing a "
+             f"{result['features_bytes'] / 1024:.0f} KiB features message without processing): "
+             f"median {result['floor_p50']:.2f} ms, p99 {result['floor_p99']:.2f} ms; the "
+             f"extractor node's own share of the overhead: median "
+             f"{result['overhead_p50'] - result['floor_p50']:.2f} ms"]
+    print(*lines, sep="\n", flush=True)
     rates = rate_run(args, weights)
     diag = rates["diagnostics"]
+    lines.append(f"node overhead across processes ({size}, the node as its own process, "
+                 f"{args.frames} frames one at a time): end-to-end p50 {rates['e2e_p50']:.2f} ms "
+                 f"- Extractor p50 {rates['extract_p50']:.2f} ms (its /diagnostics) = "
+                 f"{rates['e2e_p50'] - rates['extract_p50']:.2f} ms")
     lines.append(f"rate ({size}, node process, {rates['fps_in']:.1f} Hz in for "
                  f"{args.seconds:.0f} s): {rates['fps_out']:.1f} FPS processed, "
                  f"{rates['sent'] - rates['processed']} of {rates['sent']} frames not processed "
                  f"(diagnostics: dropped {diag.get('dropped', '?')}, lost in transport "
                  f"{diag.get('lost_in_transport', '?')}, latency p50 "
                  f"{diag.get('latency_p50_ms', '?')} ms p99 {diag.get('latency_p99_ms', '?')} ms)")
-    print(lines[-1], flush=True)
+    print(*lines[-2:], sep="\n", flush=True)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -32,7 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_node import _image, _Probe, _spin, _wait, _weights, add_pipeline_arguments
+from .bench_node import (
+    _image,
+    _Probe,
+    _spin,
+    _wait,
+    _weights,
+    add_pipeline_arguments,
+    extractor_command,
+)
 
 RSS_GROWTH_BAR = 0.05
 RECOVERY_BAR_S = 1.0
@@ -130,22 +138,35 @@ def _delta(after: dict[str, str], before: dict[str, str], key: str) -> int:
 
 
 def _subscribers_main(count: int, delay: float, stop) -> None:
-    """Child process: ``count`` subscribers on ``features`` and one whose callback sleeps."""
+    """Child process: ``count`` subscribers on ``features`` and one whose callback sleeps
+    (on its own node and executor thread, so it slows only itself, like a slow remote)."""
+    import threading
+
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import PointCloud2
 
     context = rclpy.Context()
     rclpy.init(context=context)  # ROS_DOMAIN_ID from the environment, as the nodes
-    node = rclpy.create_node("clidd_bench_subscribers", context=context)
+    fast = rclpy.create_node("clidd_bench_subscribers", context=context)
     for _ in range(count):
-        node.create_subscription(PointCloud2, "features", lambda msg: None, 10)
-    node.create_subscription(PointCloud2, "features", lambda msg: time.sleep(delay), 10)
-    executor = MultiThreadedExecutor(num_threads=2, context=context)
-    executor.add_node(node)
-    while not stop.is_set():
-        executor.spin_once(timeout_sec=0.1)
-    executor.shutdown()
+        fast.create_subscription(PointCloud2, "features", lambda msg: None, 10)
+    slow = rclpy.create_node("clidd_bench_slow_subscriber", context=context)
+    slow.create_subscription(PointCloud2, "features", lambda msg: time.sleep(delay), 10)
+    executors = [SingleThreadedExecutor(context=context) for _ in range(2)]
+    for executor, node in zip(executors, (fast, slow), strict=True):
+        executor.add_node(node)
+
+    def spin(executor) -> None:
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.1)
+
+    slow_thread = threading.Thread(target=spin, args=(executors[1],), daemon=True)
+    slow_thread.start()
+    spin(executors[0])
+    slow_thread.join()
+    for executor in executors:
+        executor.shutdown()
     rclpy.shutdown(context=context)
 
 
@@ -159,12 +180,9 @@ def _rate_between(reports, start: float, end: float) -> float:
 
 
 def _start_nodes(args, weights: str) -> list[subprocess.Popen]:
-    common = ["-p", "diagnostics_period:=0.5"]
-    extractor = [sys.executable, "-m", "clidd_ros.nodes.extractor_node", "--ros-args",
-                 "-p", f"variant:={args.variant}", "-p", f"weights:={weights}",
-                 "-p", f"device:={args.device}", "-p", f"max_keypoints:={args.keypoints}",
-                 *common]
-    matcher = [sys.executable, "-m", "clidd_ros.nodes.matcher_node", "--ros-args", *common]
+    extractor = extractor_command(args, weights)
+    matcher = [sys.executable, "-m", "clidd_ros.nodes.matcher_node", "--ros-args",
+               "-p", "diagnostics_period:=0.5"]
     return [subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
             for command in (extractor, matcher)]
 
@@ -245,11 +263,13 @@ class _Bench:
         sent = run.next_index - first
         ext = {key: _delta(after["extractor"], before["extractor"], key) for key in
                ("received", "processed", "dropped", "lost_in_transport", "malformed", "failed")}
-        out = sum(1 for i in probe.arrivals if first <= i < run.next_index)
-        matched = sum(1 for i in probe.matches if first <= i < run.next_index)
+        out = sum(1 for i in probe.arrivals if first <= i < run.next_index)  # + closing
+        soak_out = sum(1 for i in probe.arrivals if first <= i < end)
+        matched = sum(1 for i in probe.matches if first <= i < end)
         self.say(f"soak {seconds:.1f} s: {end - first} frames in ({(end - first) / seconds:.1f} "
-                 f"Hz), {out} features out ({out / seconds:.2f} Hz), {matched} matches out "
-                 f"(+1 closing frame each); extractor /diagnostics deltas: {ext}; matcher: "
+                 f"Hz), {soak_out} features out ({soak_out / seconds:.2f} Hz), {matched} "
+                 f"matches out (then 1 closing frame); extractor /diagnostics deltas (closing "
+                 f"frame included): {ext}; matcher: "
                  f"matched {_delta(after['matcher'], before['matcher'], 'matched')}, dropped "
                  f"{_delta(after['matcher'], before['matcher'], 'dropped')}")
         for start_s in np.arange(0.0, args.seconds, args.window):
@@ -278,7 +298,7 @@ class _Bench:
             ext["received"] + ext["lost_in_transport"] == sent
             and ext["processed"] + ext["dropped"] + ext["malformed"] + ext["failed"]
             == ext["received"] and out == ext["processed"])
-        return p50, p99, worst, out / seconds
+        return p50, p99, worst, soak_out / seconds
 
     def burst(self, p99: float, worst: float, sustained: float) -> None:
         """Phase 2: burst_factor x the sustained rate, then the normal rate for 3 s."""
