@@ -364,8 +364,8 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
             print(f"{prog}: cannot start: {exc}", file=sys.stderr)
             return 2
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
-        # MultiThreadedExecutor adds milliseconds per message (p99 of hundreds under GIL
-        # contention, docs/benchmarks.md). A parameter change that loads weights holds the
+        # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
+        # `clidd-bench node`). A parameter change that loads weights holds the
         # executor for the load; images meanwhile stay in DDS (keep last qos_depth) and the
         # ones overwritten there are counted in lost_in_transport.
         executor = SingleThreadedExecutor(context=context)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
+from .report import command_line, machine_lines
 
 STARTUP_TIMEOUT_S = 90.0
 
@@ -270,6 +271,7 @@ def rate_run(args, weights: str) -> dict[str, float]:
 
 
 def run(args) -> int:
+    machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
     weights = _weights(args)
     size = f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, {args.device}"
     result = overhead(args, weights)
@@ -299,6 +301,6 @@ def run(args) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "node.md").write_text("\n".join(["# clidd-bench node", "", *[f"- {line}" for
-                                                                          line in lines]]) + "\n")
+        (out / "node.md").write_text("\n".join(["# clidd-bench node", "", *[
+            f"- {line}" for line in machine], "", *[f"- {line}" for line in lines]]) + "\n")
     return 0
