@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import functools
 import importlib
 import re
 import sys
@@ -42,6 +43,7 @@ def default_rclpy_class(name: str) -> type:
     return getattr(module, name)
 
 
+@functools.lru_cache(maxsize=256)  # builders ask once per message; classes never change
 def nested_class(msg_cls: type, field_name: str) -> type:
     """The message class of ``msg_cls``'s field ``field_name`` (element class for lists)."""
     if is_rosbags_class(msg_cls):

@@ -180,6 +180,13 @@ def features_to_pointcloud2(keypoints, scores, descriptors, header, variant: str
     descriptor_values = quantise_int8(descriptors) if encoding == "int8" else descriptors
 
     def write_columns(records: np.ndarray) -> None:
+        if encoding == "float32":  # every field is a float32: fill rows of one float table
+            table = records.view("<f4").reshape(count, 4 + dimension)
+            table[:, 0:2] = keypoints
+            table[:, 2] = 0.0
+            table[:, 3] = scores
+            table[:, 4:] = descriptor_values
+            return
         records["x"] = keypoints[:, 0]
         records["y"] = keypoints[:, 1]
         records["z"] = 0.0

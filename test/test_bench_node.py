@@ -31,8 +31,9 @@ def test_bench_node_reports_every_phase(tmp_path):
                                       "--seconds", "1", "--out", str(tmp_path)])
     assert bench_node.run(args) == 0
     report = (tmp_path / "node.md").read_text()
-    for phase in ("node overhead (", "transport floor", "node overhead across processes",
-                  "rate ("):
+    for phase in ("node overhead (", "transport floor", "holding each image",
+                  "own share of the overhead", "node overhead across processes", "rate (",
+                  "allocator: "):
         assert phase in report, report
     frames = re.search(r"overhead \(.*?, (\d+) frames, one at a time\): median (-?[\d.]+) ms",
                        report)

@@ -290,7 +290,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     from ..bagio import BagError
+    from ..runtime import tune_allocator
 
+    tune_allocator()  # the offline commands run the Extractor frame after frame, as nodes do
     stop = StopFlag()
     stop.install()
     try:

@@ -4,7 +4,11 @@
    previous features arrived) and, per frame, overhead = end-to-end latency (image published
    -> features received) minus the Extractor's own time for that frame (the wall time of
    the Extractor call). Then the floor: the same cycle with an echo node that republishes a
-   features message of the same size without processing, i.e. what rclpy and DDS cost alone.
+   features message of the same size without processing, i.e. what rclpy and DDS cost alone,
+   twice: back to back, and holding each image for the median Extractor time first. The held
+   floor is the fair one: after ~25 ms of other work (or of sleep) the same DDS round trip
+   costs this VM about twice as much as back to back (cold caches, idle vCPUs), whatever
+   the node does.
 2. The node as its own process (``clidd-extractor``): first the overhead again, one image at
    a time (median end-to-end minus the median Extractor time the node reports in
    /diagnostics), then images at ``--rate`` Hz for ``--seconds``: frames processed per second
@@ -184,27 +188,37 @@ def overhead(args, weights: str) -> dict[str, float]:
         node.close()
         node.destroy_node()
 
+        extract_p50 = float(np.median([extract_ms[i] for i in e2e if i in extract_ms]))
+
         features = last_message[0]
         echo = Node("clidd_bench_echo", context=context, start_parameter_services=False)
         features_pub = echo.create_publisher(PointCloud2, "features", 10)
+        hold_s = [0.0]
 
         def republish(msg) -> None:
+            if hold_s[0]:
+                time.sleep(hold_s[0])
             features.header = msg.header
             features_pub.publish(features)
 
         echo.create_subscription(Image, "image", republish, qos_profile_sensor_data)
         executor.add_node(echo)
-        probe.arrivals.clear()
-        sent = _one_at_a_time(probe, image, args.frames)
-        floor = [(probe.arrivals[i] - t) * 1e3 for i, t in sent.items() if i in probe.arrivals]
+        floors = {}
+        for name, hold in (("floor", 0.0), ("held_floor", extract_p50 / 1e3)):
+            hold_s[0] = hold
+            probe.arrivals.clear()
+            sent = _one_at_a_time(probe, image, args.frames)
+            floors[name] = [(probe.arrivals[i] - t - hold) * 1e3 for i, t in sent.items()
+                            if i in probe.arrivals]
         executor.shutdown()
-        return {"frames": len(overheads), "e2e_p50": float(np.median(list(e2e.values()))),
-                "extract_p50": float(np.median([extract_ms[i] for i in e2e
-                                                if i in extract_ms])),
-                "overhead_p50": float(np.median(overheads)),
-                "overhead_p99": float(np.percentile(overheads, 99)),
-                "floor_p50": float(np.median(floor)), "floor_p99": float(np.percentile(floor, 99)),
-                "features_bytes": len(features.data)}
+        result = {"frames": len(overheads), "e2e_p50": float(np.median(list(e2e.values()))),
+                  "extract_p50": extract_p50, "overhead_p50": float(np.median(overheads)),
+                  "overhead_p99": float(np.percentile(overheads, 99)),
+                  "features_bytes": len(features.data)}
+        for name, values in floors.items():
+            result[f"{name}_p50"] = float(np.median(values))
+            result[f"{name}_p99"] = float(np.percentile(values, 99))
+        return result
     finally:
         rclpy.shutdown(context=context)
 
@@ -281,9 +295,12 @@ def run(args) -> int:
              f"{result['extract_p50']:.1f} ms)",
              f"transport floor (the same probe cycle, an echo node republishing a "
              f"{result['features_bytes'] / 1024:.0f} KiB features message without processing): "
-             f"median {result['floor_p50']:.2f} ms, p99 {result['floor_p99']:.2f} ms; the "
-             f"extractor node's own share of the overhead: median "
-             f"{result['overhead_p50'] - result['floor_p50']:.2f} ms"]
+             f"back to back median {result['floor_p50']:.2f} ms, p99 "
+             f"{result['floor_p99']:.2f} ms; holding each image {result['extract_p50']:.1f} ms "
+             f"(the Extractor p50) first, as the node does, median "
+             f"{result['held_floor_p50']:.2f} ms, p99 {result['held_floor_p99']:.2f} ms",
+             f"the extractor node's own share of the overhead (median overhead - held floor): "
+             f"{result['overhead_p50'] - result['held_floor_p50']:.2f} ms"]
     print(*lines, sep="\n", flush=True)
     rates = rate_run(args, weights)
     diag = rates["diagnostics"]

@@ -1,0 +1,60 @@
+"""clidd_ros.runtime: the process-wide allocator setting of nodes and tools."""
+from __future__ import annotations
+
+import platform
+import subprocess
+import sys
+
+import pytest
+
+from clidd_ros import runtime
+
+GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
+
+# Whether a 40 MiB block (above glibc's largest dynamic mmap threshold, 32 MiB) gets its own
+# mmap, before and after tune_allocator: mallinfo2().hblks counts the mmapped blocks.
+PROBE = """
+import ctypes, ctypes.util
+from clidd_ros.runtime import tune_allocator
+libc = ctypes.CDLL(ctypes.util.find_library("c"))
+class MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd",
+                "usmblks", "fsmblks", "uordblks", "fordblks", "keepcost")]
+libc.mallinfo2.restype = MallInfo2
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = (ctypes.c_void_p,)
+def mmapped(size=40 << 20):
+    before = libc.mallinfo2().hblks
+    block = libc.malloc(size)
+    grew = libc.mallinfo2().hblks - before
+    libc.free(block)
+    return grew
+print(mmapped(), tune_allocator(), mmapped(), sep="|")
+"""
+
+
+@pytest.fixture
+def fresh(monkeypatch):
+    """Forget what this process already applied, so each test sees a first call."""
+    monkeypatch.setattr(runtime, "_applied", None)
+
+
+@pytest.mark.skipif(not GLIBC, reason="mallopt is glibc's")
+def test_tune_allocator_keeps_large_maps_in_the_heap():
+    out = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    before, text, after = out.split("|")
+    assert text.startswith("glibc malloc: mmap threshold 64 MiB, trim threshold 256 MiB"), out
+    assert (before, after) == ("1", "0"), out
+
+
+def test_tune_allocator_applies_once_and_reports(fresh):
+    assert runtime.allocator_setting().startswith("allocator defaults")
+    text = runtime.tune_allocator()
+    assert runtime.tune_allocator() is text
+    assert runtime.allocator_setting() == text
+
+
+def test_tuning_can_be_turned_off(fresh, monkeypatch):
+    monkeypatch.setenv(runtime.DISABLE_ENV, "0")
+    assert runtime.tune_allocator() == "glibc malloc defaults (CLIDD_MALLOC_TUNING=0)"
