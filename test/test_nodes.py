@@ -224,6 +224,25 @@ def test_variant_switch_and_invalid_variant(ros):
     assert next_features(features, count).descriptors.shape[1] == 64
 
 
+def test_models_are_built_and_swapped_on_the_worker_thread(ros, monkeypatch):
+    """Every torch warm-up and load runs where the frames run (NewestWorker's docstring:
+    a model warmed up on a second thread made every later extraction ~1.8x slower)."""
+    from clidd_ros.pipeline import FeaturePipeline
+
+    threads = []
+    load = FeaturePipeline._load
+
+    def recording_load(settings, *args):
+        threads.append(threading.current_thread().name)
+        return load(settings, *args)
+
+    monkeypatch.setattr(FeaturePipeline, "_load", staticmethod(recording_load))
+    node = extractor(ros)
+    result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64")])
+    assert result.successful, result.reason
+    assert threads == ["clidd-extractor", "clidd-extractor"]
+
+
 def test_invalid_values_rejected_with_reason(ros):
     node = extractor(ros)
     name = node.get_name()

@@ -63,14 +63,14 @@ def select_keypoints(
         keep[..., :, width - border:] = False
     if score_threshold is not None:
         keep &= logits > score_threshold
-    masked = torch.where(keep, logits, torch.full_like(logits, float("-inf"))).flatten(1)
-    k = min(max_keypoints, masked.shape[1])
-    values, flat_index = masked.topk(k, dim=1)
     results = []
     for b in range(batch):
-        valid = torch.isfinite(values[b])
-        scores = values[b][valid]
-        index = flat_index[b][valid]
+        # Top-k among the NMS survivors only (a few % of the pixels): ~3x cheaper on CPU
+        # than top-k over the whole map with the others set to -inf.
+        candidates = keep[b].flatten().nonzero().squeeze(1)
+        candidate_scores = logits[b].flatten()[candidates]
+        scores, order = candidate_scores.topk(min(max_keypoints, len(candidates)))
+        index = candidates[order]
         keypoints = torch.stack([index % width, index // width], dim=1).to(logits.dtype)
         if subpixel and len(keypoints):
             keypoints = soft_argmax_refine(logits[b, 0], keypoints, nms_radius)

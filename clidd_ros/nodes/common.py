@@ -9,6 +9,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any
 
@@ -204,6 +205,11 @@ class NewestWorker:
     ``put`` is what subscription callbacks call: O(1), never blocks on processing, so no
     queue can build up; ``process(item, received)`` runs on the worker thread, where
     ``received`` is the ``time.perf_counter()`` of the ``put``.
+
+    The worker is also the one thread that runs a node's torch work (``call``): libgomp gives
+    every thread that starts parallel work its own thread pool, and with a second pool (a
+    model warmed up on the executor thread) on a 2-core machine it stops spinning between
+    parallel regions, which made every later extraction ~1.8x slower (README, Benchmarks).
     """
 
     def __init__(self, process: Callable[[Any, float], None], on_drop: Callable[[], None],
@@ -212,6 +218,7 @@ class NewestWorker:
         self._on_drop = on_drop
         self._on_error = on_error
         self._slot: tuple[Any, float] | None = None
+        self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._cond = threading.Condition()
         self._stop = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -228,19 +235,46 @@ class NewestWorker:
         # executor thread) keeps it while it rebuilds its wait set, ~0.4 ms per frame.
         time.sleep(0)
 
+    def call(self, function: Callable[[], Any]) -> Any:
+        """``function()`` run on the worker thread after the frame in progress (frames wait
+        meanwhile): its result, or its exception raised here. On the worker thread itself
+        (from a frame's own processing) it runs at once."""
+        if threading.current_thread() is self._thread:
+            return function()
+        future: Future = Future()
+        with self._cond:
+            if self._stop:
+                raise RuntimeError(f"{self._thread.name} is stopped")
+            self._jobs.append((function, future))
+            self._cond.notify()
+        return future.result()
+
     def _run(self) -> None:
         while True:
             with self._cond:
-                while self._slot is None and not self._stop:
+                while self._slot is None and not self._jobs and not self._stop:
                     self._cond.wait()
                 if self._stop:
-                    return
-                item, received = self._slot
-                self._slot = None
+                    break
+                job = self._jobs.popleft() if self._jobs else None
+                if job is None:
+                    item, received = self._slot
+                    self._slot = None
+            if job is not None:
+                function, future = job
+                try:
+                    future.set_result(function())
+                except BaseException as exc:  # raised again in the caller's thread
+                    future.set_exception(exc)
+                continue
             try:
                 self._process(item, received)
             except Exception as exc:  # the worker must outlive any single frame
                 self._on_error(exc)
+        with self._cond:
+            for _, future in self._jobs:
+                future.set_exception(RuntimeError(f"{self._thread.name} stopped"))
+            self._jobs.clear()
 
     def stop(self, timeout: float = 5.0) -> None:
         with self._cond:
@@ -370,8 +404,9 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
         # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
         # `clidd-bench node`). A parameter change that loads weights holds the
-        # executor for the load; images meanwhile stay in DDS (keep last qos_depth) and the
-        # ones overwritten there are counted in lost_in_transport.
+        # executor for the load (made on the worker thread, between frames); images
+        # meanwhile stay in DDS (keep last qos_depth) and the ones overwritten there are
+        # counted in lost_in_transport.
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:

@@ -111,24 +111,26 @@ def _node_class():
             super().__init__(NODE_NAME, context=context, **kwargs)
             values = declare_params(self, PARAMS)
             settings = ExtractorSettings.from_mapping(values)
+            self.health = Health(self.get_logger(), ("received", "processed",
+                                                     "lost_in_transport", "malformed"),
+                                 warn_on=("malformed",))
+            # Every model is built, warmed up and run on the worker thread (see NewestWorker).
+            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
+                                       name="clidd-extractor")
             try:
-                self.pipeline = FeaturePipeline(settings, values["descriptor_encoding"],
-                                                select=select)
+                self.pipeline = self.worker.call(lambda: FeaturePipeline(
+                    settings, values["descriptor_encoding"], select=select))
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
+                self.worker.stop()
                 raise StartupError(str(exc)) from exc
             self._selected_lock = threading.Lock()
             self._log_extractor("started with")
             self._publish_debug = values["publish_debug_image"]
-            self.health = Health(self.get_logger(), ("received", "processed",
-                                                     "lost_in_transport", "malformed"),
-                                 warn_on=("malformed",))
             self._gaps = SequenceGaps()
             self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
 
             self._features_pub = self.create_publisher(PointCloud2, "features", 10)
             self._debug_pub = self.create_publisher(Image, "features/debug_image", 1)
-            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
-                                       name="clidd-extractor")
             compressed = values["transport"] == "compressed"
             self._subscription = self.create_subscription(
                 CompressedImage if compressed else Image,
@@ -182,7 +184,7 @@ def _node_class():
             wanted = current.updated(values)
             if wanted != current:
                 try:
-                    self.pipeline.swap(wanted)
+                    self.worker.call(lambda: self.pipeline.swap(wanted))
                 except Exception as exc:  # any load failure: keep the running model
                     reason = f"kept {current.variant} ({current.weights or 'shipped'}): {exc}"
                     self.get_logger().warning(f"parameter change refused: {reason}")

@@ -1,0 +1,76 @@
+"""NewestWorker: newest-only hand-off and ``call``, the node's one thread for torch work."""
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from clidd_ros.nodes.common import NewestWorker
+
+
+def wait_until(predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
+@pytest.fixture
+def worker():
+    processed, errors, drops = [], [], []
+    gate = threading.Event()
+
+    def process(item, received):
+        gate.wait(10)
+        processed.append((item, threading.current_thread().name))
+
+    w = NewestWorker(process, lambda: drops.append(1), errors.append, name="test-worker")
+    w.processed, w.errors, w.drops, w.gate = processed, errors, drops, gate
+    yield w
+    gate.set()
+    w.stop()
+
+
+def test_call_runs_on_the_worker_thread_and_returns(worker):
+    worker.gate.set()
+    assert worker.call(lambda: threading.current_thread().name) == "test-worker"
+    assert worker.call(lambda: 41 + 1) == 42
+
+
+def test_call_raises_the_functions_exception_in_the_caller(worker):
+    def fail():
+        raise ValueError("no such weights")
+
+    with pytest.raises(ValueError, match="no such weights"):
+        worker.call(fail)
+    worker.gate.set()
+    assert worker.call(lambda: "still alive") == "still alive"
+
+
+def test_call_waits_for_the_frame_in_progress_then_runs_before_the_next(worker):
+    worker.put("frame 1")  # held in process() until the gate opens
+    caller = threading.Thread(target=lambda: worker.call(
+        lambda: worker.processed.append(("job", threading.current_thread().name))))
+    caller.start()
+    worker.put("frame 2")  # waits in the slot
+    assert wait_until(lambda: worker._jobs)  # the job is queued
+    worker.gate.set()
+    caller.join(10)
+    assert wait_until(lambda: len(worker.processed) == 3)
+    assert [item for item, _ in worker.processed] == ["frame 1", "job", "frame 2"]
+    assert {name for _, name in worker.processed} == {"test-worker"}
+
+
+def test_call_from_the_worker_thread_runs_inline(worker):
+    worker.gate.set()
+    assert worker.call(lambda: worker.call(lambda: "nested")) == "nested"
+
+
+def test_call_after_stop_is_refused(worker):
+    worker.gate.set()
+    worker.stop()
+    with pytest.raises(RuntimeError, match="test-worker is stopped"):
+        worker.call(lambda: None)
