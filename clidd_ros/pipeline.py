@@ -30,6 +30,7 @@ import numpy as np
 from msg_adapters import (
     AdapterError,
     FeaturesMessage,
+    features_to_cdr,
     features_to_pointcloud2,
     image_msg_to_extractor_input,
     matches_to_pointcloud2,
@@ -138,7 +139,7 @@ class FrameResult:
     header: Any
     image: np.ndarray  # the extractor input (for debug drawing)
     features: Features
-    message: Any  # the features PointCloud2
+    message: Any  # the features PointCloud2, or its CDR bytes (FeaturePipeline serialized)
     variant: str
     decision: Decision | None = None  # variant auto: the choice made on this frame
 
@@ -155,15 +156,19 @@ class FeaturePipeline:
     caller's thread; tests pass one with fake timings) at that image's size, swaps the chosen
     variant in and returns the decision with that frame; ``decision`` keeps it until the next
     ``swap``.
+
+    ``serialized=True`` returns each features message as its CDR bytes (what a publisher
+    sends as is), ``features_cls`` (rosbags classes for bags) the message of that class.
     """
 
     def __init__(self, settings: ExtractorSettings, descriptor_encoding: str = "float32",
-                 features_cls=None, select=None):
+                 features_cls=None, select=None, serialized: bool = False):
         if descriptor_encoding not in DESCRIPTOR_ENCODINGS:
             raise ValueError(f"descriptor_encoding must be one of {DESCRIPTOR_ENCODINGS}, "
                              f"got {descriptor_encoding!r}")
         self.descriptor_encoding = descriptor_encoding
         self._features_cls = features_cls
+        self._serialized = serialized
         self._select = select or select_variant
         self._lock = threading.Lock()
         self._state: tuple[ExtractorSettings, Extractor, Decision | None] = (
@@ -250,9 +255,11 @@ class FeaturePipeline:
             features = extractor(image)
         except ValueError as exc:  # the extractor's checks: size, dtype, layout
             raise MalformedInput(str(exc)) from exc
-        message = features_to_pointcloud2(
-            features.keypoints, features.scores, features.descriptors, image_msg.header,
-            extractor.variant, encoding=self.descriptor_encoding, msg_cls=self._features_cls)
+        packed = (features.keypoints, features.scores, features.descriptors, image_msg.header,
+                  extractor.variant)
+        message = (features_to_cdr(*packed, encoding=self.descriptor_encoding)
+                   if self._serialized else features_to_pointcloud2(
+                       *packed, encoding=self.descriptor_encoding, msg_cls=self._features_cls))
         return FrameResult(image_msg.header, image, features, message, extractor.variant, made)
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .cdr import CdrWriter
 from .errors import AdapterError
 from .message_classes import (
     allocate_data,
@@ -91,14 +92,6 @@ class MatchesMessage:
 
 # ----------------------------------------------------------------------------- writing
 
-def _point_field(field_cls: type, name: str, offset: int, datatype: int, count: int = 1):
-    return field_cls(name=name, offset=offset, datatype=datatype, count=count)
-
-
-def _marker(field_cls: type, key: str, value: str):
-    return _point_field(field_cls, f"{MARKER_PREFIX}{key}={value}", 0, UINT8, 0)
-
-
 def _as_rows(name: str, values, kinds: str, columns: int | None, rows: int | None) -> np.ndarray:
     """``values`` as a (rows,) or (rows, columns) array of a dtype kind in ``kinds``."""
     array = np.asarray(values)
@@ -119,6 +112,17 @@ def _require_finite(name: str, array: np.ndarray) -> None:
         raise AdapterError(f"{name}: contains NaN or infinite values")
 
 
+def _field_rows(fields_spec, markers: dict[str, str]):
+    """(record dtype, [(name, offset, datatype, count)]) of a cloud: the packed fields in
+    ``fields_spec`` order, then the marker fields."""
+    record_dtype = np.dtype([(name, "<" + dtype, shape) for name, dtype, shape in fields_spec])
+    datatype_of = {dtype: datatype for datatype, dtype in _DATATYPE_DTYPES.items()}
+    rows = [(name, record_dtype.fields[name][1], datatype_of[dtype], shape[0] if shape else 1)
+            for name, dtype, shape in fields_spec]
+    rows += [(f"{MARKER_PREFIX}{key}={value}", 0, UINT8, 0) for key, value in markers.items()]
+    return record_dtype, rows
+
+
 def _build_cloud(msg_cls: type | None, field_cls: type | None, header, fields_spec,
                  markers: dict[str, str], count: int, write_columns):
     """A dense 1xN little-endian PointCloud2 whose data ``write_columns(records)`` fills.
@@ -128,17 +132,48 @@ def _build_cloud(msg_cls: type | None, field_cls: type | None, header, fields_sp
     """
     msg_cls = msg_cls or default_rclpy_class("PointCloud2")
     field_cls = field_cls or nested_class(msg_cls, "fields")
-    record_dtype = np.dtype([(name, "<" + dtype, shape) for name, dtype, shape in fields_spec])
-    datatype_of = {dtype: datatype for datatype, dtype in _DATATYPE_DTYPES.items()}
-    fields = [_point_field(field_cls, name, record_dtype.fields[name][1], datatype_of[dtype],
-                           shape[0] if shape else 1) for name, dtype, shape in fields_spec]
-    fields += [_marker(field_cls, key, value) for key, value in markers.items()]
+    record_dtype, rows = _field_rows(fields_spec, markers)
+    fields = [field_cls(name=name, offset=offset, datatype=datatype, count=count_)
+              for name, offset, datatype, count_ in rows]
     storage, view = allocate_data(msg_cls, count * record_dtype.itemsize)
     write_columns(view.view(record_dtype))
     return construct(msg_cls, storage, header=make_header(msg_cls, header), height=1,
                      width=count, fields=fields, is_bigendian=False,
                      point_step=record_dtype.itemsize, row_step=count * record_dtype.itemsize,
                      is_dense=True)
+
+
+def _cloud_cdr(header, fields_spec, markers: dict[str, str], count: int,
+               write_columns) -> bytes:
+    """The PointCloud2 of :func:`_build_cloud`, serialized (see msg_adapters.cdr)."""
+    sec, nanosec, frame_id = (0, 0, "") if header is None else header_fields(header)
+    record_dtype, rows = _field_rows(fields_spec, markers)
+    size = count * record_dtype.itemsize
+    writer = CdrWriter()
+    writer.int32(sec)
+    writer.uint32(nanosec)
+    writer.string(frame_id)
+    writer.uint32(1)  # height
+    writer.uint32(count)  # width
+    writer.uint32(len(rows))
+    for name, offset, datatype, count_ in rows:
+        writer.string(name)
+        writer.uint32(offset)
+        writer.uint8(datatype)
+        writer.uint32(count_)
+    writer.bool(False)  # is_bigendian
+    writer.uint32(record_dtype.itemsize)  # point_step
+    writer.uint32(size)  # row_step
+    writer.uint32(size)  # data: its length, then the bytes
+    prefix = len(writer.buffer)
+    # One buffer for the whole message, shifted so that the records are 8-byte aligned.
+    raw = np.empty(prefix + size + 1 + 8, np.uint8)
+    shift = -(raw.ctypes.data + prefix) % 8
+    buffer = raw[shift:shift + prefix + size + 1]
+    buffer[:prefix] = np.frombuffer(writer.buffer, np.uint8)
+    write_columns(buffer[prefix:prefix + size].view(record_dtype))
+    buffer[-1] = 1  # is_dense
+    return buffer.tobytes()
 
 
 def quantise_int8(descriptors: np.ndarray) -> np.ndarray:
@@ -164,6 +199,21 @@ def features_to_pointcloud2(keypoints, scores, descriptors, header, variant: str
     source image's header, of either flavour. ``msg_cls`` / ``field_cls`` default to rclpy's
     PointCloud2 / PointField; pass rosbags typestore classes to build a rosbags message.
     """
+    return _build_cloud(msg_cls, field_cls, header,
+                        *_features_layout(keypoints, scores, descriptors, variant, encoding))
+
+
+def features_to_cdr(keypoints, scores, descriptors, header, variant: str,
+                    encoding: str = "float32") -> bytes:
+    """The PointCloud2 of :func:`features_to_pointcloud2`, already serialized: what
+    ``Publisher.publish`` accepts as bytes and rosbag2 stores (one copy of the records in
+    all, no rclpy message objects)."""
+    return _cloud_cdr(header, *_features_layout(keypoints, scores, descriptors, variant,
+                                                encoding))
+
+
+def _features_layout(keypoints, scores, descriptors, variant: str, encoding: str):
+    """Checked inputs as (fields_spec, markers, count, write_columns) for the builders."""
     if encoding not in DESCRIPTOR_ENCODINGS:
         raise AdapterError(f"encoding: {encoding!r}, expected one of {list(DESCRIPTOR_ENCODINGS)}")
     if not isinstance(variant, str) or not variant:
@@ -196,8 +246,7 @@ def features_to_pointcloud2(keypoints, scores, descriptors, header, variant: str
     fields_spec = [(name, "f4", ()) for name in FEATURE_FIELDS]
     descriptor_dtype = _DATATYPE_DTYPES[DESCRIPTOR_ENCODINGS[encoding]]
     fields_spec.append(("descriptor", descriptor_dtype, (dimension,)))
-    return _build_cloud(msg_cls, field_cls, header, fields_spec, {VARIANT_KEY: variant},
-                        count, write_columns)
+    return fields_spec, {VARIANT_KEY: variant}, count, write_columns
 
 
 def matches_to_pointcloud2(keypoints0, keypoints1, confidence, indices0, indices1,

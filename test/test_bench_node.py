@@ -31,13 +31,15 @@ def test_bench_node_reports_every_phase(tmp_path):
                                       "--seconds", "1", "--out", str(tmp_path)])
     assert bench_node.run(args) == 0
     report = (tmp_path / "node.md").read_text()
-    for phase in ("node overhead (", "transport floor", "holding each image",
-                  "own share of the overhead", "node overhead across processes", "rate (",
-                  "allocator: "):
+    for phase in ("node overhead (", "of which in the node", "transport floor",
+                  "node overhead across processes", "rate (", "allocator: "):
         assert phase in report, report
     frames = re.search(r"overhead \(.*?, (\d+) frames, one at a time\): median (-?[\d.]+) ms",
                        report)
     assert frames and int(frames.group(1)) == 5, report
+    # The node's own part is reported (a number, not nan) and lies within the overhead.
+    own = re.search(r"of which in the node .*?: (-?[\d.]+) ms; the rest", report)
+    assert own and 0 < float(own.group(1)) <= float(frames.group(2)) + 5, report
     rate = re.search(r"(\d+) of (\d+) frames not processed \(diagnostics: dropped (\d+), lost "
                      r"in transport (\d+)", report)
     assert rate and int(rate.group(2)) == 10, report

@@ -211,6 +211,35 @@ def test_rosbags_serialised_clouds_deserialise_equal_with_rclpy():
             assert ours.variant == theirs.variant
 
 
+@SMALL
+@given(**sizes, encoding=st.sampled_from(sorted(ma.DESCRIPTOR_ENCODINGS)),
+       frame_id=st.text(max_size=12), sec=st.integers(-2**31, 2**31 - 1),
+       nanosec=st.integers(0, 999_999_999))
+def test_features_cdr_is_the_serialized_pointcloud(seed, count, dimension, encoding, frame_id,
+                                                   sec, nanosec):
+    """features_to_cdr == serialize(features_to_pointcloud2) for rclpy and rosbags, and the
+    bytes equal rclpy's except for padding (which rclpy leaves uninitialised)."""
+    inputs = features(seed, count, dimension)
+    header = rclpy_header(sec, nanosec, frame_id)
+    cdr = ma.features_to_cdr(*inputs, header, "E128", encoding)
+    msg = ma.features_to_pointcloud2(*inputs, header, "E128", encoding)
+    assert isinstance(cdr, bytes)
+    assert rclpy_serialization.deserialize_message(cdr, rclpy_msgs.PointCloud2) == msg
+    assert_same_cloud(TYPESTORE.deserialize_cdr(cdr, CLOUD_TYPE), msg)
+    assert len(cdr) == len(rclpy_serialization.serialize_message(msg))
+
+
+def test_features_cdr_checks_its_inputs_like_the_message_builder():
+    keypoints, scores, descriptors = features(1, 5, 48)
+    with pytest.raises(ma.AdapterError, match="scores: 4 rows, expected 5"):
+        ma.features_to_cdr(keypoints, scores[:4], descriptors, None, "A48")
+    with pytest.raises(ma.AdapterError, match="encoding: 'float16'"):
+        ma.features_to_cdr(keypoints, scores, descriptors, None, "A48", "float16")
+    keypoints[0, 0] = np.nan
+    with pytest.raises(ma.AdapterError, match="keypoints: contains NaN"):
+        ma.features_to_cdr(keypoints, scores, descriptors, None, "A48")
+
+
 def test_header_of_the_other_flavour_is_converted():
     bag_header = BagHeader(stamp=BagTime(sec=5, nanosec=6), frame_id="cam")
     msg = ma.features_to_pointcloud2(*features(0, 2, 4), bag_header, "A48")

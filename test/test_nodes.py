@@ -326,6 +326,10 @@ def test_malformed_image_counted_node_alive(ros):
     assert values["device"] == "cpu" and values["backend"] == "torch"
     # The Extractor's own time is a part of the node's received -> published latency.
     assert 0 < float(values["extract_p50_ms"]) <= float(values["latency_p50_ms"])
+    # ... and the rest of it is the node's own cost, reported beside it.
+    own_p50 = float(values["own_overhead_p50_ms"])
+    assert 0 < own_p50 < float(values["latency_p50_ms"])
+    assert own_p50 <= float(values["own_overhead_p99_ms"])
 
 
 @pytest.mark.parametrize("reliability,depth", [("best_effort", 1), ("reliable", 200)])

@@ -118,8 +118,9 @@ def _node_class():
             self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
                                        name="clidd-extractor")
             try:
+                # Serialized here: publishing bytes skips rclpy's conversion of the message.
                 self.pipeline = self.worker.call(lambda: FeaturePipeline(
-                    settings, values["descriptor_encoding"], select=select))
+                    settings, values["descriptor_encoding"], select=select, serialized=True))
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
                 self.worker.stop()
                 raise StartupError(str(exc)) from exc
@@ -128,6 +129,7 @@ def _node_class():
             self._publish_debug = values["publish_debug_image"]
             self._gaps = SequenceGaps()
             self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
+            self._own_ms = LatencyWindow()  # latency minus that: this node's own cost
 
             self._features_pub = self.create_publisher(PointCloud2, "features", 10)
             self._debug_pub = self.create_publisher(Image, "features/debug_image", 1)
@@ -162,8 +164,11 @@ def _node_class():
             if result.decision is not None:
                 self._log_decision(result.decision)
             self._features_pub.publish(result.message)
-            self.health.latency.add((time.perf_counter() - received) * 1e3)
-            self._extract_ms.add(result.features.timings_ms["total"])
+            latency_ms = (time.perf_counter() - received) * 1e3
+            extract_ms = result.features.timings_ms["total"]
+            self.health.latency.add(latency_ms)
+            self._extract_ms.add(extract_ms)
+            self._own_ms.add(latency_ms - extract_ms)
             self.health.counters.add("processed")
             if self._publish_debug or self._debug_pub.get_subscription_count() > 0:
                 canvas = draw_keypoints(result.image, result.features.keypoints)
@@ -236,8 +241,10 @@ def _node_class():
             level, message, values = self.health.report()
             extractor, decision = self.pipeline.extractor, self.pipeline.decision
             extract_p50, extract_p99 = self._extract_ms.percentiles(50, 99)
+            own_p50, own_p99 = self._own_ms.percentiles(50, 99)
             values = {
                 **values, "extract_p50_ms": extract_p50, "extract_p99_ms": extract_p99,
+                "own_overhead_p50_ms": own_p50, "own_overhead_p99_ms": own_p99,
                 "variant": extractor.variant,
                 "descriptor_dim": extractor.descriptor_dim, "weights": extractor.weights_source,
                 "device": str(extractor.device), "backend": extractor.backend,

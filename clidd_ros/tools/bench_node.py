@@ -3,12 +3,11 @@
 1. Overhead: the node runs in this process; images are sent one at a time (the next after the
    previous features arrived) and, per frame, overhead = end-to-end latency (image published
    -> features received) minus the Extractor's own time for that frame (the wall time of
-   the Extractor call). Then the floor: the same cycle with an echo node that republishes a
-   features message of the same size without processing, i.e. what rclpy and DDS cost alone,
-   twice: back to back, and holding each image for the median Extractor time first. The held
-   floor is the fair one: after ~25 ms of other work (or of sleep) the same DDS round trip
-   costs this VM about twice as much as back to back (cold caches, idle vCPUs), whatever
-   the node does.
+   the Extractor call), and the node's own part of it (its /diagnostics): the rest is DDS
+   and rclpy. Interleaved with the node's frames, the floor: an echo node that republishes a
+   features message of the same size at once, i.e. what rclpy and DDS cost alone, back to
+   back. (Right after ~15-25 ms of other work, or of sleep, the same round trip costs this
+   VM up to twice as much: cold caches, idle vCPUs.)
 2. The node as its own process (``clidd-extractor``): first the overhead again, one image at
    a time (median end-to-end minus the median Extractor time the node reports in
    /diagnostics), then images at ``--rate`` Hz for ``--seconds``: frames processed per second
@@ -73,7 +72,7 @@ def _image(args) -> np.ndarray:
 class _Probe:
     """A publisher of images and a collector of features arrival times, in ``context``."""
 
-    def __init__(self, context):
+    def __init__(self, context, image_topic: str = "image", features_topic: str = "features"):
         from diagnostic_msgs.msg import DiagnosticArray
         from rclpy.node import Node
         from rclpy.qos import qos_profile_sensor_data
@@ -81,12 +80,13 @@ class _Probe:
 
         # No parameter services: they would only enlarge the wait set the probe's executor
         # rebuilds for every message, i.e. inflate the measured overhead.
-        self.node = Node("clidd_bench_probe", context=context, start_parameter_services=False)
+        self.node = Node(f"clidd_bench_probe_{image_topic}", context=context,
+                         start_parameter_services=False)
         self.arrivals: dict[int, float] = {}
         self.diagnostics: dict[str, str] = {}
         self.event = threading.Event()
-        self.publisher = self.node.create_publisher(Image, "image", qos_profile_sensor_data)
-        self.node.create_subscription(PointCloud2, "features", self._on_features, 100)
+        self.publisher = self.node.create_publisher(Image, image_topic, qos_profile_sensor_data)
+        self.node.create_subscription(PointCloud2, features_topic, self._on_features, 100)
         self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 10)
 
     def _on_features(self, msg) -> None:
@@ -148,14 +148,26 @@ def _one_at_a_time(probe: _Probe, image, frames: int, warmup: int = 10) -> dict[
     return {i: t for i, t in sent.items() if i > warmup}
 
 
-def overhead(args, weights: str) -> dict[str, float]:
-    """Phase 1 (see the module docstring) and its floor: the same probe cycle with an echo
-    node that republishes a features message of the same size without any processing."""
+def _round_trip(probe: _Probe, msg) -> float | None:
+    """Publish ``msg`` and wait (2 s at most) for the features with its stamp: ms or None."""
+    probe.event.clear()
+    sent = time.perf_counter()
+    probe.publisher.publish(msg)
+    probe.event.wait(2.0)
+    arrived = probe.arrivals.pop(msg.header.stamp.nanosec, None)
+    return None if arrived is None else (arrived - sent) * 1e3
+
+
+def overhead(args, weights: str, warmup: int = 10) -> dict[str, float]:
+    """Phase 1 (see the module docstring), interleaved frame by frame with the echo floor so
+    that the VM's drifting speed affects both alike."""
     import rclpy
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import Image, PointCloud2
+
+    from msg_adapters import features_to_pointcloud2
 
     from ..nodes.extractor_node import make_node
 
@@ -165,60 +177,60 @@ def overhead(args, weights: str) -> dict[str, float]:
         node = make_node(context, parameter_overrides=[
             Parameter("variant", value=args.variant), Parameter("weights", value=weights),
             Parameter("device", value=args.device),
-            Parameter("max_keypoints", value=args.keypoints)])
+            Parameter("max_keypoints", value=args.keypoints),
+            Parameter("diagnostics_period", value=0.5)])
         extract_ms: dict[int, float] = {}
-        last_message = []
+        last_features = []
         process = node.pipeline.process
 
         def timed(msg):  # the Extractor's own time of each frame, by stamp
             result = process(msg)
             extract_ms[msg.header.stamp.nanosec] = result.features.timings_ms["total"]
-            last_message[:] = [result.message]
+            last_features[:] = [result.features, result.variant]
             return result
 
         node.pipeline.process = timed
-        probe = _Probe(context)
-        executor = _spin(context, node, probe.node)
-        image = _image(args)
-        sent = _one_at_a_time(probe, image, args.frames)
-        e2e = {i: (probe.arrivals[i] - t) * 1e3 for i, t in sent.items()
-               if i in probe.arrivals}
-        overheads = [e2e[i] - extract_ms[i] for i in e2e if i in extract_ms]
-        executor.remove_node(node)
-        node.close()
-        node.destroy_node()
-
-        extract_p50 = float(np.median([extract_ms[i] for i in e2e if i in extract_ms]))
-
-        features = last_message[0]
         echo = Node("clidd_bench_echo", context=context, start_parameter_services=False)
-        features_pub = echo.create_publisher(PointCloud2, "features", 10)
-        hold_s = [0.0]
+        echo_pub = echo.create_publisher(PointCloud2, "features_echo", 10)
+        echoed = []
 
-        def republish(msg) -> None:
-            if hold_s[0]:
-                time.sleep(hold_s[0])
-            features.header = msg.header
-            features_pub.publish(features)
+        def republish(msg) -> None:  # the node's last features, packed once, sent at once
+            if not echoed:
+                features, variant = last_features
+                echoed.append(features_to_pointcloud2(
+                    features.keypoints, features.scores, features.descriptors, None, variant))
+            echoed[0].header = msg.header
+            echo_pub.publish(echoed[0])
 
-        echo.create_subscription(Image, "image", republish, qos_profile_sensor_data)
-        executor.add_node(echo)
-        floors = {}
-        for name, hold in (("floor", 0.0), ("held_floor", extract_p50 / 1e3)):
-            hold_s[0] = hold
-            probe.arrivals.clear()
-            sent = _one_at_a_time(probe, image, args.frames)
-            floors[name] = [(probe.arrivals[i] - t - hold) * 1e3 for i, t in sent.items()
-                            if i in probe.arrivals]
+        echo.create_subscription(Image, "image_echo", republish, qos_profile_sensor_data)
+        probe = _Probe(context)
+        echo_probe = _Probe(context, "image_echo", "features_echo")
+        executor = _spin(context, node, echo, probe.node, echo_probe.node)
+        if not _wait(lambda: probe.publisher.get_subscription_count() > 0
+                     and echo_probe.publisher.get_subscription_count() > 0, 30):
+            raise RuntimeError("nothing subscribed to the probe's images")
+        image = _image(args)
+        rows = []
+        for index in range(1, warmup + args.frames + 1):
+            node_ms = _round_trip(probe, probe.message(image, index))
+            if node_ms is None or index not in extract_ms:
+                continue  # a frame lost before discovery settled
+            echo_ms = _round_trip(echo_probe, probe.message(image, index))
+            if index > warmup and echo_ms is not None:
+                rows.append((node_ms - extract_ms[index], echo_ms, node_ms, extract_ms[index]))
+        time.sleep(1.0)  # a diagnostics report that covers these frames
+        own = float(probe.diagnostics.get("own_overhead_p50_ms", "nan"))
         executor.shutdown()
-        result = {"frames": len(overheads), "e2e_p50": float(np.median(list(e2e.values()))),
-                  "extract_p50": extract_p50, "overhead_p50": float(np.median(overheads)),
-                  "overhead_p99": float(np.percentile(overheads, 99)),
-                  "features_bytes": len(features.data)}
-        for name, values in floors.items():
-            result[f"{name}_p50"] = float(np.median(values))
-            result[f"{name}_p99"] = float(np.percentile(values, 99))
-        return result
+        node.close()
+        if not rows:
+            raise RuntimeError("no frame made the round trip")
+        overheads, floor, e2e, extract = (np.asarray(column) for column in zip(*rows))
+        return {"frames": len(rows), "e2e_p50": float(np.median(e2e)),
+                "extract_p50": float(np.median(extract)), "own_p50": own,
+                "overhead_p50": float(np.median(overheads)),
+                "overhead_p99": float(np.percentile(overheads, 99)),
+                "floor_p50": float(np.median(floor)), "floor_p99": float(np.percentile(floor, 99)),
+                "features_bytes": len(echoed[0].data)}
     finally:
         rclpy.shutdown(context=context)
 
@@ -262,6 +274,7 @@ def rate_run(args, weights: str) -> dict[str, float]:
         e2e = [(probe.arrivals[i] - t) * 1e3 for i, t in sent.items() if i in probe.arrivals]
         time.sleep(1.5)  # a diagnostics report that covers these frames
         extract_p50 = float(probe.diagnostics.get("extract_p50_ms", "nan"))
+        own_p50 = float(probe.diagnostics.get("own_overhead_p50_ms", "nan"))
         first = max(sent) + 1
         frames = int(args.seconds * args.rate)
         start = time.perf_counter()
@@ -276,7 +289,8 @@ def rate_run(args, weights: str) -> dict[str, float]:
         executor.shutdown()
         return {"sent": frames, "processed": received, "fps_in": frames / duration,
                 "fps_out": received / duration, "diagnostics": dict(probe.diagnostics),
-                "e2e_p50": float(np.median(e2e)), "extract_p50": extract_p50}
+                "e2e_p50": float(np.median(e2e)), "extract_p50": extract_p50,
+                "own_p50": own_p50}
     finally:
         rclpy.shutdown(context=context)
         node.send_signal(2)
@@ -293,21 +307,22 @@ def run(args) -> int:
              f"{result['overhead_p50']:.2f} ms, p99 {result['overhead_p99']:.2f} ms "
              f"(end-to-end p50 {result['e2e_p50']:.1f} ms, Extractor p50 "
              f"{result['extract_p50']:.1f} ms)",
-             f"transport floor (the same probe cycle, an echo node republishing a "
-             f"{result['features_bytes'] / 1024:.0f} KiB features message without processing): "
-             f"back to back median {result['floor_p50']:.2f} ms, p99 "
-             f"{result['floor_p99']:.2f} ms; holding each image {result['extract_p50']:.1f} ms "
-             f"(the Extractor p50) first, as the node does, median "
-             f"{result['held_floor_p50']:.2f} ms, p99 {result['held_floor_p99']:.2f} ms",
-             f"the extractor node's own share of the overhead (median overhead - held floor): "
-             f"{result['overhead_p50'] - result['held_floor_p50']:.2f} ms"]
+             f"of which in the node (its /diagnostics own_overhead_p50_ms: hand-off to the "
+             f"worker, image conversion, packing, publishing): {result['own_p50']:.2f} ms; the "
+             f"rest, {result['overhead_p50'] - result['own_p50']:.2f} ms, is DDS delivery both "
+             f"ways and the dispatch of both messages by rclpy's executor",
+             f"transport floor (an echo node republishing a {result['features_bytes'] / 1024:.0f}"
+             f" KiB features message at once, its frames interleaved with the node's): median "
+             f"{result['floor_p50']:.2f} ms, p99 {result['floor_p99']:.2f} ms (right after "
+             f"~15 ms of other work, as in the node, the same round trip costs more)"]
     print(*lines, sep="\n", flush=True)
     rates = rate_run(args, weights)
     diag = rates["diagnostics"]
     lines.append(f"node overhead across processes ({size}, the node as its own process, "
                  f"{args.frames} frames one at a time): end-to-end p50 {rates['e2e_p50']:.2f} ms "
                  f"- Extractor p50 {rates['extract_p50']:.2f} ms (its /diagnostics) = "
-                 f"{rates['e2e_p50'] - rates['extract_p50']:.2f} ms")
+                 f"{rates['e2e_p50'] - rates['extract_p50']:.2f} ms, of which in the node "
+                 f"{rates['own_p50']:.2f} ms (its own_overhead_p50_ms)")
     lines.append(f"rate ({size}, node process, {rates['fps_in']:.1f} Hz in for "
                  f"{args.seconds:.0f} s): {rates['fps_out']:.1f} FPS processed, "
                  f"{rates['sent'] - rates['processed']} of {rates['sent']} frames not processed "
