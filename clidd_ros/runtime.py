@@ -1,5 +1,15 @@
 """Process-wide settings for the long-running processes (nodes, `clidd-bench`, `clidd-bag`).
 
+OpenMP: libgomp (torch's CPU threads) lets an idle worker thread spin up to GOMP_SPINCOUNT
+(default 300,000) iterations before it sleeps. Spinning keeps the parallel regions of a
+forward pass back to back, but it also spins through the Python between them and after the
+frame, on a core that other processes of a small CPU need. Measured on the 2-core VM with
+`clidd-bench soak` (extractor + matcher processes, 30 Hz): 300,000 gave 17-19 Hz out,
+20,000 22 Hz, 10,000 26.5 Hz, 3,000 28.4 Hz, 100 29 Hz; A48 alone ran as fast at 10,000-20,000
+as at 300,000, ~1.8x slower at 100, in between at 3,000 (README, Benchmarks). 10,000 is the default
+here; set GOMP_SPINCOUNT yourself to move along that trade-off. libgomp reads it once, when
+torch loads it, so :func:`configure_openmp` must run before torch is imported.
+
 glibc's malloc serves every allocation above its mmap threshold (128 KiB, raised dynamically
 up to 32 MiB) with a fresh mmap and gives it back with munmap, and it trims the heap top
 as soon as 128 KiB are free. A CLIDD forward allocates and frees the same few-MiB feature
@@ -14,11 +24,13 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import os
+import sys
 
 MMAP_THRESHOLD_BYTES = 64 << 20  # far above the 1-10 MiB maps of a 640x480 frame
 TRIM_THRESHOLD_BYTES = 256 << 20
 DISABLE_ENV = "CLIDD_MALLOC_TUNING"  # "0" keeps glibc's defaults
 
+SPIN_COUNT = "10000"
 _M_TRIM_THRESHOLD = -1  # from glibc's <malloc.h>
 _M_MMAP_THRESHOLD = -3
 
@@ -34,6 +46,24 @@ def tune_allocator() -> str:
     if _applied is None:
         _applied = _apply()
     return _applied
+
+
+def configure_openmp() -> str:
+    """Default GOMP_SPINCOUNT (see the module docstring) unless the user set it; says what
+    applies, or that torch was imported first and libgomp keeps what it read then."""
+    if "torch" in sys.modules:
+        return f"OpenMP settings as torch loaded them (GOMP_SPINCOUNT={_spin_count()})"
+    os.environ.setdefault("GOMP_SPINCOUNT", SPIN_COUNT)
+    return f"OpenMP: GOMP_SPINCOUNT={_spin_count()}"
+
+
+def openmp_setting() -> str:
+    """For benchmark reports: the spin count libgomp read (when nothing changed it since)."""
+    return f"OpenMP: GOMP_SPINCOUNT={_spin_count()}"
+
+
+def _spin_count() -> str:
+    return os.environ.get("GOMP_SPINCOUNT", "libgomp default (300000)")
 
 
 def allocator_setting() -> str:

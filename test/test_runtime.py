@@ -58,3 +58,30 @@ def test_tune_allocator_applies_once_and_reports(fresh):
 def test_tuning_can_be_turned_off(fresh, monkeypatch):
     monkeypatch.setenv(runtime.DISABLE_ENV, "0")
     assert runtime.tune_allocator() == "glibc malloc defaults (CLIDD_MALLOC_TUNING=0)"
+
+
+def _python(code: str, **env) -> str:
+    import os
+
+    environment = {k: v for k, v in os.environ.items() if k != "GOMP_SPINCOUNT"}
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True, env={**environment, **env}).stdout.strip()
+
+
+def test_node_processes_set_the_openmp_spin_count_before_torch_loads():
+    """Importing a node module (what `ros2 run` does first) sets GOMP_SPINCOUNT, and does
+    so before torch is imported: libgomp reads it only then."""
+    out = _python("import os, sys\n"
+                  "import clidd_ros.nodes\n"
+                  "print('torch' in sys.modules, os.environ['GOMP_SPINCOUNT'])\n"
+                  "import clidd_ros.nodes.extractor_node\n"
+                  "print('torch' in sys.modules)")
+    assert out.splitlines() == ["False 10000", "True"], out
+
+
+def test_openmp_spin_count_of_the_user_wins_and_torch_first_is_reported():
+    assert _python("from clidd_ros.runtime import configure_openmp; print(configure_openmp())",
+                   GOMP_SPINCOUNT="5") == "OpenMP: GOMP_SPINCOUNT=5"
+    out = _python("import torch\nfrom clidd_ros.runtime import configure_openmp\n"
+                  "print(configure_openmp())")
+    assert out.startswith("OpenMP settings as torch loaded them"), out

@@ -1,1 +1,4 @@
 """ROS 2 nodes: thin rclpy glue over the ROS-free core."""
+from ..runtime import configure_openmp
+
+configure_openmp()  # before a node module imports torch (see clidd_ros.runtime)

@@ -284,6 +284,9 @@ COMMANDS = {"process": _run_process, "record": _run_record, "play": _run_play,
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ..runtime import configure_openmp
+
+    configure_openmp()  # before the commands import torch
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

@@ -42,6 +42,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ..runtime import configure_openmp
+
+    configure_openmp()  # before the benchmark modules import torch
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
