@@ -3,7 +3,8 @@
 Thin rclpy glue over :class:`clidd_ros.pipeline.FeaturePipeline`. Subscription callbacks only
 hand the message to a :class:`~clidd_ros.nodes.common.NewestWorker`, which extracts on its own
 thread: when images come faster than they can be processed the newest wins and the ones it
-replaced are counted as dropped, so latency never builds up.
+replaced are counted as dropped, so latency never builds up. The worker is the only thread
+that touches torch: models are built, warmed up and swapped there too (``worker.call``).
 
 ``variant: auto`` runs the fastest variant until the first image (after start-up, or after
 ``variant`` or another extractor setting was set while it is auto); the worker then times the
