@@ -39,6 +39,7 @@ class CdrWriter:
         self.buffer += struct.pack("<I", value)
 
     def string(self, value: str) -> None:
-        encoded = value.encode()
+        # ROS strings are C strings: rclpy ends one at its first NUL, and so do we.
+        encoded = value.encode().split(b"\0", 1)[0]
         self.uint32(len(encoded) + 1)
         self.buffer += encoded + b"\0"

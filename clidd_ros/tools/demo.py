@@ -41,6 +41,7 @@ POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 GT_PIXELS = 3.0
 READY_TIMEOUT = 120.0
 IDLE_AFTER_PLAY = 3.0
+PLAY_WAIT_S = 30
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -301,12 +302,20 @@ def run(args) -> int:
                     return 2
                 time.sleep(0.1)
             start = time.perf_counter()
-            player = subprocess.run([sys.executable, "-m", "clidd_ros.tools.bag_cli", "play",
-                                     str(args.bag), "--topics", args.topic, "--rate",
-                                     str(args.rate), "--wait-for-subscribers", "30",
-                                     "--start-delay", "2"], stdout=subprocess.DEVNULL)
-            if player.returncode == 0:
-                played = frames_in_bag
+            # Bounded (a player that never exits must not hang the demo): the subscriber wait,
+            # the start delay, 2 s per frame at the replay speed factor, and a margin.
+            play_timeout = PLAY_WAIT_S + 2 + frames_in_bag * 2.0 / max(args.rate, 1e-3) + 60
+            try:
+                player = subprocess.run([sys.executable, "-m", "clidd_ros.tools.bag_cli", "play",
+                                         str(args.bag), "--topics", args.topic, "--rate",
+                                         str(args.rate), "--wait-for-subscribers",
+                                         str(PLAY_WAIT_S), "--start-delay", "2"],
+                                        stdout=subprocess.DEVNULL, timeout=play_timeout)
+                if player.returncode == 0:
+                    played = frames_in_bag
+            except subprocess.TimeoutExpired:  # counted from what the monitor saw instead
+                print(f"clidd-demo: the bag player did not finish in {play_timeout:.0f} s; "
+                      "stopped it", file=sys.stderr)
             while time.monotonic() - monitor.last_output < IDLE_AFTER_PLAY:
                 time.sleep(0.1)
         except KeyboardInterrupt:
