@@ -18,8 +18,10 @@ $(STAMP): requirements/dev.txt constraints.txt setup.py
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# The suite starts many node processes side by side on as few as two cores: a short OpenMP
+# spin lets them share the cores (clidd_ros/runtime.py, the soak figures in the README).
 test: $(STAMP)
-	$(PY) -m pytest $(PYTEST_ARGS)
+	GOMP_SPINCOUNT=$${GOMP_SPINCOUNT:-100} $(PY) -m pytest $(PYTEST_ARGS)
 
 demo: $(STAMP)
 	$(PY) -m clidd_ros.tools.demo

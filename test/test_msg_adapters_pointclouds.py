@@ -224,8 +224,11 @@ def test_features_cdr_is_the_serialized_pointcloud(seed, count, dimension, encod
     cdr = ma.features_to_cdr(*inputs, header, "E128", encoding)
     msg = ma.features_to_pointcloud2(*inputs, header, "E128", encoding)
     assert isinstance(cdr, bytes)
-    assert rclpy_serialization.deserialize_message(cdr, rclpy_msgs.PointCloud2) == msg
-    assert_same_cloud(TYPESTORE.deserialize_cdr(cdr, CLOUD_TYPE), msg)
+    # What rclpy itself sends for msg (its strings end at a NUL, as ROS strings do).
+    sent = rclpy_serialization.deserialize_message(
+        rclpy_serialization.serialize_message(msg), rclpy_msgs.PointCloud2)
+    assert rclpy_serialization.deserialize_message(cdr, rclpy_msgs.PointCloud2) == sent
+    assert_same_cloud(TYPESTORE.deserialize_cdr(cdr, CLOUD_TYPE), sent)
     assert len(cdr) == len(rclpy_serialization.serialize_message(msg))
 
 
