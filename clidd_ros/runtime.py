@@ -54,7 +54,7 @@ def configure_openmp() -> str:
     if "torch" in sys.modules:
         return f"OpenMP settings as torch loaded them (GOMP_SPINCOUNT={_spin_count()})"
     os.environ.setdefault("GOMP_SPINCOUNT", SPIN_COUNT)
-    return f"OpenMP: GOMP_SPINCOUNT={_spin_count()}"
+    return openmp_setting()
 
 
 def openmp_setting() -> str:
