@@ -340,8 +340,16 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
               Parameter("qos_reliability", value=reliability), Parameter("qos_depth", value=depth))
     features = ros.collect(PointCloud2, "features", 200)
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
-    pub = ros.publisher(Image, "image", 200 if reliability == "reliable"
-                        else qos_profile_sensor_data)
+    qos = 200 if reliability == "reliable" else qos_profile_sensor_data
+    # A second reader of the images in this process marks when the newest one has come out of
+    # DDS: a reliable burst of 100 can take seconds to deliver (fragment retransmissions on a
+    # loaded machine), which is transport time, not a queue in the node.
+    image_arrivals: dict[int, float] = {}
+    ros.probe.create_subscription(
+        Image, "image", lambda msg: image_arrivals.setdefault(msg.header.stamp.sec,
+                                                              time.perf_counter()), qos)
+    pub = ros.publisher(Image, "image", qos)
+    assert wait_until(lambda: pub.get_subscription_count() == 2), "the image reader never matched"
     ros.wait_for_publisher("features")
     image = scene(240, 320)
     publish_until(pub, image_msg(image, "mono8", sec=0), features)
@@ -357,7 +365,8 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     published = time.perf_counter() - start
     assert wait_until(lambda: pointcloud2_to_features(features[-1]).stamp[0] == 100), \
         "the newest image was never processed"
-    newest_latency = time.perf_counter() - start - published
+    done = time.perf_counter()
+    newest_latency = done - start - published
     values = wait_for_diagnostics(
         diagnostics, "extractor",
         lambda v: int(v.get("processed", 0)) == len(features)
@@ -369,11 +378,20 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     assert int(values["dropped"]) + int(values["lost_in_transport"]) == 100 - processed
     if reliability == "reliable":
         assert int(values["lost_in_transport"]) == 0 and int(values["dropped"]) > 0
-    # Newest-only: the last image waits at most for the frame in progress, never for a queue.
-    assert newest_latency < 3 * single + 1.0, (newest_latency, single)
-    assert float(values["latency_p99_ms"]) < (3 * single + 1.0) * 1e3
+    # Newest-only: once out of DDS, the last image waits at most for the frame in progress and
+    # its own, never for a queue. Frames are timed as the node timed them during the burst: the
+    # callbacks draining a reliable burst share the GIL with the extractor and slow it down.
+    if reliability == "reliable":
+        assert 100 in image_arrivals, "the probe's reliable reader never got the newest image"
+    # A best-effort probe may lose the newest image that the node got: then count from publishing.
+    after_delivery = done - image_arrivals.get(100, start + published)
+    frame = max(single, float(values["extract_p99_ms"]) / 1e3)
+    assert after_delivery < 3 * frame + 0.5, (after_delivery, newest_latency, frame)
+    # The node's own received -> published latency says the same of every frame.
+    assert float(values["latency_p99_ms"]) < (3 * frame + 0.5) * 1e3
     print(f"burst: single {single * 1e3:.0f} ms, published 100 in {published * 1e3:.0f} ms, "
-          f"newest after {newest_latency * 1e3:.0f} ms, {values}")
+          f"newest after {newest_latency * 1e3:.0f} ms ({after_delivery * 1e3:.0f} ms after "
+          f"delivery), {values}")
 
 
 # ------------------------------------------------------------------------- matcher
