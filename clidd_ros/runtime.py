@@ -18,6 +18,13 @@ faults again. With the settings below the maps are reused from the heap: on the 
 development VM the extractor node's A48 time at 640x480 fell by about a fifth (README,
 Benchmarks). Memory then stays mapped at the peak working set of one frame instead of
 being returned between frames.
+
+The GIL: a node's executor thread takes images while its worker thread runs the network,
+which drops the GIL inside each torch op and takes it back between ops. When the executor
+drains a burst (a deep reliable queue, a bag replayed fast) it keeps the GIL until Python's
+switch interval (5 ms) forces it off, so every op of the frame in progress can wait up to 5 ms.
+Measured with test_nodes.py's reliable burst of 100 images (2-core VM, three interleaved runs):
+5 ms: Extractor p99 60-1350 ms during the burst; 0.5 ms: 56-99 ms.
 """
 from __future__ import annotations
 
@@ -31,6 +38,7 @@ TRIM_THRESHOLD_BYTES = 256 << 20
 DISABLE_ENV = "CLIDD_MALLOC_TUNING"  # "0" keeps glibc's defaults
 
 SPIN_COUNT = "10000"
+GIL_SWITCH_INTERVAL_S = 0.0005
 _M_TRIM_THRESHOLD = -1  # from glibc's <malloc.h>
 _M_MMAP_THRESHOLD = -3
 
@@ -46,6 +54,16 @@ def tune_allocator() -> str:
     if _applied is None:
         _applied = _apply()
     return _applied
+
+
+def shorten_gil_switch_interval() -> str:
+    """Let the worker thread take the GIL back sooner (see the module docstring)."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    return gil_setting()
+
+
+def gil_setting() -> str:
+    return f"GIL switch interval {sys.getswitchinterval() * 1e3:g} ms"
 
 
 def configure_openmp() -> str:

@@ -180,6 +180,9 @@ def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
     assert int(values["processed"]) < 300
     assert rss[2] - rss[0] < 20 * 1024, f"RSS grew: {rss} KiB"
     assert node.stop(signal.SIGTERM) == 0, node.output()
+    # The process-wide settings that keep a burst cheap are applied and said (clidd_ros.runtime).
+    assert "glibc malloc: mmap threshold" in node.output()
+    assert "GIL switch interval 0.5 ms" in node.output()
 
 
 def test_extractor_and_matcher_processes_chain(ros, spawn):

@@ -1,4 +1,4 @@
-"""clidd_ros.runtime: the process-wide allocator setting of nodes and tools."""
+"""clidd_ros.runtime: the process-wide allocator, OpenMP and GIL settings of nodes and tools."""
 from __future__ import annotations
 
 import platform
@@ -85,3 +85,12 @@ def test_openmp_spin_count_of_the_user_wins_and_torch_first_is_reported():
     out = _python("import torch\nfrom clidd_ros.runtime import configure_openmp\n"
                   "print(configure_openmp())")
     assert out.startswith("OpenMP settings as torch loaded them"), out
+
+
+def test_node_processes_shorten_the_gil_switch_interval():
+    """What run_node applies: the worker thread gets the GIL back within 0.5 ms."""
+    out = _python("import sys\n"
+                  "from clidd_ros.runtime import shorten_gil_switch_interval\n"
+                  "before = sys.getswitchinterval()\n"
+                  "print(before, shorten_gil_switch_interval(), sys.getswitchinterval())")
+    assert out == "0.005 GIL switch interval 0.5 ms 0.0005", out

@@ -388,9 +388,10 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-    from ..runtime import tune_allocator
+    from ..runtime import shorten_gil_switch_interval, tune_allocator
 
     allocator = tune_allocator()  # before the network's first allocations
+    gil = shorten_gil_switch_interval()
     rclpy.init(args=args)  # the default context: SIGINT/SIGTERM handlers shut it down
     context = rclpy.get_default_context()
     node = None
@@ -400,7 +401,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         except (StartupError, ValueError, ParameterException) as exc:
             print(f"{prog}: cannot start: {exc}", file=sys.stderr)
             return 2
-        node.get_logger().info(allocator)
+        node.get_logger().info(f"{allocator}; {gil}")
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
         # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
         # `clidd-bench node`). A parameter change that loads weights holds the

@@ -53,9 +53,10 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "unavailable", False):
         print(f"clidd-bench {args.command}: not implemented yet", file=sys.stderr)
         return 2
-    from ..runtime import tune_allocator
+    from ..runtime import shorten_gil_switch_interval, tune_allocator
 
     tune_allocator()  # as the nodes do, so that timings match what they run (machine lines)
+    shorten_gil_switch_interval()
     return int(_module(args.command).run(args) or 0)
 
 

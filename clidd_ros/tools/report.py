@@ -27,7 +27,7 @@ def machine_lines() -> list[str]:
     import cv2
     import torch
 
-    from ..runtime import allocator_setting, openmp_setting
+    from ..runtime import allocator_setting, gil_setting, openmp_setting
 
     lines = [f"CPU: {cpu_model()}, {os.cpu_count()} logical cores, torch threads "
              f"{torch.get_num_threads()}"]
@@ -38,7 +38,7 @@ def machine_lines() -> list[str]:
         lines.append(f"GPU: {torch.cuda.get_device_name(0)}")
     lines.append(f"Python {platform.python_version()}, torch {torch.__version__}, "
                  f"OpenCV {cv2.__version__}, {platform.system()} {platform.release()}")
-    lines.append(f"allocator: {allocator_setting()}; {openmp_setting()}")
+    lines.append(f"allocator: {allocator_setting()}; {openmp_setting()}; {gil_setting()}")
     return lines
 
 
