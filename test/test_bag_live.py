@@ -132,7 +132,9 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     missing = [stamps.index(s) for s in stamps if s not in received]
     print(f"live replay at rate 1.0: features for {share:.0%} of the frames (missing "
           f"{missing}); the extractor alone runs at {offline_fps:.1f} frames/s here")
-    assert received.keys() <= reference.keys() and share >= 0.5
+    # How many frames a loaded CPU keeps up with is the bar at the end; first: what arrived
+    # is what the offline run computed for the same frames.
+    assert received and received.keys() <= reference.keys(), sorted(received)
     for stamp, features in received.items():
         np.testing.assert_allclose(features.keypoints, reference[stamp].keypoints, atol=1e-3)
         np.testing.assert_allclose(features.descriptors, reference[stamp].descriptors,
