@@ -394,6 +394,41 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
           f"delivery), {values}")
 
 
+def test_debug_image_drawn_only_when_enabled_or_subscribed(ros, monkeypatch):
+    """features/debug_image costs nothing while nobody listens and publish_debug_image is
+    false; a subscriber gets the input drawn over in bgr8 with the image's header."""
+    from clidd_ros.nodes import extractor_node
+
+    drawn = []
+    draw = extractor_node.draw_keypoints
+    monkeypatch.setattr(extractor_node, "draw_keypoints",
+                        lambda image, keypoints: drawn.append(len(keypoints)) or draw(image,
+                                                                                      keypoints))
+    node = extractor(ros, Parameter("max_keypoints", value=100))
+    features = ros.collect(PointCloud2, "features")
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    gray = scene(240, 320)
+    publish_until(pub, image_msg(gray, "mono8", sec=1), features)
+    assert drawn == []
+    assert ros.set_parameters(node.get_name(),
+                              [Parameter("publish_debug_image", value=True)]).successful
+    publish_until(pub, image_msg(gray, "mono8", sec=2), features)
+    assert drawn and drawn[-1] == len(pointcloud2_to_features(features[-1]).keypoints)
+    assert ros.set_parameters(node.get_name(),
+                              [Parameter("publish_debug_image", value=False)]).successful
+    debug = ros.collect(Image, "features/debug_image")
+    writer = next(p for p in node.publishers if p.topic_name == "/features/debug_image")
+    assert wait_until(lambda: writer.get_subscription_count() > 0)
+    publish_until(pub, image_msg(gray, "mono8", sec=3, frame_id="cam_debug"), debug)
+    msg = debug[-1]
+    assert (msg.encoding, msg.height, msg.width) == ("bgr8", 240, 320)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == \
+        (3, 500, "cam_debug")
+    canvas = np.frombuffer(bytes(msg.data), np.uint8).reshape(240, 320, 3)
+    assert (canvas != cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)).any(), "nothing was drawn"
+
+
 # ------------------------------------------------------------------------- matcher
 
 def refuse_pairs(left, right, diagnostics: list, frame0, frame1, refusals: int = 3):
@@ -426,6 +461,52 @@ def test_matcher_sequential_shifted_crop(ros):
     np.testing.assert_allclose(decoded.keypoints0 - decoded.keypoints1,
                                np.tile([7.0, -4.0], (len(decoded.confidence), 1)), atol=1e-4)
     np.testing.assert_array_equal(kp0[decoded.indices0], decoded.keypoints0)
+
+
+def test_matcher_debug_image_side_by_side_from_the_images(ros):
+    """publish_debug_image: the matcher subscribes to `image`, pairs each features message
+    with the image of its stamp and publishes both side by side; a pair whose image never
+    came is counted, not drawn."""
+    matcher(ros, Parameter("publish_debug_image", value=True),
+            Parameter("diagnostics_period", value=0.2))
+    debug = ros.collect(Image, "matches/debug_image")
+    matches = ros.collect(PointCloud2, "matches")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    features_pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
+    image_pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
+    left, right = scene(200, 260, seed=1), scene(180, 300, seed=2)
+    publish_until(features_pub, features_msg(kp0, d0, "A48", sec=1), matches)  # no images yet
+    count = len(matches)
+    features_pub.publish(features_msg(kp1, d1, "A48", sec=2))
+    assert wait_until(lambda: len(matches) > count)
+    values = wait_for_diagnostics(diagnostics, "matcher",
+                                  lambda v: int(v.get("debug_without_images", 0)) >= 1)
+    assert debug == [] and int(values["matched"]) >= 1
+
+    images = [image_msg(image, "mono8", sec=sec) for image, sec in ((left, 10), (right, 11))]
+    for msg in images:
+        msg.header.stamp.nanosec = 0  # the stamps of features_msg
+
+    def newest_pair_drawn() -> bool:  # the images, then the features with their stamps
+        for msg in images:  # paced like a camera: the sensor-data reader keeps the last one
+            image_pub.publish(msg)
+            time.sleep(0.1)
+        features_pub.publish(features_msg(kp0, d0, "A48", sec=10))
+        time.sleep(0.2)  # not faster than it matches: the worker would keep only the newest
+        features_pub.publish(features_msg(kp1, d1, "A48", sec=11))
+        return wait_until(lambda: any(m.header.stamp.sec == 11 for m in debug), 1.0)
+
+    assert wait_until(newest_pair_drawn, TIMEOUT, period=0.0), "no debug image of frames 10, 11"
+    msg = next(m for m in debug if m.header.stamp.sec == 11)
+    assert (msg.encoding, msg.height, msg.width) == ("bgr8", 200, 560)
+    canvas = np.frombuffer(bytes(msg.data), np.uint8).reshape(200, 560, 3)
+    assert (canvas[:200, :260] != cv2.cvtColor(left, cv2.COLOR_GRAY2BGR)).any(), \
+        "no match lines drawn"
+    # Frame 0's image on the left, frame 1's on the right: where no line crosses them, their
+    # pixels are there unchanged (two unrelated textures agree on ~1 % of the pixels).
+    assert (canvas[:200, :260] == cv2.cvtColor(left, cv2.COLOR_GRAY2BGR)).mean() > 0.2
+    assert (canvas[:180, 260:] == cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)).mean() > 0.2
 
 
 def test_matcher_pair_refuses_mismatched_dimensions(ros, capfd):

@@ -96,7 +96,8 @@ def _node_class():
             except ValueError as exc:
                 raise StartupError(str(exc)) from exc
             self.health = Health(self.get_logger(), ("received", "matched", "malformed",
-                                                     "incompatible", "unpaired"),
+                                                     "incompatible", "unpaired",
+                                                     "debug_without_images"),
                                  warn_on=("malformed", "incompatible"))
             self._pairs = SequentialPairs()
             self._sync = ApproximateSync(values["slop"], values["sync_queue_size"])
@@ -172,7 +173,9 @@ def _node_class():
             images = [self._find_image(side, frame.header) for side, frame in
                       zip(sides, (result.frame0, result.frame1), strict=True)]
             if any(image is None for image in images):
-                return  # the images of these frames have not arrived (or are gone)
+                # The images of these frames have not arrived, are gone or did not convert.
+                self.health.counters.add("debug_without_images")
+                return
             canvas = draw_matches(images[0], images[1], result.frame0.keypoints[result.idx0],
                                   result.frame1.keypoints[result.idx1])
             self._debug_pub.publish(numpy_to_image(canvas, "bgr8", result.frame1.header))
