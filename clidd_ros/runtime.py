@@ -63,6 +63,7 @@ def shorten_gil_switch_interval() -> str:
 
 
 def gil_setting() -> str:
+    """For logs and benchmark reports: this process's switch interval."""
     return f"GIL switch interval {sys.getswitchinterval() * 1e3:g} ms"
 
 
