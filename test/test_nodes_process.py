@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -236,7 +237,9 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert "summary" in done.stdout and "frames in 6" in done.stdout
     assert str(out.resolve()) in done.stdout
-    assert "frame   1:" in done.stdout and "keypoints" in done.stdout
+    # A live line per frame that came out (the first may be dropped while discovery settles:
+    # the summary counts it).
+    assert re.search(r"^frame +\d+: +\d+ keypoints", done.stdout, re.MULTILINE), done.stdout
     assert (out / "features_matches" / "metadata.yaml").is_file()
     from clidd_ros.bagio import BagReader
 
