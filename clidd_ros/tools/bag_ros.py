@@ -142,6 +142,7 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
         with BagWriter(output, overwrite=overwrite,
                        custom_data={"recorded_live": ",".join(topics)}) as bag:
             last = [None]
+            subscriptions = []
             for topic in topics:
                 connection = bag.add_topic(topic, types[topic])
                 best_effort = types[topic] in SENSOR_TYPES or any(
@@ -152,8 +153,9 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
                     bag.write(connection, time.time_ns(), raw)
                     last[0] = time.monotonic()
 
-                node.create_subscription(message_class(types[topic]), topic, write,
-                                         _qos(best_effort, 100), raw=True)
+                subscriptions.append(node.create_subscription(
+                    message_class(types[topic]), topic, write, _qos(best_effort, 100), raw=True))
+            _wait_until_matched(node, rclpy, subscriptions, discovery_timeout, stop)
             log("recording " + ", ".join(f"{t} ({types[t]})" for t in topics))
             sys.stdout.flush()
             started = time.monotonic()
@@ -168,6 +170,17 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             return dict(bag.counts)
     finally:
         rclpy.try_shutdown()
+
+
+def _wait_until_matched(node, rclpy, subscriptions, timeout: float, stop) -> None:
+    """Until every subscription is matched with each publisher the graph shows on its topic
+    (or ``timeout``): "recording" then means that what they publish next is recorded, not only
+    that the topics were seen (a reader that discovery has announced but the writer has not
+    matched yet misses what is published meanwhile)."""
+    deadline = time.monotonic() + timeout
+    while not stop() and time.monotonic() < deadline and any(
+            s.get_publisher_count() < node.count_publishers(s.topic_name) for s in subscriptions):
+        rclpy.spin_once(node, timeout_sec=0.05)
 
 
 def _discover(node, rclpy, topics: list[str], timeout: float, stop) -> dict[str, str]:
