@@ -37,6 +37,7 @@ from test_nodes import (  # noqa: E402
     scene,
     wait_for_diagnostics,
     wait_until,
+    wait_until_matched,
 )
 
 from msg_adapters import pointcloud2_to_features  # noqa: E402
@@ -207,7 +208,6 @@ def test_a_signal_during_a_live_recording_keeps_a_valid_bag_of_everything(ros, t
     the signal ends the recording with exit 128 + signal and a closed bag holding every
     features message published before it."""
     node = extractor(ros, Parameter("max_keypoints", value=64))
-    features_writer = next(p for p in node.publishers if p.topic_name == "/features")
     features = ros.collect(PointCloud2, "features", 50)
     pub = ros.publisher(Image, "image", qos_profile_sensor_data)
     ros.wait_for_publisher("features")
@@ -219,10 +219,7 @@ def test_a_signal_during_a_live_recording_keeps_a_valid_bag_of_everything(ros, t
             env=dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1"), cwd=REPO)
     try:
         assert wait_until(lambda: "recording" in log.read_text(), 60), log.read_text()
-        # Matched by the node's writer, not only seen in the graph: a reader that discovery
-        # has announced but the writer has not matched yet misses what is published meanwhile.
-        assert wait_until(lambda: features_writer.get_subscription_count() >= 2), \
-            "the recorder never subscribed"
+        wait_until_matched(node, "/features", 2, "the recorder")
         publish_until(pub, image_msg(scene(), "mono8", sec=1), features)
         for sec in range(2, 6):
             count = len(features)

@@ -161,6 +161,15 @@ def publish_until(publisher, msg, received: list, period: float = 0.5) -> None:
         wait_until(lambda: len(received) > count, period)
 
 
+def wait_until_matched(node, topic: str, readers: int, what: str) -> None:
+    """Until ``node``'s writer on ``topic`` is matched with ``readers`` readers: matched, not
+    only seen in the graph, since a reader that discovery has announced but the writer has not
+    matched yet misses what is published meanwhile."""
+    writer = next(p for p in node.publishers if p.topic_name == topic)
+    assert wait_until(lambda: writer.get_subscription_count() >= readers), \
+        f"{what} never subscribed to {topic}"
+
+
 def next_features(received: list, count_before: int):
     assert wait_until(lambda: len(received) > count_before), "no features message arrived"
     return pointcloud2_to_features(received[-1])
@@ -342,8 +351,8 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
     qos = 200 if reliability == "reliable" else qos_profile_sensor_data
     # A second reader of the images in this process marks when the newest one has come out of
-    # DDS: a reliable burst of 100 can take seconds to deliver (fragment retransmissions on a
-    # loaded machine), which is transport time, not a queue in the node.
+    # DDS: a reliable burst of 100 can take seconds to deliver (retransmissions, most likely, on
+    # a loaded machine), which is transport time, not a queue in the node.
     image_arrivals: dict[int, float] = {}
     ros.probe.create_subscription(
         Image, "image", lambda msg: image_arrivals.setdefault(msg.header.stamp.sec,
@@ -418,8 +427,7 @@ def test_debug_image_drawn_only_when_enabled_or_subscribed(ros, monkeypatch):
     assert ros.set_parameters(node.get_name(),
                               [Parameter("publish_debug_image", value=False)]).successful
     debug = ros.collect(Image, "features/debug_image")
-    writer = next(p for p in node.publishers if p.topic_name == "/features/debug_image")
-    assert wait_until(lambda: writer.get_subscription_count() > 0)
+    wait_until_matched(node, "/features/debug_image", 1, "the probe")
     publish_until(pub, image_msg(gray, "mono8", sec=3, frame_id="cam_debug"), debug)
     msg = debug[-1]
     assert (msg.encoding, msg.height, msg.width) == ("bgr8", 240, 320)
