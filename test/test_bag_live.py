@@ -168,8 +168,10 @@ def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain
     try:
         player = subprocess.run(
             [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", *topics, "--rate", "2",
-             "--start-delay", "3"], env=env, cwd=REPO, capture_output=True, text=True,
-            timeout=120)
+             # the recorder starts beside the player: wait for its image reader, then give
+             # its pose reader (made at the same time) the start delay
+             "--wait-for-subscribers", "60", "--start-delay", "3"],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert player.returncode == 0, player.stderr
         recorder.wait(timeout=60)
     finally:
