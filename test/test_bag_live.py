@@ -110,9 +110,17 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
         processes.append(start([BIN / "clidd-matcher", *ros_params(MATCHER)], env,
                                tmp_path / "matcher.log"))
         wait_for_text(tmp_path / "recorder.log", "recording", recorder, 120)
+        # The recorder's readers have the writers; the writers must have the readers too
+        # (DDS matches each end on its own: a CI run lost frames 0-17 of /features to that).
+        wait_for_text(tmp_path / "extractor.log", "/features: matched with 2 subscribers",
+                      processes[1], 60)
+        wait_for_text(tmp_path / "matcher.log", "/matches: matched with 1 subscriber",
+                      processes[2], 60)
         player = subprocess.run(
             [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono, "--remap",
-             f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", "1.0"],
+             f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", "1.0",
+             # the player's writer has the extractor's reader; the delay is for the other end
+             "--start-delay", "3"],
             env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert player.returncode == 0, player.stderr
         assert "/image 20" in player.stdout
@@ -153,7 +161,9 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
         pytest.skip(f"the >= 95 % bar needs a CPU that keeps up: {offline_fps:.1f} "
                     f"frames/s < 1.5 x {RATE_HZ:.0f} Hz here (received {share:.0%}; the "
                     "features and matches that arrived agree with the offline run)")
-    assert share >= 0.95, (missing, (tmp_path / "extractor.log").read_text()[-2000:])
+    logs = "\n".join((tmp_path / f"{name}.log").read_text()[-1500:]
+                     for name in ("extractor", "matcher", "recorder"))
+    assert share >= 0.95, f"missing frames {missing}; the logs:\n{logs}"
 
 
 def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain_id):

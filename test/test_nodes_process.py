@@ -209,6 +209,18 @@ def test_extractor_and_matcher_processes_chain(ros, spawn):
     wait_for_diagnostics(diagnostics, "matcher", lambda v: int(v.get("matched", 0)) >= 1)
     assert extractor.proc.poll() is None and matcher.proc.poll() is None
     assert matcher.stop() == 0 and extractor.stop() == 0
+    # Each end of each connection is logged, and the counts once more at exit.
+    assert "/image: matched with 1 publisher" in extractor.output()
+    assert re.search(r"/features: matched with [12] subscribers?\n", extractor.output())
+    assert "/features: matched with 1 publisher" in matcher.output()
+    assert "/matches: matched with 1 subscriber" in matcher.output()
+    summary = re.search(r"clidd-extractor: stopped; counted received (\d+), processed (\d+), "
+                        r"lost_in_transport \d+, malformed (\d+)", extractor.output())
+    assert summary, extractor.output()
+    received, processed, malformed = map(int, summary.groups())
+    assert malformed == 1 and received >= processed + malformed >= 3
+    assert re.search(r"clidd-matcher: stopped; counted received \d+, matched [1-9]",
+                     matcher.output()), matcher.output()
 
 
 def test_matcher_process_warns_once_on_mismatched_dimensions(ros, spawn):

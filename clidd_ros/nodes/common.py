@@ -131,6 +131,27 @@ def qos_profile(depth: int, reliability: str):
                      else ReliabilityPolicy.BEST_EFFORT))
 
 
+def logged_matches(node, topic: str, publisher: bool):
+    """Event callbacks that log each change in how many peers ``topic`` is matched with.
+
+    DDS matches the two ends of a topic separately: a recorder whose reader already has our
+    writer may not be known to the writer yet, and what we publish meanwhile never reaches it.
+    These lines, not the graph, say when a peer is connected in both directions.
+    """
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    name = node.resolve_topic_name(topic)
+    peer = "subscriber" if publisher else "publisher"
+
+    def matched(status) -> None:
+        if not status.current_count_change:
+            return  # DDS also reports changes of the all-time total alone
+        count = status.current_count
+        node.get_logger().info(f"{name}: matched with {count} {peer}{'' if count == 1 else 's'}")
+
+    return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(matched=matched)
+
+
 QOS_PARAMS = (
     Param("qos_depth", 1, "Subscription history depth (keep last N). The default 1 with "
           "best_effort is ROS's sensor-data QoS.", int_range=(1, 1000), read_only=True),
@@ -420,6 +441,10 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
     finally:
         if node is not None:
             node.close()
+            # stderr, not the node's logger: a signal has already shut rclpy (and /rosout) down
+            counts = node.health.counters.snapshot()
+            print(f"{prog}: stopped; counted " + ", ".join(
+                f"{name} {value}" for name, value in counts.items()), file=sys.stderr)
             node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)

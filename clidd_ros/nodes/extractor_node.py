@@ -39,6 +39,7 @@ from .common import (
     StartupError,
     check_params,
     declare_params,
+    logged_matches,
     qos_profile,
     run_node,
     usage,
@@ -132,14 +133,18 @@ def _node_class():
             self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
             self._own_ms = LatencyWindow()  # latency minus that: this node's own cost
 
-            self._features_pub = self.create_publisher(PointCloud2, "features", 10)
+            self._features_pub = self.create_publisher(
+                PointCloud2, "features", 10,
+                event_callbacks=logged_matches(self, "features", publisher=True))
             self._debug_pub = self.create_publisher(Image, "features/debug_image", 1)
             compressed = values["transport"] == "compressed"
+            image_topic = "image/compressed" if compressed else "image"
             self._subscription = self.create_subscription(
                 CompressedImage if compressed else Image,
-                "image/compressed" if compressed else "image", self._on_image,
+                image_topic, self._on_image,
                 qos_profile(values["qos_depth"], values["qos_reliability"]),
-                callback_group=MutuallyExclusiveCallbackGroup())
+                callback_group=MutuallyExclusiveCallbackGroup(),
+                event_callbacks=logged_matches(self, image_topic, publisher=False))
             self.diagnostics = Diagnostics(
                 self, "extractor", lambda: str(self.pipeline.extractor.device),
                 self._diagnostic_values, values["diagnostics_period"], rate_key="processed")

@@ -34,6 +34,7 @@ from .common import (
     StartupError,
     check_params,
     declare_params,
+    logged_matches,
     qos_profile,
     run_node,
     usage,
@@ -103,7 +104,9 @@ def _node_class():
             self._sync = ApproximateSync(values["slop"], values["sync_queue_size"])
             self._sync_lock = threading.Lock()
 
-            self._matches_pub = self.create_publisher(PointCloud2, "matches", 10)
+            self._matches_pub = self.create_publisher(
+                PointCloud2, "matches", 10,
+                event_callbacks=logged_matches(self, "matches", publisher=True))
             self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
                                        name="clidd-matcher")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
@@ -113,7 +116,8 @@ def _node_class():
             self._subscriptions_kept = [
                 self.create_subscription(PointCloud2, f"features{side}",
                                          self._features_callback(index), qos,
-                                         callback_group=group)
+                                         callback_group=group, event_callbacks=logged_matches(
+                                             self, f"features{side}", publisher=False))
                 for index, side in enumerate(sides)]
             self._images: dict[int, deque] = {}
             self._debug_pub = None

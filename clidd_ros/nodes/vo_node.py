@@ -29,6 +29,7 @@ from .common import (
     StartupError,
     check_params,
     declare_params,
+    logged_matches,
     qos_profile,
     run_node,
     usage,
@@ -116,8 +117,10 @@ def _node_class():
                                                      "gaps"), warn_on=("failures", "gaps"))
             self._last_step = None
 
-            self._odom_pub = self.create_publisher(Odometry, "odom", 10)
-            self._pose_pub = self.create_publisher(PoseStamped, "pose", 10)
+            self._odom_pub = self.create_publisher(
+                Odometry, "odom", 10, event_callbacks=logged_matches(self, "odom", True))
+            self._pose_pub = self.create_publisher(
+                PoseStamped, "pose", 10, event_callbacks=logged_matches(self, "pose", True))
             self._tf_cls = tf_message_class() if values["publish_tf"] else None
             self._tf_pub = None
             if self._tf_cls is not None:
@@ -127,7 +130,8 @@ def _node_class():
                                        "(odom and pose are published)")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
             self._subscriptions_kept = [
-                self.create_subscription(PointCloud2, "matches", self._on_matches, qos),
+                self.create_subscription(PointCloud2, "matches", self._on_matches, qos,
+                                         event_callbacks=logged_matches(self, "matches", False)),
                 self.create_subscription(CameraInfo, "camera_info",
                                          self.tracker.set_camera_info,
                                          qos_profile(1, "best_effort")),

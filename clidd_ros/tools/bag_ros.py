@@ -105,9 +105,21 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
                 _play_once(reader, connections, publishers, rate, counts, stop)
                 if not loop:
                     break
+            _let_last_messages_leave(publishers.values())
             return counts
         finally:
             rclpy.try_shutdown()
+
+
+def _let_last_messages_leave(publishers, timeout: float = 2.0, linger: float = 0.3) -> None:
+    """Before the process ends: reliable writers until their readers acknowledged everything
+    (at most ``timeout``), then ``linger`` seconds for best-effort ones. Without it the last
+    image of a replay was sometimes never delivered (Fast DDS may still be sending it)."""
+    from rclpy.duration import Duration
+
+    for publisher in publishers:
+        publisher.wait_for_all_acked(Duration(seconds=timeout))
+    time.sleep(linger)
 
 
 def _play_once(reader, connections, publishers, rate, counts, stop) -> None:
@@ -174,9 +186,9 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
 
 def _wait_until_matched(node, rclpy, subscriptions, timeout: float, stop) -> None:
     """Until every subscription is matched with each publisher the graph shows on its topic
-    (or ``timeout``): "recording" then means that what they publish next is recorded, not only
-    that the topics were seen (a reader that discovery has announced but the writer has not
-    matched yet misses what is published meanwhile)."""
+    (or ``timeout``). That is our end of each match; the writer makes its own, usually at the
+    same moment but under load up to seconds later, and what it publishes before that is not
+    sent to us (clidd nodes log "<topic>: matched with N subscribers" when theirs is made)."""
     deadline = time.monotonic() + timeout
     while not stop() and time.monotonic() < deadline and any(
             s.get_publisher_count() < node.count_publishers(s.topic_name) for s in subscriptions):
