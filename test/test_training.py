@@ -6,6 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from clidd_ros.model.weights import WeightsError
 from clidd_ros.training.data import HomographyRanges, make_pair, random_homography, warp_points
 from clidd_ros.training.losses import (
     dual_softmax_loss,
@@ -98,6 +99,30 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     cfg.iterations = 70
     train(cfg, resume=True)
     assert len(np.genfromtxt(out / "log.csv", delimiter=",", names=True)) == 70
+    # --init: a new run (fresh log and lr schedule) from the exported weights starts where
+    # the first run ended, not where a random network starts.
+    tuned = TrainConfig(variant="A48", cache=str(cache), out=str(tmp_path / "tuned"),
+                        iterations=5, batch_size=2, lr=1e-4, threads=1)
+    train(tuned, init=exported)
+    tuned_log = np.genfromtxt(tmp_path / "tuned" / "log.csv", delimiter=",", names=True)
+    assert len(tuned_log) == 5 and tuned_log["lr"][0] == pytest.approx(1e-4)
+    assert tuned_log["us"][0] < log["us"][:5].mean()
+    with pytest.raises(WeightsError, match="does not fit N64"):
+        train(TrainConfig(variant="N64", cache=str(cache), out=str(tmp_path / "wrong"),
+                          iterations=1, batch_size=2, threads=1), init=exported)
+
+
+def test_train_cli_refuses_init_with_resume_and_missing_init(tmp_path, capsys):
+    from clidd_ros.tools.train_cli import main
+
+    base = ["--variant", "A48", "--images", str(tmp_path), "--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*base, "--init", str(tmp_path / "none.pt")])
+    assert exit_info.value.code == 2 and "--init: no such file" in capsys.readouterr().err
+    (tmp_path / "w.pt").write_bytes(b"")
+    with pytest.raises(SystemExit):
+        main([*base, "--init", str(tmp_path / "w.pt"), "--resume"])
+    assert "give one of them" in capsys.readouterr().err
 
 
 def test_teacher_loads_and_detects(shared_dir):

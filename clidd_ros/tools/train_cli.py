@@ -33,12 +33,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
+    parser.add_argument("--init", type=Path, default=None,
+                        help="start from these weights (an exported or shipped VARIANT.pt) "
+                             "with a new lr schedule: fine-tuning, usually with a lower --lr")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.init is not None and args.resume:
+        parser.error("--init starts a new run and --resume continues one: give one of them")
+    if args.init is not None and not args.init.is_file():
+        parser.error(f"--init: no such file: {args.init}")
     try:
+        from ..model.weights import WeightsError
         from ..training.teacher import build_cache
         from ..training.trainer import TrainConfig, train
     except ImportError as exc:
@@ -55,7 +64,11 @@ def main(argv: list[str] | None = None) -> int:
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
                       threads=args.threads, seed=args.seed)
-    exported = train(cfg, resume=args.resume)
+    try:
+        exported = train(cfg, resume=args.resume, init=args.init)
+    except WeightsError as exc:
+        print(f"clidd-train: {exc}", file=sys.stderr)
+        return 2
     print(f"weights written to {exported}")
     return 0
 

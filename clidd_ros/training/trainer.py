@@ -14,6 +14,7 @@ import torch
 from tqdm import tqdm
 
 from ..model import build_model, get_config
+from ..model.weights import load_into, read_state_dict
 from .data import HomographyRanges, make_pair
 from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
 from .teacher import TeacherCache
@@ -118,8 +119,11 @@ def _lr_at(cfg: TrainConfig, progress: float) -> float:
     return cfg.lr * 0.5 ** min(int(progress * cfg.epochs), cfg.epochs - 1)
 
 
-def train(cfg: TrainConfig, resume: bool = False) -> Path:
-    """Train ``cfg.variant``; returns the path of the exported weights (``OUT/VARIANT.pt``)."""
+def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> Path:
+    """Train ``cfg.variant``; returns the path of the exported weights (``OUT/VARIANT.pt``).
+
+    ``init``: weights to start a new run from (the optimizer and lr schedule start afresh).
+    """
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -135,8 +139,11 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_iter, elapsed_before = int(state["iteration"]), float(state["elapsed_s"])
-    elif log_path.exists():
-        log_path.unlink()
+    else:
+        if init is not None:
+            load_into(model, read_state_dict(init), str(init))
+        if log_path.exists():
+            log_path.unlink()
     rng = np.random.default_rng(cfg.seed + start_iter)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
     new_log = not log_path.exists()
