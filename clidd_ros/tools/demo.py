@@ -223,6 +223,13 @@ class Monitor:
         self.rclpy.shutdown(context=self.context)
 
 
+def writers_matched(out: Path) -> bool:
+    """The nodes' own logs say their writers reach the matcher and this monitor: DDS matches
+    each end on its own, and what a writer publishes before its end is made is not sent."""
+    return (f"{FEATURES}: matched with 2 subscribers" in (out / "extractor.log").read_text()
+            and f"{MATCHES}: matched with 1 subscriber" in (out / "matcher.log").read_text())
+
+
 def start_node(module: str, ros_args: list[str], log: Path) -> subprocess.Popen:
     handle = open(log, "w")
     return subprocess.Popen([sys.executable, "-m", f"clidd_ros.nodes.{module}", "--ros-args",
@@ -294,7 +301,7 @@ def run(args) -> int:
         monitor = Monitor(args.topic, bag, ground_truth)
         try:
             deadline = time.monotonic() + READY_TIMEOUT
-            while not monitor.ready(args.topic):
+            while not (monitor.ready(args.topic) and writers_matched(out)):
                 failed = [p for p in nodes if p.poll() is not None]
                 if failed or time.monotonic() > deadline:
                     print(f"clidd-demo: the nodes did not come up; see {out}/extractor.log and "
