@@ -1,12 +1,14 @@
 """Training losses against their definitions, the pair generator, and a short real run."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 
-from clidd_ros.model.weights import WeightsError
+from clidd_ros.model.weights import WeightsError, sha256_of
 from clidd_ros.training.data import HomographyRanges, make_pair, random_homography, warp_points
 from clidd_ros.training.losses import (
     dual_softmax_loss,
@@ -107,6 +109,8 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     tuned_log = np.genfromtxt(tmp_path / "tuned" / "log.csv", delimiter=",", names=True)
     assert len(tuned_log) == 5 and tuned_log["lr"][0] == pytest.approx(1e-4)
     assert tuned_log["us"][0] < log["us"][:5].mean()
+    summary = json.loads((tmp_path / "tuned" / "summary.json").read_text())
+    assert summary["init"] == {"path": str(exported), "sha256": sha256_of(exported)}
     with pytest.raises(WeightsError, match="does not fit N64"):
         train(TrainConfig(variant="N64", cache=str(cache), out=str(tmp_path / "wrong"),
                           iterations=1, batch_size=2, threads=1), init=exported)
@@ -135,3 +139,36 @@ def test_teacher_loads_and_detects(shared_dir):
     assert 0 < len(kps) <= 256 and desc.shape == (len(kps), 128)
     assert (kps >= 0).all() and (kps[:, 0] <= image.shape[1] - 1).all()
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-4)
+
+
+def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp_path,
+                                                                            monkeypatch):
+    from clidd_ros.model import weights
+    from clidd_ros.tools import ship_weights
+
+    shipped = tmp_path / "weights"
+    shipped.mkdir()
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", shipped)
+    monkeypatch.setattr(ship_weights, "WEIGHTS_DIR", shipped)
+    monkeypatch.setattr(ship_weights, "MANIFEST", shipped / "manifest.json")
+    run = tmp_path / "runs" / "A48"
+    run.mkdir(parents=True)
+    exported = run / "A48.pt"
+    exported.write_bytes(b"weights of the fine-tuned run")
+    start_hash = "ab" * 32
+    (shipped / "manifest.json").write_text(json.dumps({"variants": {"A48": {
+        "sha256": start_hash, "iterations": 11709, "wall_time_s": 3000.1}}}))
+    (run / "summary.json").write_text(json.dumps({
+        "iterations": 500, "wall_time_s": 60.0, "machine": "x86_64 1 threads",
+        "final_losses": {"loss": 1.0}, "config": {"variant": "A48"},
+        "init": {"path": "runs/init/A48.pt", "sha256": start_hash}}))
+    metrics = tmp_path / "results.json"
+    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "MHA@3": 97.0},
+                                   {"method": "CLIDD-A48 subpixel", "MHA@3": 1.0}]))
+    assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
+    entry = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
+    assert (shipped / "A48.pt").read_bytes() == exported.read_bytes()
+    assert entry["sha256"] == sha256_of(exported) and entry["iterations"] == 500
+    assert entry["metrics"] == {"MHA@3": 97.0}
+    assert entry["fine_tuned_from"] == {"sha256": start_hash, "iterations": 11709,
+                                        "wall_time_s": 3000.1}

@@ -63,6 +63,13 @@ def main(argv: list[str] | None = None) -> int:
             "training_config": summary["config"],
             "training_data": TRAIN_DATA,
         }
+        if "init" in summary:  # fine-tuned: keep what the starting weights had cost
+            start = manifest["variants"].get(variant, {})
+            same = start.get("sha256") == summary["init"]["sha256"]
+            entry["fine_tuned_from"] = {
+                "sha256": summary["init"]["sha256"],
+                **({k: start[k] for k in ("iterations", "wall_time_s", "fine_tuned_from")
+                    if k in start} if same else {"path": summary["init"]["path"]})}
         if variant in metrics:
             entry["metrics"] = metrics[variant]
             entry["metrics_protocol"] = args.eval_protocol

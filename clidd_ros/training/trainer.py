@@ -14,7 +14,7 @@ import torch
 from tqdm import tqdm
 
 from ..model import build_model, get_config
-from ..model.weights import load_into, read_state_dict
+from ..model.weights import load_into, read_state_dict, sha256_of
 from .data import HomographyRanges, make_pair
 from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
 from .teacher import TeacherCache
@@ -142,6 +142,11 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     else:
         if init is not None:
             load_into(model, read_state_dict(init), str(init))
+            # kept beside the checkpoint, so a resumed run still says where it began
+            (out / "init.json").write_text(json.dumps(
+                {"path": str(init), "sha256": sha256_of(Path(init))}, indent=2))
+        elif (out / "init.json").exists():
+            (out / "init.json").unlink()
         if log_path.exists():
             log_path.unlink()
     rng = np.random.default_rng(cfg.seed + start_iter)
@@ -190,6 +195,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
                "machine": f"{platform.machine()} {platform.processor() or ''} "
                           f"{torch.get_num_threads()} threads".strip(),
                "final_losses": last, "config": asdict(cfg)}
+    if (out / "init.json").is_file():
+        summary["init"] = json.loads((out / "init.json").read_text())
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_losses(log_path, out / "loss_curve.png", cfg.variant)
     return exported
