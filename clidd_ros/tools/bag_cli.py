@@ -136,9 +136,12 @@ def _add_play(sub) -> None:
     p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
                    help="publish topic FROM as TO (repeatable)")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
-                   help="wait up to SECONDS until every image topic has a subscriber")
+                   help="wait up to SECONDS until every image topic has a subscriber "
+                        "(matched with our writer)")
     p.add_argument("--start-delay", type=float, default=0.5,
-                   help="seconds between creating the publishers and the first message")
+                   help="seconds between that and the first message (default 0.5): the "
+                        "subscriber makes its own end of the match, under load seconds "
+                        "later, and misses what comes before; raise it for short bags")
 
 
 def _add_info(sub) -> None:
