@@ -172,3 +172,9 @@ def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp
     assert entry["metrics"] == {"MHA@3": 97.0}
     assert entry["fine_tuned_from"] == {"sha256": start_hash, "iterations": 11709,
                                         "wall_time_s": 3000.1}
+    # Shipped again with fresh metrics: the same file, so the same origin.
+    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "MHA@3": 98.0}]))
+    assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
+    again = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
+    assert again["metrics"] == {"MHA@3": 98.0}
+    assert again["fine_tuned_from"] == entry["fine_tuned_from"]

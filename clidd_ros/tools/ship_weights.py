@@ -63,19 +63,22 @@ def main(argv: list[str] | None = None) -> int:
             "training_config": summary["config"],
             "training_data": TRAIN_DATA,
         }
-        if "init" in summary:  # fine-tuned: keep what the starting weights had cost
-            start = manifest["variants"].get(variant, {})
-            same = start.get("sha256") == summary["init"]["sha256"]
+        previous = manifest["variants"].get(variant, {})
+        if "init" in summary and previous.get("sha256") == entry["sha256"] and \
+                "fine_tuned_from" in previous:  # the same file shipped again (with metrics)
+            entry["fine_tuned_from"] = previous["fine_tuned_from"]
+        elif "init" in summary:  # fine-tuned: keep what the starting weights had cost
+            same = previous.get("sha256") == summary["init"]["sha256"]
             entry["fine_tuned_from"] = {
                 "sha256": summary["init"]["sha256"],
-                **({k: start[k] for k in ("iterations", "wall_time_s", "fine_tuned_from")
-                    if k in start} if same else {"path": summary["init"]["path"]})}
+                **({k: previous[k] for k in ("iterations", "wall_time_s", "fine_tuned_from")
+                    if k in previous} if same else {"path": summary["init"]["path"]})}
         if variant in metrics:
             entry["metrics"] = metrics[variant]
             entry["metrics_protocol"] = args.eval_protocol
-        elif "metrics" in manifest["variants"].get(variant, {}):
-            entry["metrics"] = manifest["variants"][variant]["metrics"]
-            entry["metrics_protocol"] = manifest["variants"][variant].get("metrics_protocol")
+        elif "metrics" in previous:
+            entry["metrics"] = previous["metrics"]
+            entry["metrics_protocol"] = previous.get("metrics_protocol")
         manifest["variants"][variant] = entry
         print(f"shipped {variant}: {entry['sha256'][:12]} ({summary['iterations']} iterations)")
     manifest["variants"] = {v: manifest["variants"][v] for v in VARIANTS
