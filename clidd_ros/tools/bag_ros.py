@@ -105,7 +105,8 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
                 _play_once(reader, connections, publishers, rate, counts, stop)
                 if not loop:
                     break
-            _let_last_messages_leave(publishers.values())
+            if not stop():  # Ctrl-C: exit at once
+                _let_last_messages_leave(publishers.values())
             return counts
         finally:
             rclpy.try_shutdown()
