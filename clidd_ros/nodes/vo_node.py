@@ -118,9 +118,10 @@ def _node_class():
             self._last_step = None
 
             self._odom_pub = self.create_publisher(
-                Odometry, "odom", 10, event_callbacks=logged_matches(self, "odom", True))
+                Odometry, "odom", 10, event_callbacks=logged_matches(self, "odom", publisher=True))
             self._pose_pub = self.create_publisher(
-                PoseStamped, "pose", 10, event_callbacks=logged_matches(self, "pose", True))
+                PoseStamped, "pose", 10,
+                event_callbacks=logged_matches(self, "pose", publisher=True))
             self._tf_cls = tf_message_class() if values["publish_tf"] else None
             self._tf_pub = None
             if self._tf_cls is not None:
@@ -130,8 +131,9 @@ def _node_class():
                                        "(odom and pose are published)")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
             self._subscriptions_kept = [
-                self.create_subscription(PointCloud2, "matches", self._on_matches, qos,
-                                         event_callbacks=logged_matches(self, "matches", False)),
+                self.create_subscription(
+                    PointCloud2, "matches", self._on_matches, qos,
+                    event_callbacks=logged_matches(self, "matches", publisher=False)),
                 self.create_subscription(CameraInfo, "camera_info",
                                          self.tracker.set_camera_info,
                                          qos_profile(1, "best_effort")),

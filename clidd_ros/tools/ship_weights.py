@@ -30,6 +30,17 @@ def _metrics_by_variant(paths: list[Path]) -> dict[str, dict]:
     return found
 
 
+def _origin(init: dict, previous: dict, sha256: str) -> dict:
+    """What a fine-tuned file started from, with what those weights had cost when they are
+    the entry it replaces."""
+    if previous.get("sha256") == sha256 and "fine_tuned_from" in previous:
+        return previous["fine_tuned_from"]  # the same file shipped again (with metrics)
+    if previous.get("sha256") == init["sha256"]:
+        return {"sha256": init["sha256"], **{k: previous[k] for k in (
+            "iterations", "wall_time_s", "fine_tuned_from") if k in previous}}
+    return {"sha256": init["sha256"], "path": init["path"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="ship_weights", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -64,15 +75,8 @@ def main(argv: list[str] | None = None) -> int:
             "training_data": TRAIN_DATA,
         }
         previous = manifest["variants"].get(variant, {})
-        if "init" in summary and previous.get("sha256") == entry["sha256"] and \
-                "fine_tuned_from" in previous:  # the same file shipped again (with metrics)
-            entry["fine_tuned_from"] = previous["fine_tuned_from"]
-        elif "init" in summary:  # fine-tuned: keep what the starting weights had cost
-            same = previous.get("sha256") == summary["init"]["sha256"]
-            entry["fine_tuned_from"] = {
-                "sha256": summary["init"]["sha256"],
-                **({k: previous[k] for k in ("iterations", "wall_time_s", "fine_tuned_from")
-                    if k in previous} if same else {"path": summary["init"]["path"]})}
+        if "init" in summary:
+            entry["fine_tuned_from"] = _origin(summary["init"], previous, entry["sha256"])
         if variant in metrics:
             entry["metrics"] = metrics[variant]
             entry["metrics_protocol"] = args.eval_protocol
