@@ -15,12 +15,14 @@ Clock = Callable[[], float]  # seconds, monotonic
 
 def time_calls(call: Callable[[], object], max_runs: int, *, deadline: float | None = None,
                clock: Clock = time.perf_counter, min_runs: int = 1,
-               on_result: Callable[[object], None] | None = None) -> list[float]:
+               on_result: Callable[[object], None] | None = None,
+               stop: Callable[[list[float]], bool] | None = None) -> list[float]:
     """Latencies (ms) of up to ``max_runs`` calls of ``call`` after one untimed warm-up call.
 
     With a ``deadline`` (in ``clock`` seconds) a call is not started when the previous one
     (the warm-up for the first) says it would end past the deadline, except that ``min_runs``
-    calls are always made. ``on_result`` receives each timed call's return value.
+    calls are always made. ``on_result`` receives each timed call's return value; ``stop``
+    gets the latencies so far after each call and ends the timing when it returns True.
     """
     start = clock()
     call()
@@ -36,6 +38,8 @@ def time_calls(call: Callable[[], object], max_runs: int, *, deadline: float | N
         latencies.append(estimate * 1e3)
         if on_result is not None:
             on_result(result)
+        if stop is not None and stop(latencies):
+            break
     return latencies
 
 

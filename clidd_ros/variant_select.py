@@ -3,18 +3,24 @@
 ROS-free. ``select_variant`` times candidate variants on the actual device, backend and image
 size (random weights: speed does not depend on their values), at most ``time_limit_s``
 (default 10 s) in all, and caches the timings per machine/device/backend/size in a user
-cache file, so a restart does not time again. Candidates are timed from the least to the
-most accurate (which is also the paper's speed order); timing stops at the first variant
-whose p90 latency misses the budget, since every more accurate one is slower, and a variant
-is not started when its warm-up and one call (extrapolated from the previous variant by the
-paper's GFLOPs ratio) would end past the time limit.
+cache file, so a restart does not time again.
+
+Nothing assumes an order of speeds: every candidate is timed (cheapest by the paper's GFLOPs
+first, only so that the time limit cuts the slow ones), and the choice is made from the
+speed/accuracy Pareto front of what was timed. Timing a variant stops as soon as
+``MISSES_TO_STOP`` of its calls exceeded the budget: its p90 over at most
+``RUNS_PER_VARIANT`` calls can then no longer meet it, so a slow variant costs a warm-up and
+two calls. A variant is not started when its warm-up and one call (extrapolated from the
+previous variant by the paper's GFLOPs ratio) would end past the time limit.
 
 The choice: the most accurate timed variant whose p90 meets the budget; when none does, the
 fastest timed one, with ``met=False`` and a reason saying so.
 
-Accuracy order: MHA@3 from the shipped manifest (``clidd_ros/weights/manifest.json``, key
-"variants" -> {V: {"metrics": {"MHA@3": ...}}}) when every candidate has it, otherwise the
-paper's order (``PAPER_ORDER``).
+Accuracy order: the relative-pose AUC@10 on real image pairs from the shipped manifest
+(``clidd_ros/weights/manifest.json``, "variants" -> {V: {"real_metrics": {"pose":
+{"AUC@10": ...}}}}, measured by ``clidd-eval pose``) when every candidate has it, otherwise
+the paper's order (``PAPER_ORDER``). The synthetic-homography MHA@3 is not used: it
+saturates at 100 for most variants and cannot rank them.
 """
 from __future__ import annotations
 
@@ -32,10 +38,12 @@ from .model.config import PAPER_GFLOPS, VARIANTS
 from .timing import Clock, percentile, time_calls
 
 PAPER_ORDER = ("A48", "N64", "T64", "S64", "M64", "L64", "G128", "E128", "U128")
-ACCURACY_METRIC = "MHA@3"
+ACCURACY_METRIC = ("real_metrics", "pose", "AUC@10")
+ACCURACY_SOURCE = "manifest real pose AUC@10"
 CACHE_ENV = "CLIDD_VARIANT_CACHE"
 DEFAULT_TIME_LIMIT_S = 10.0
 RUNS_PER_VARIANT = 10
+MISSES_TO_STOP = 2  # of <= 11 calls: p90 then lies between two calls over the budget
 CACHE_VERSION = 1
 
 Runner = Callable[[], object]  # one extraction of the timing image
@@ -60,7 +68,7 @@ class Decision:
     reason: str
     table: list[VariantTiming]
     order: list[str]  # candidates, least to most accurate
-    order_source: str  # "manifest MHA@3" or "paper"
+    order_source: str  # ACCURACY_SOURCE or "paper"
     key: str  # cache key: machine, device, backend, size, keypoints
     elapsed_s: float
     untimed: list[str] = field(default_factory=list)  # candidates left out, with why
@@ -100,11 +108,17 @@ def accuracy_order(candidates: Sequence[str], manifest: dict | None = None
         from .model.weights import load_manifest
         manifest = load_manifest()
     entries = manifest.get("variants", {})
-    scores = {v: entries.get(v, {}).get("metrics", {}).get(ACCURACY_METRIC) for v in candidates}
+    scores = {v: _metric(entries.get(v, {}), ACCURACY_METRIC) for v in candidates}
     if candidates and all(isinstance(s, (int, float)) for s in scores.values()):
         return sorted(candidates, key=lambda v: (scores[v], PAPER_ORDER.index(v))), \
-            f"manifest {ACCURACY_METRIC}"
+            ACCURACY_SOURCE
     return sorted(candidates, key=PAPER_ORDER.index), "paper"
+
+
+def _metric(entry: dict, path: Sequence[str]):
+    for key in path:
+        entry = entry.get(key) if isinstance(entry, dict) else None
+    return entry
 
 
 def default_candidates(manifest: dict | None = None) -> list[str]:
@@ -131,6 +145,17 @@ def choose(table: Sequence[VariantTiming], order: Sequence[str], budget: float
     return fastest.variant, False, (f"budget NOT met: no variant has p90 <= {budget:.1f} ms; "
                                     f"took the fastest, {fastest.variant} "
                                     f"(p90 {fastest.p90_ms:.1f} ms)")
+
+
+def _usable(entry: dict | None, budget: float) -> bool:
+    """A cached timing decides only with all its runs, or when it already misses the budget
+    (a row cut short by misses or the time limit is timed again for a larger budget)."""
+    return entry is not None and (entry["runs"] >= RUNS_PER_VARIANT or entry["p90_ms"] > budget)
+
+
+def _misses_budget(budget: float) -> Callable[[list[float]], bool]:
+    """Stop rule for timing: enough calls over the budget that p90 cannot meet it."""
+    return lambda latencies: sum(t > budget for t in latencies) >= MISSES_TO_STOP
 
 
 def cache_file() -> Path:
@@ -273,24 +298,20 @@ def select_variant(
     table: list[VariantTiming] = []
     untimed: list[str] = []
     measured_any = False
-    for i, variant in enumerate(order):
-        if variant in cached:
+    for variant in sorted(order, key=lambda v: (PAPER_GFLOPS[v], PAPER_ORDER.index(v))):
+        if _usable(cached.get(variant), budget):
             row = VariantTiming(variant, **cached[variant], cached=True)
         elif table and clock() + 2 * _call_estimate_s(table[-1], variant) > deadline:
             untimed.append(f"{variant}: not timed (time limit {time_limit_s:g} s)")
             continue
         else:
             latencies = time_calls(make_runner(variant), RUNS_PER_VARIANT, deadline=deadline,
-                                   clock=clock)
+                                   clock=clock, stop=_misses_budget(budget))
             row = VariantTiming(variant, percentile(latencies, 50), percentile(latencies, 90),
                                 len(latencies))
             cached[variant] = {"p50_ms": row.p50_ms, "p90_ms": row.p90_ms, "runs": row.runs}
             measured_any = True
         table.append(row)
-        if row.p90_ms > budget:
-            untimed += [f"{v}: not timed (slower than {variant}, which already misses the "
-                        "budget)" for v in order[i + 1:]]
-            break
     variant, met, reason = choose(table, order, budget)
     if use_cache and measured_any:
         cache = {"version": CACHE_VERSION, "entries": {**cache.get("entries", {}), key: cached}}

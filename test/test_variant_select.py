@@ -54,12 +54,42 @@ def test_budget_between_two_variants_picks_the_slower_one_within_budget(tmp_path
     decision = select(machine, tmp_path, latency_budget_ms=35.0)
     assert decision.variant == "T64"  # 30 ms <= 35 ms < 40 ms (S64)
     assert decision.met
-    assert [row.variant for row in decision.table] == ["A48", "N64", "T64", "S64"]
+    assert [row.variant for row in decision.table] == list(PAPER_ORDER)
     assert decision.table[2].p90_ms == pytest.approx(30.0)
-    # S64 already misses the budget: the slower ones are never built or timed.
-    assert "M64" not in machine.calls and "U128" not in machine.calls
-    assert any(note.startswith("M64: not timed") for note in decision.untimed)
+    # a variant over the budget stops after a warm-up and two calls (its p90 cannot meet it)
+    assert {v: machine.calls[v] for v in PAPER_ORDER[3:]} == {v: 3 for v in PAPER_ORDER[3:]}
+    assert machine.calls["T64"] == 1 + variant_select.RUNS_PER_VARIANT
     assert decision.order_source == "paper"
+
+
+def test_no_order_of_speeds_is_assumed(tmp_path):
+    """Accuracy order A48 < S64 < N64 < T64 < M64 ..., and S64 slower than N64 and T64: with a
+    budget between them the most accurate variant that fits (T64) wins, not A48."""
+    accuracy = {"A48": 70.0, "S64": 73.9, "N64": 74.0, "T64": 76.4, "M64": 76.5, "L64": 77.0,
+                "G128": 77.5, "E128": 78.0, "U128": 79.0}
+    synthetic = {"A48": 96.8, "S64": 98.4}  # MHA@3, 100.0 for the others: saturated
+    manifest = {"variants": {v: {"real_metrics": {"pose": {"AUC@10": a}},
+                                 "metrics": {"MHA@3": synthetic.get(v, 100.0)}}
+                             for v, a in accuracy.items()}}
+    seconds = {"A48": 0.010, "N64": 0.012, "T64": 0.014, "S64": 0.020, "M64": 0.030,
+               "L64": 0.040, "G128": 0.080, "E128": 0.100, "U128": 0.200}
+    machine = FakeMachine(seconds)
+    decision = select_variant(make_runner=machine.make_runner, clock=machine.clock, key=KEY,
+                              manifest=manifest, cache_path=tmp_path / "t.json",
+                              latency_budget_ms=16.0)
+    assert decision.order_source == "manifest real pose AUC@10"
+    assert decision.order[:4] == ["A48", "S64", "N64", "T64"]
+    assert (decision.variant, decision.met) == ("T64", True), decision.table_lines()
+
+
+def test_a_cached_row_cut_short_is_timed_again_for_a_larger_budget(tmp_path):
+    machine = FakeMachine(linear_latencies())
+    select(machine, tmp_path, latency_budget_ms=35.0)  # S64 .. U128 stop after two calls
+    again = FakeMachine(linear_latencies())
+    decision = select(again, tmp_path, latency_budget_ms=55.0)
+    assert again.calls.get("A48") is None  # complete rows come from the cache
+    assert again.calls["M64"] == 1 + variant_select.RUNS_PER_VARIANT
+    assert decision.variant == "M64"
 
 
 def test_target_fps_sets_the_budget(tmp_path):
@@ -144,11 +174,13 @@ def test_first_variant_is_always_timed_even_past_the_limit(tmp_path):
 
 
 def test_manifest_accuracy_order_when_every_candidate_has_it():
-    manifest = {"variants": {"A48": {"metrics": {"MHA@3": 60.0}},
-                             "N64": {"metrics": {"MHA@3": 55.0}},
-                             "T64": {"metrics": {"MHA@3": 70.0}}}}
+    def pose(auc):
+        return {"real_metrics": {"pose": {"AUC@10": auc}}, "metrics": {"MHA@3": 100.0}}
+
+    manifest = {"variants": {"A48": pose(60.0), "N64": pose(55.0), "T64": pose(70.0),
+                             "S64": {"metrics": {"MHA@3": 100.0}}}}
     order, source = accuracy_order(["T64", "A48", "N64"], manifest)
-    assert order == ["N64", "A48", "T64"] and source == "manifest MHA@3"
+    assert order == ["N64", "A48", "T64"] and source == "manifest real pose AUC@10"
     order, source = accuracy_order(["T64", "A48", "N64", "S64"], manifest)
     assert order == ["A48", "N64", "T64", "S64"] and source == "paper"
 

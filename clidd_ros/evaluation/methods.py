@@ -17,14 +17,19 @@ from ..matching import match
 SHARED_TEACHERS = Path(__file__).resolve().parents[2].parent / "shared/weights/teacher"
 
 
+MATCHERS = ("mnn", "dual_softmax")
+
+
 @dataclass
 class Method:
     name: str
     detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
     binary: bool = False  # Hamming-distance descriptors (ORB)
+    matcher: str = "mnn"  # for float descriptors; binary ones are always matched by MNN
 
     def match(self, desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Mutual nearest neighbours (the evaluation protocol for every row)."""
+        """Mutual nearest neighbours (the default protocol) or dual-softmax (the paper's
+        matcher, temperature 20, threshold 0.01) on unit float descriptors."""
         if len(desc0) == 0 or len(desc1) == 0:
             return np.empty(0, np.int64), np.empty(0, np.int64)
         if self.binary:
@@ -32,7 +37,10 @@ class Method:
             found = matcher.match(desc0, desc1)
             return (np.array([m.queryIdx for m in found], np.int64),
                     np.array([m.trainIdx for m in found], np.int64))
-        idx0, idx1, _ = match(desc0, desc1, method="mnn", threshold=0.0)
+        if self.matcher == "dual_softmax":
+            idx0, idx1, _ = match(desc0, desc1, method="dual_softmax")
+        else:
+            idx0, idx1, _ = match(desc0, desc1, method="mnn", threshold=0.0)
         return idx0, idx1
 
 

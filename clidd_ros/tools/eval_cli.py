@@ -1,8 +1,17 @@
 """`clidd-eval`: accuracy of CLIDD variants side by side with ORB, SIFT and ALIKED.
 
-  clidd-eval --variant A48 [--weights FILE] --images DIR [--baselines ORB,SIFT,aliked-n32]
-      synthetic-homography evaluation (MHA@1/3/5, precision@3px, inliers)
+  clidd-eval pose --root ../shared/data/realval/pose [methods]
+      relative pose on real calibrated scenes: AUC@5/10/20 overall and per scene
+  clidd-eval homography --root ../shared/data/realval/homography [methods]
+      real planar pairs (1.*, 2.*, H.txt or HPatches sequences): MHA@1/3/5/10
+  clidd-eval --images DIR [methods]
+      synthetic homographies of single photos (MHA@1/3/5, precision@3px, inliers)
   clidd-eval vo ...   (visual-odometry front-end evaluation, see `clidd-eval vo --help`)
+
+methods: --variant V (repeatable, or 'all') [--weights FILE per variant] [--subpixel]
+         [--baselines ORB,SIFT,aliked-t16,aliked-n16,aliked-n32] [--matcher mnn|dual_softmax]
+
+Exit status: 0 done; 2 bad arguments or unreadable input.
 """
 from __future__ import annotations
 
@@ -10,43 +19,85 @@ import argparse
 import csv
 import json
 import sys
-import time
 from pathlib import Path
 
+from ..evaluation.methods import MATCHERS
 from ..model.config import VARIANTS
 
 BASELINES = ("ORB", "SIFT", "aliked-t16", "aliked-n16", "aliked-n32")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="clidd-eval", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_method_arguments(parser: argparse.ArgumentParser, keypoints: int) -> None:
     parser.add_argument("--variant", action="append", default=None,
                         help=f"CLIDD variant(s) to evaluate ({', '.join(VARIANTS)} or 'all'); "
                              "repeat the flag for several")
     parser.add_argument("--weights", action="append", default=None,
                         help="weights file(s), one per --variant (default: shipped)")
-    parser.add_argument("--images", required=True, type=Path, help="folder of photographs")
     parser.add_argument("--baselines", default="",
                         help=f"comma-separated rows among {', '.join(BASELINES)}")
     parser.add_argument("--subpixel", action="store_true",
                         help="add a row per CLIDD variant with sub-pixel keypoint refinement")
-    parser.add_argument("--max-keypoints", type=int, default=1024)
+    parser.add_argument("--max-keypoints", type=int, default=keypoints,
+                        help="keypoints per image (default: %(default)s)")
+    parser.add_argument("--matcher", choices=MATCHERS, default="mnn",
+                        help="matcher for float descriptors (ORB: always MNN on Hamming "
+                             "distances; default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: torch's choice); the FPS column is "
+                             "measured with it")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="write results.json, results.csv (and plots) here")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="clidd-eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--images", required=True, type=Path, help="folder of photographs")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, default=None, help="use only the first N images")
-    parser.add_argument("--out", type=Path, default=None, help="write results.csv/.json here")
+    _add_method_arguments(parser, 1024)
     return parser
 
 
-def _rows(args) -> list:
+def build_pose_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="clidd-eval pose", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Relative-pose AUC on real calibrated scenes (see "
+                    "clidd_ros/evaluation/pose.py for the protocol).")
+    parser.add_argument("--root", required=True, type=Path,
+                        help="a scene folder (images/, cameras.txt, pairs.txt) or a folder of them")
+    parser.add_argument("--threshold-px", type=float, default=1.0,
+                        help="essential-matrix RANSAC threshold in pixels (divided by the mean "
+                             "focal length; default: %(default)s)")
+    parser.add_argument("--plot", action="store_true",
+                        help="with --out: auc_vs_fps.png (AUC@10 against extraction FPS)")
+    _add_method_arguments(parser, 2048)
+    return parser
+
+
+def build_real_homography_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="clidd-eval homography", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="MHA@1/3/5/10 on real planar pairs: folders of 1.*, 2.*, H.txt "
+                    "(x2 ~ H x1) or HPatches sequences (1.ppm .. 6.ppm, H_1_k).")
+    parser.add_argument("--root", required=True, type=Path, help="folder of pair folders")
+    _add_method_arguments(parser, 2048)
+    return parser
+
+
+def methods_from_args(args) -> list:
     from ..evaluation.methods import aliked_method, clidd_method, opencv_method
 
     variants = args.variant or []
     if variants == ["all"]:
         variants = list(VARIANTS)
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise ValueError(f"unknown variant(s) {', '.join(unknown)}; choose among "
+                         f"{', '.join(VARIANTS)} or 'all'")
     weights = args.weights or [None] * len(variants)
     if len(weights) != len(variants):
-        raise SystemExit("give one --weights per --variant (or none)")
+        raise ValueError("give one --weights per --variant (or none)")
     methods = []
     for variant, path in zip(variants, weights):
         methods.append(clidd_method(variant, path, args.max_keypoints))
@@ -58,40 +109,144 @@ def _rows(args) -> list:
         elif name.lower() in BASELINES:
             methods.append(aliked_method(name.lower(), args.max_keypoints))
         else:
-            raise SystemExit(f"unknown baseline {name!r}; choose among {', '.join(BASELINES)}")
+            raise ValueError(f"unknown baseline {name!r}; choose among {', '.join(BASELINES)}")
+    if not methods:
+        raise ValueError("nothing to evaluate: give --variant and/or --baselines")
+    for method in methods:
+        method.matcher = args.matcher
     return methods
+
+
+def _set_threads(threads: int | None) -> None:
+    if threads:
+        import cv2
+        import torch
+
+        torch.set_num_threads(threads)
+        cv2.setNumThreads(threads)
+
+
+def write_results(out: Path | None, results: list[dict]) -> None:
+    """results.json (everything) and results.csv (the scalar columns) in ``out``."""
+    if out is None or not results:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(results, indent=2))
+    columns = [k for k, v in results[0].items() if not isinstance(v, (dict, list))]
+    with open(out / "results.csv", "w", newline="") as handle:
+        writer = csv.DictWriter(handle, columns, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(results)
 
 
 def run_homography(args) -> int:
     from ..evaluation.homography import evaluate_pairs, synthetic_pairs
 
+    _set_threads(args.threads)
     pairs = synthetic_pairs(args.images, seed=args.seed)[: args.limit]
-    methods = _rows(args)
-    if not methods:
-        print("nothing to evaluate: give --variant and/or --baselines", file=sys.stderr)
-        return 2
+    methods = methods_from_args(args)
     results = []
-    header = f"{'method':<28}{'MHA@1':>7}{'MHA@3':>7}{'MHA@5':>7}{'prec@3':>8}{'match':>7}" \
-             f"{'inl':>6}{'s/pair':>8}"
     print(f"{len(pairs)} synthetic pairs from {args.images} (seed {args.seed}), "
-          f"{args.max_keypoints} keypoints, MNN + USAC_MAGSAC")
-    print(header)
+          f"{args.max_keypoints} keypoints, {args.matcher} + USAC_MAGSAC")
+    print(f"{'method':<28}{'MHA@1':>7}{'MHA@3':>7}{'MHA@5':>7}{'prec@3':>8}{'match':>7}"
+          f"{'inl':>6}{'s/img':>8}")
     for method in methods:
-        start = time.perf_counter()
         row = {"method": method.name, **evaluate_pairs(method, pairs)}
-        row["seconds_per_pair"] = (time.perf_counter() - start) / max(len(pairs), 1)
         results.append(row)
         print(f"{row['method']:<28}{row['MHA@1']:>7.1f}{row['MHA@3']:>7.1f}{row['MHA@5']:>7.1f}"
               f"{row['precision@3']:>8.1f}{row['matches']:>7.0f}{row['inliers']:>6.0f}"
-              f"{row['seconds_per_pair']:>8.2f}", flush=True)
-    if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
-        (args.out / "results.json").write_text(json.dumps(results, indent=2))
-        with open(args.out / "results.csv", "w", newline="") as handle:
-            writer = csv.DictWriter(handle, list(results[0]))
-            writer.writeheader()
-            writer.writerows(results)
+              f"{row['seconds_per_image']:>8.3f}", flush=True)
+    write_results(args.out, results)
     return 0
+
+
+def run_real_homography(args) -> int:
+    from ..evaluation.homography import evaluate_pairs, real_pairs
+
+    _set_threads(args.threads)
+    pairs = real_pairs(args.root)
+    methods = methods_from_args(args)
+    thresholds = (1, 3, 5, 10)
+    print(f"{len(pairs)} real homography pairs from {args.root}, {args.max_keypoints} "
+          f"keypoints, {args.matcher} + USAC_MAGSAC (3 px); MHA@t = % of pairs with mean "
+          "corner error <= t px")
+    print(f"{'method':<28}" + "".join(f"{f'MHA@{t}':>8}" for t in thresholds)
+          + f"{'prec@3':>8}{'match':>7}{'inl':>6}{'s/img':>8}")
+    results = []
+    for method in methods:
+        row = {"method": method.name, "matcher": method.matcher,
+               **evaluate_pairs(method, pairs, thresholds)}
+        results.append(row)
+        print(f"{row['method']:<28}" + "".join(f"{row[f'MHA@{t}']:>8.1f}" for t in thresholds)
+              + f"{row['precision@3']:>8.1f}{row['matches']:>7.0f}{row['inliers']:>6.0f}"
+              f"{row['seconds_per_image']:>8.3f}", flush=True)
+    write_results(args.out, results)
+    return 0
+
+
+def run_pose(args) -> int:
+    from ..evaluation.pose import AUC_THRESHOLDS, evaluate_scenes, load_scenes, summarise
+
+    _set_threads(args.threads)
+    scenes = load_scenes(args.root)
+    methods = methods_from_args(args)
+    pairs = sum(len(s.pairs) for s in scenes)
+    print(f"{pairs} pose pairs in {len(scenes)} scenes under {args.root}, {args.max_keypoints} "
+          f"keypoints, {args.matcher}, essential matrix USAC_MAGSAC "
+          f"({args.threshold_px} px / focal), error = max(rotation, translation direction), "
+          "failure = 180 deg")
+    names = [s.name for s in scenes]
+    print(f"{'method':<28}" + "".join(f"{f'AUC@{t}':>8}" for t in AUC_THRESHOLDS)
+          + f"{'match':>7}{'inl':>6}{'FPS':>7}  AUC@10 per scene: " + " ".join(names))
+    results = []
+    for method in methods:
+        pair_results, seconds = evaluate_scenes(method, scenes, args.threshold_px)
+        summary = summarise(pair_results)
+        overall = summary["all"]
+        row = {"method": method.name, "matcher": method.matcher,
+               **{k: v for k, v in overall.items()},
+               "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
+               "scenes": {n: summary[n] for n in names},
+               "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),
+                                 "error_deg": r.error_deg, "matches": r.matches,
+                                 "inliers": r.inliers} for r in pair_results]}
+        results.append(row)
+        print(f"{row['method']:<28}" + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
+              + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
+              + " ".join(f"{summary[n]['AUC@10']:.1f}" for n in names), flush=True)
+    write_results(args.out, results)
+    if args.plot and args.out:
+        plot_auc_vs_fps(results, args.out / "auc_vs_fps.png",
+                        f"{pairs} real pose pairs, {args.max_keypoints} keypoints")
+    return 0
+
+
+def plot_auc_vs_fps(results: list[dict], path: Path, subtitle: str) -> None:
+    """AUC@10 against extraction FPS, one labelled point per method (log FPS axis)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for row in results:
+        clidd = row["method"].startswith("CLIDD")
+        ax.scatter(row["fps"], row["AUC@10"], marker="o" if clidd else "s",
+                   color="tab:red" if clidd else "tab:gray")
+        ax.annotate(row["method"].replace("CLIDD-", ""), (row["fps"], row["AUC@10"]),
+                    textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlabel("extraction FPS on this machine (log)")
+    ax.set_ylabel("relative pose AUC@10 (%)")
+    ax.set_title(f"Accuracy vs speed: {subtitle}", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+SUBCOMMANDS = {"pose": (build_pose_parser, run_pose),
+               "homography": (build_real_homography_parser, run_real_homography)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,9 +255,13 @@ def main(argv: list[str] | None = None) -> int:
         from .eval_vo import main as vo_main
 
         return vo_main(argv[1:])
-    args = build_parser().parse_args(argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        make_parser, run = SUBCOMMANDS[argv[0]]
+        args = make_parser().parse_args(argv[1:])
+    else:
+        args, run = build_parser().parse_args(argv), run_homography
     try:
-        return run_homography(args)
+        return run(args)
     except (FileNotFoundError, ValueError) as exc:
         print(f"clidd-eval: {exc}", file=sys.stderr)
         return 2

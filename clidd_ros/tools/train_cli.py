@@ -6,9 +6,20 @@ import sys
 from pathlib import Path
 
 from ..model.config import VARIANTS
+from ..training.data import HomographyRanges
 
 DEFAULT_TEACHER = (Path(__file__).resolve().parents[2].parent
                    / "shared/weights/teacher/aliked-n32.pth")
+
+
+def _scale_range(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO,HI (two numbers), got {text!r}") from None
+    if not 0 < low <= high:
+        raise argparse.ArgumentTypeError(f"need 0 < LO <= HI, got {text!r}")
+    return low, high
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,6 +41,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--keypoints", type=int, default=1024,
                         help="teacher keypoints used per crop (the paper: 1024)")
     parser.add_argument("--lr", type=float, default=2e-3)
+    parser.add_argument("--schedule", choices=("cosine", "step"), default="cosine",
+                        help="lr schedule: cosine decay to 1 %% of --lr, or the paper's halving "
+                             "per third of the budget (default: %(default)s)")
+    parser.add_argument("--warmup", type=int, default=100,
+                        help="iterations of linear lr warm-up (default: %(default)s)")
+    ranges = HomographyRanges()
+    parser.add_argument("--rotation", type=float, default=ranges.max_rotation_deg,
+                        help="max in-plane rotation of the training homographies, degrees "
+                             "(default: %(default)s)")
+    parser.add_argument("--scale", type=_scale_range, default=ranges.scale,
+                        help="LO,HI scale range of the training homographies, log-uniform "
+                             "(default: %(default)s)")
+    parser.add_argument("--perspective", type=float, default=ranges.max_perspective,
+                        help="max |h31|, |h32| of the training homographies, 1/px "
+                             "(default: %(default)s)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -63,7 +89,11 @@ def main(argv: list[str] | None = None) -> int:
     cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
-                      threads=args.threads, seed=args.seed)
+                      threads=args.threads, seed=args.seed, schedule=args.schedule,
+                      warmup_iterations=args.warmup,
+                      homography=HomographyRanges(max_rotation_deg=args.rotation,
+                                                  scale=args.scale,
+                                                  max_perspective=args.perspective))
     try:
         exported = train(cfg, resume=args.resume, init=args.init)
     except WeightsError as exc:

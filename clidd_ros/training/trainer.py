@@ -39,7 +39,10 @@ class TrainConfig:
     max_keypoints: int = 1024  # teacher keypoints per crop (the paper: 1024)
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    epochs: int = 3  # the paper: 3 epochs, lr halved after each
+    schedule: str = "cosine"  # "cosine" (to 1 % of lr) or "step" (the paper: lr halved per epoch)
+    epochs: int = 3  # "step": the paper's 3 epochs, lr halved after each
+    warmup_iterations: int = 100  # linear warm-up at the start of each schedule segment
+    restart_lr_factor: float = 0.25  # peak of a segment begun by extending a resumed run
     seed: int = 0
     checkpoint_every: int = 200
     threads: int = 2
@@ -115,8 +118,51 @@ def _sample_batch(cache: TeacherCache, cfg: TrainConfig, rng: np.random.Generato
     return batch
 
 
-def _lr_at(cfg: TrainConfig, progress: float) -> float:
-    return cfg.lr * 0.5 ** min(int(progress * cfg.epochs), cfg.epochs - 1)
+SCHEDULES = ("cosine", "step")
+
+
+@dataclass
+class LrSegment:
+    """One stretch of the lr schedule: from ``start_progress`` (fraction of the run's budget)
+    to the end of the budget, peaking at ``peak_lr``. A new run is one segment; resuming with a
+    larger budget begins a second one where the first stopped, so the lr never jumps back to
+    the initial value (which cost the longer A48 and S64 runs what they had learnt)."""
+
+    start_progress: float = 0.0
+    start_iteration: int = 0
+    peak_lr: float = 0.0
+
+
+def lr_at(cfg: TrainConfig, segment: LrSegment, progress: float, iteration: int) -> float:
+    local = (progress - segment.start_progress) / max(1.0 - segment.start_progress, 1e-9)
+    local = min(max(local, 0.0), 1.0)
+    if cfg.schedule == "step":
+        lr = segment.peak_lr * 0.5 ** min(int(local * cfg.epochs), cfg.epochs - 1)
+    else:
+        floor = 0.01 * segment.peak_lr
+        lr = floor + (segment.peak_lr - floor) * 0.5 * (1.0 + np.cos(np.pi * local))
+    warm = iteration - segment.start_iteration
+    if warm < cfg.warmup_iterations:
+        lr *= (warm + 1) / cfg.warmup_iterations
+    return float(lr)
+
+
+def _progress(cfg: TrainConfig, iteration: int, elapsed: float) -> float:
+    progress = iteration / cfg.iterations
+    if cfg.minutes:
+        progress = max(progress, elapsed / (60 * cfg.minutes))
+    return progress
+
+
+def resumed_segment(cfg: TrainConfig, state: dict) -> LrSegment:
+    """The schedule segment a resumed run continues: the saved one when the budget is the one
+    it was saved under, else a new segment from here at ``restart_lr_factor`` * lr."""
+    iteration, elapsed = int(state["iteration"]), float(state["elapsed_s"])
+    progress = _progress(cfg, iteration, elapsed)
+    saved = state.get("lr_segment")
+    if saved is not None and progress >= float(state.get("progress", 1.0)) - 1e-6:
+        return LrSegment(**saved)
+    return LrSegment(progress, iteration, cfg.lr * cfg.restart_lr_factor)
 
 
 def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> Path:
@@ -124,6 +170,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
 
     ``init``: weights to start a new run from (the optimizer and lr schedule start afresh).
     """
+    if cfg.schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {cfg.schedule!r}")
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -134,11 +182,13 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     cache = TeacherCache(cfg.cache)
     start_iter, elapsed_before = 0, 0.0
+    segment = LrSegment(peak_lr=cfg.lr)
     if resume and checkpoint_path.is_file():
         state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_iter, elapsed_before = int(state["iteration"]), float(state["elapsed_s"])
+        segment = resumed_segment(cfg, state)
     else:
         if init is not None:
             load_into(model, read_state_dict(init), str(init))
@@ -162,12 +212,10 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             writer.writeheader()
         while True:
             elapsed = time.time() - started
-            progress = iteration / cfg.iterations
-            if cfg.minutes:
-                progress = max(progress, elapsed / (60 * cfg.minutes))
+            progress = _progress(cfg, iteration, elapsed)
             if progress >= 1.0:
                 break
-            lr = _lr_at(cfg, progress)
+            lr = lr_at(cfg, segment, progress, iteration)
             for group in optimizer.param_groups:
                 group["lr"] = lr
             losses = training_step(model, _sample_batch(cache, cfg, rng), cfg.loss_weights)
@@ -185,9 +233,9 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             if iteration % cfg.checkpoint_every == 0:
                 log_file.flush()
                 _save_checkpoint(checkpoint_path, model, optimizer, iteration,
-                                 time.time() - started)
+                                 time.time() - started, cfg, segment)
     wall = time.time() - started
-    _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall)
+    _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall, cfg, segment)
     exported = out / f"{cfg.variant}.pt"
     torch.save({k: v.half() if v.is_floating_point() else v
                 for k, v in model.state_dict().items()}, exported)
@@ -202,10 +250,13 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     return exported
 
 
-def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float) -> None:
+def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float,
+                     cfg: TrainConfig, segment: LrSegment) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "iteration": iteration, "elapsed_s": elapsed}, tmp)
+                "iteration": iteration, "elapsed_s": elapsed,
+                "progress": _progress(cfg, iteration, elapsed), "lr_segment": asdict(segment)},
+               tmp)
     tmp.replace(path)
 
 
