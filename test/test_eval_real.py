@@ -87,7 +87,7 @@ def test_pose_eval_on_rendered_scenes(tmp_path, capsys):
     assert min(p["error_deg"] for p in wrong) > 20.0, wrong
     assert row["scenes"]["room"]["AUC@10"] > row["scenes"]["room_wrong"]["AUC@10"] + 20
     assert (out / "auc_vs_fps.png").stat().st_size > 1000
-    assert (out / "results.csv").read_text().startswith("method,matcher,AUC@5")
+    assert (out / "results.csv").read_text().startswith("method,matcher,weights_sha256,AUC@5")
 
 
 def test_pose_eval_names_a_malformed_cameras_file(tmp_path, capsys):

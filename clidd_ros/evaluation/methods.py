@@ -26,6 +26,7 @@ class Method:
     detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
     binary: bool = False  # Hamming-distance descriptors (ORB)
     matcher: str = "mnn"  # for float descriptors; binary ones are always matched by MNN
+    weights_sha256: str | None = None  # the CLIDD weights evaluated (results name them)
 
     def match(self, desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest neighbours (the default protocol) or dual-softmax (the paper's
@@ -46,9 +47,12 @@ class Method:
 
 def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs) -> Method:
     from ..extractor import Extractor
+    from ..model.weights import sha256_of, shipped_path
 
     extractor = Extractor(variant, weights=weights, device="cpu", max_keypoints=max_keypoints,
                           **kwargs)
+    source = shipped_path(extractor.variant) if weights is None else weights
+    sha256 = None if source == "random" else sha256_of(Path(source))
 
     def detect(rgb):
         features = extractor(rgb)
@@ -59,7 +63,7 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
         label += f" ({Path(str(weights)).name})"
     if kwargs.get("subpixel"):
         label += " subpixel"
-    return Method(label, detect)
+    return Method(label, detect, weights_sha256=sha256)
 
 
 def opencv_method(name: str, max_keypoints: int = 1024) -> Method:

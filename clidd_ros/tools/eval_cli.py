@@ -175,6 +175,7 @@ def run_real_homography(args) -> int:
     results = []
     for method in methods:
         row = {"method": method.name, "matcher": method.matcher,
+               "weights_sha256": method.weights_sha256,
                **evaluate_pairs(method, pairs, thresholds)}
         results.append(row)
         print(f"{row['method']:<28}" + "".join(f"{row[f'MHA@{t}']:>8.1f}" for t in thresholds)
@@ -204,7 +205,7 @@ def run_pose(args) -> int:
         summary = summarise(pair_results)
         overall = summary["all"]
         row = {"method": method.name, "matcher": method.matcher,
-               **{k: v for k, v in overall.items()},
+               "weights_sha256": method.weights_sha256, **overall,
                "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
                "scenes": {n: summary[n] for n in names},
                "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),

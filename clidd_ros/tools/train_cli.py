@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--init: no such file: {args.init}")
     try:
         from ..model.weights import WeightsError
-        from ..training.teacher import build_cache
+        from ..training.teacher import CacheMismatch, build_cache
         from ..training.trainer import TrainConfig, train
     except ImportError as exc:
         print(f"clidd-train needs the 'train' extra (kornia): {exc}", file=sys.stderr)
@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         build_cache(args.images, args.teacher, cache, args.crop_size, args.crops_per_image,
                     args.seed)
     cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
+                      images=str(args.images),
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
                       threads=args.threads, seed=args.seed, schedule=args.schedule,
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
                                                   max_perspective=args.perspective))
     try:
         exported = train(cfg, resume=args.resume, init=args.init)
-    except WeightsError as exc:
+    except (WeightsError, CacheMismatch) as exc:
         print(f"clidd-train: {exc}", file=sys.stderr)
         return 2
     print(f"weights written to {exported}")

@@ -4,6 +4,8 @@ Training-time only: the product never imports this module.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -41,16 +43,70 @@ def run_teacher(model: torch.nn.Module, rgb: np.ndarray) -> tuple[np.ndarray, np
         features.descriptors.numpy().astype(np.float32)
 
 
+class CacheMismatch(ValueError):
+    """A teacher cache that was not built from the images it is asked to stand for."""
+
+
+def image_list_sha256(images: str | Path) -> str:
+    """sha256 over the sorted image file names and their sizes: which photographs a cache
+    was made of (renaming, adding, removing or re-encoding one changes it)."""
+    digest = hashlib.sha256()
+    for path in list_images(images):
+        digest.update(f"{path.name}\t{path.stat().st_size}\n".encode())
+    return digest.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cache_provenance(cache_file: str | Path) -> dict:
+    """What a cache file records of its making, plus its own sha256 and crop count."""
+    cache_file = Path(cache_file)
+    with np.load(cache_file) as data:
+        recorded = json.loads(str(data["provenance"])) if "provenance" in data.files else {}
+        crops = int(len(data["counts"]))
+    return {"file": str(cache_file), "sha256": file_sha256(cache_file), "crops": crops,
+            **recorded}
+
+
+def check_cache(cache_file: str | Path, images: str | Path) -> dict:
+    """The cache's provenance, after checking that it was built from ``images``' files."""
+    provenance = cache_provenance(cache_file)
+    if "images_sha256" not in provenance:
+        raise CacheMismatch(f"{cache_file} does not record which images it was built from "
+                            "(made before caches kept that): delete it to rebuild it")
+    expected = image_list_sha256(images)
+    if provenance["images_sha256"] != expected:
+        raise CacheMismatch(
+            f"{cache_file} was built from {provenance.get('images')} "
+            f"({provenance.get('image_count')} files, list sha256 "
+            f"{provenance['images_sha256'][:12]}), not from {images} (list sha256 "
+            f"{expected[:12]}): give another --cache or delete it to rebuild it")
+    return provenance
+
+
 def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str | Path,
                 crop_size: int = 256, crops_per_image: int = 4, seed: int = 0) -> Path:
-    """Crops of every image in ``images`` with teacher keypoints/descriptors, in one .npz."""
+    """Crops of every image in ``images`` with teacher keypoints/descriptors, in one .npz,
+    with a record of the images (folder, file-list sha256), the teacher and the settings."""
     cache_file = Path(cache_file)
     if cache_file.is_file():
         return cache_file
     rng = np.random.default_rng(seed)
     teacher = load_aliked(teacher_weights)
+    files = list_images(images)
+    provenance = {"images": str(Path(images).resolve()), "image_count": len(files),
+                  "images_sha256": image_list_sha256(images),
+                  "teacher": Path(teacher_weights).name,
+                  "teacher_sha256": file_sha256(teacher_weights), "crop_size": crop_size,
+                  "crops_per_image": crops_per_image, "seed": seed}
     crops, keypoints, descriptors, counts = [], [], [], []
-    for path in tqdm(list_images(images), desc="teacher cache", unit="img"):
+    for path in tqdm(files, desc="teacher cache", unit="img"):
         for crop in random_crops(load_rgb(path), crop_size, crops_per_image, rng):
             kps, desc = run_teacher(teacher, crop)
             if len(kps) < 64:  # featureless crop (sky, flat colour): nothing to learn from
@@ -63,7 +119,7 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     tmp = cache_file.with_suffix(".tmp.npz")
     np.savez(tmp, crops=np.stack(crops), counts=np.array(counts),
              keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
-             crop_size=crop_size, seed=seed)
+             crop_size=crop_size, seed=seed, provenance=json.dumps(provenance))
     tmp.rename(cache_file)
     return cache_file
 

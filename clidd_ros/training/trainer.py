@@ -17,7 +17,7 @@ from ..model import build_model, get_config
 from ..model.weights import load_into, read_state_dict, sha256_of
 from .data import HomographyRanges, make_pair
 from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
-from .teacher import TeacherCache
+from .teacher import TeacherCache, cache_provenance, check_cache
 
 # Loss weights (w_DS, w_OP, w_US) of the paper's Table "Loss weighting configurations".
 LOSS_WEIGHTS = {
@@ -31,8 +31,9 @@ LOG_FIELDS = ["iteration", "elapsed_s", "lr", "loss", "ds", "op", "us"]
 @dataclass
 class TrainConfig:
     variant: str
-    cache: str
+    cache: str  # one .npz or several joined with commas
     out: str
+    images: str | None = None  # the photographs the cache must have been built from
     iterations: int = 3000
     minutes: float | None = None  # wall-clock budget; progress = max(iterations, time) fraction
     batch_size: int = 4
@@ -180,7 +181,10 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     torch.manual_seed(cfg.seed)
     model = build_model(get_config(cfg.variant)).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    cache = TeacherCache(cfg.cache)
+    cache_files = cfg.cache.split(",")
+    data = [check_cache(f, cfg.images) if cfg.images else cache_provenance(f)
+            for f in cache_files]
+    cache = TeacherCache(cache_files)
     start_iter, elapsed_before = 0, 0.0
     segment = LrSegment(peak_lr=cfg.lr)
     if resume and checkpoint_path.is_file():
@@ -200,7 +204,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
         if log_path.exists():
             log_path.unlink()
     rng = np.random.default_rng(cfg.seed + start_iter)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    (out / "config.json").write_text(json.dumps({**asdict(cfg), "data": data}, indent=2))
     new_log = not log_path.exists()
     started = time.time() - elapsed_before
     iteration = start_iter
@@ -242,7 +246,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     summary = {"variant": cfg.variant, "iterations": iteration, "wall_time_s": round(wall, 1),
                "machine": f"{platform.machine()} {platform.processor() or ''} "
                           f"{torch.get_num_threads()} threads".strip(),
-               "final_losses": last, "config": asdict(cfg)}
+               "final_losses": last, "config": asdict(cfg), "data": data}
     if (out / "init.json").is_file():
         summary["init"] = json.loads((out / "init.json").read_text())
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
