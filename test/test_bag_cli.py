@@ -20,7 +20,7 @@ from clidd_ros.tools.bag_cli import main
 from clidd_ros.tools.bag_record import camera_info_topic
 from msg_adapters import compressed_to_numpy, image_to_numpy, pointcloud2_to_features
 
-SUBCOMMANDS = ("record", "process", "play", "info", "generate")
+SUBCOMMANDS = ("record", "process", "play", "info", "recover", "generate")
 
 
 def test_console_script_help():
@@ -206,8 +206,9 @@ def test_writer_abort_and_keyboard_interrupt(tmp_path):
     assert read_topic(target, "/a")[0][1].data == "kept"
     with pytest.raises(BagError, match="exists already"):
         BagWriter(target)
-    with pytest.raises(BagError, match="does not exist"):
-        BagWriter(tmp_path / "no" / "bag")
+    (tmp_path / "file").write_text("in the way")
+    with pytest.raises(BagError, match="cannot create its folder"):
+        BagWriter(tmp_path / "file" / "bag")
     shutil.rmtree(target)
 
 

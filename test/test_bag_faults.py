@@ -261,6 +261,16 @@ def test_existing_output_is_kept_unless_overwrite(tmp_path, capsys):
     assert len(read_topic(output, f"{fixtures.MONO_TOPIC}/features")) == FRAMES
 
 
+def test_missing_output_folders_are_created(tmp_path, capsys):
+    """As `ros2 bag record -o a/b/c` does; only an existing output needs --overwrite."""
+    output = tmp_path / "new" / "folders" / "out"
+    code, text = run_cli(["process", INPUTS["mcap_zstd"](tmp_path / "small"), output, *FAST],
+                         capsys)
+    assert code == 0, text
+    assert len(read_topic(output, f"{fixtures.MONO_TOPIC}/features")) == FRAMES
+    assert [p.name for p in output.parent.iterdir()] == ["out"]
+
+
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_during_process_keeps_a_valid_bag_of_what_was_done(tmp_path, signum):
     output = tmp_path / "out"

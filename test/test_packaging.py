@@ -22,6 +22,26 @@ COPY_IGNORE = shutil.ignore_patterns(".venv", ".git", "runs", "cache", "build", 
                                      ".hypothesis", "bench_output", "demo_output")
 
 
+def readme_copy_step() -> tuple[Path, Path]:
+    """(the folder the README's colcon section copies into the workspace, and where to, below
+    the home folder), reading its `mkdir -p` and `cp -r` as the shell does: cp -r into a folder
+    that exists copies under the source's own name. The README's commands run from the
+    repository root."""
+    section = (REPO / "README.md").read_text().split("(colcon)\n", 1)[1]
+    block = section.split("```bash\n", 1)[1].split("```", 1)[0]
+    made: set[str] = set()
+    for line in block.splitlines():
+        for command in (c.split() for c in line.split("#", 1)[0].split("&&")):
+            if command[:2] == ["mkdir", "-p"]:
+                made.update(arg.removeprefix("~/").rstrip("/") for arg in command[2:])
+            elif command[:2] == ["cp", "-r"]:
+                source, target = command[2], command[3].removeprefix("~/").rstrip("/")
+                if target in made:
+                    target = f"{target}/{Path(source).name}"
+                return (REPO / source).resolve(), Path(target)
+    raise AssertionError("the README's colcon section copies nothing into a workspace")
+
+
 def _setup_constants() -> dict[str, object]:
     tree = ast.parse((REPO / "setup.py").read_text())
     constants = {}
@@ -52,6 +72,12 @@ def test_package_xml_agrees_with_setup_py():
     assert clidd_ros.__version__ == setup["VERSION"]
 
 
+def test_readme_copies_the_ros_package_into_the_workspace():
+    source, target = readme_copy_step()
+    assert (source / "package.xml").is_file(), f"the README copies {source}, not the package"
+    assert target == Path("ws/src/clidd_ros")
+
+
 def test_setup_declares_every_documented_command():
     declared = set(_setup_constants()["SCRIPTS"])
     assert set(ROS_EXECUTABLES) | set(USER_COMMANDS) <= declared
@@ -67,14 +93,29 @@ def test_pip_installed_command_answers_help(command):
     assert "usage" in (result.stdout + result.stderr).lower()
 
 
+def test_bench_help_imports_no_benchmark():
+    """`clidd-bench --help` lists the benchmarks without importing them (they import torch);
+    a subcommand imports its own module only."""
+    probe = ("import sys\nfrom clidd_ros.tools.bench_cli import SUBCOMMANDS, build_parser\n"
+             "parser = build_parser()\n"
+             "for argv in ([], ['adapters']):\n"
+             "    parser.parse_args(argv)\n"
+             "    print(sorted(n for n in SUBCOMMANDS if f'clidd_ros.tools.bench_{n}' in "
+             "sys.modules))\n")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                            cwd=REPO, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.splitlines() == ["[]", "['adapters']"]
+
+
 @pytest.mark.slow
 def test_colcon_build_installs_ros2_run_layout(tmp_path):
     colcon = BIN / "colcon"
     if not colcon.is_file():
         pytest.skip("colcon is not installed in this environment")
-    source = tmp_path / "ws" / "src" / "clidd_ros"
-    shutil.copytree(REPO, source, ignore=COPY_IGNORE)
-    workspace = tmp_path / "ws"
+    source, target = readme_copy_step()  # with tmp_path as the home folder
+    shutil.copytree(source, tmp_path / target, ignore=COPY_IGNORE)
+    workspace = tmp_path / target.parent.parent
     env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}"}
     build = subprocess.run([str(colcon), "build", "--packages-select", "clidd_ros"],
                            cwd=workspace, capture_output=True, text=True, timeout=600, env=env)

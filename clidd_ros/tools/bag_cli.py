@@ -1,10 +1,12 @@
-"""`clidd-bag`: record, process, play and inspect rosbag2 bags; generate the fixture bags.
+"""`clidd-bag`: record, process, play, inspect and recover rosbag2 bags; make fixture bags.
 
 Exit status: 0 success; 1 `process` finished but skipped malformed frames; 2 an error (a
 missing, truncated or corrupt bag, bad metadata, an unknown topic or type, a bad option:
 the message names it, and no output bag is left behind); 128 + signal number (130 for
 SIGINT, 143 for SIGTERM) when `process` or `record` was interrupted: the output bag is
-closed, valid and holds everything processed so far.
+closed, valid and holds everything processed so far. A recorder killed outright (SIGKILL,
+the OOM killer, power loss) leaves the partial folder it names at start; `recover` makes it
+a bag.
 """
 from __future__ import annotations
 
@@ -167,11 +169,30 @@ def _add_generate(sub) -> None:
     p.add_argument("--overwrite", action="store_true")
 
 
+def _add_recover(sub) -> None:
+    p = sub.add_parser("recover", help="make a bag of a killed recorder's partial data",
+                       description="Read the MCAP of PATH (the hidden .NAME.partial-* folder a "
+                       "killed `record` or `process` left, which `record` names at start; a "
+                       "bag folder without metadata.yaml; or a .mcap file) up to its first "
+                       "torn or unreadable record and write it as a bag with metadata.yaml, "
+                       "as `ros2 bag reindex` does. The output defaults to NAME beside the "
+                       "partial folder (which is then deleted), or to the bag folder itself.")
+    p.add_argument("path")
+    p.add_argument("--output", "-o", default=None,
+                   help="the recovered bag (needed for a .mcap file, or a folder that "
+                   "holds more than its .mcap)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the output bag if it exists")
+    p.add_argument("--keep-partial", action="store_true",
+                   help="keep the partial folder after recovering it")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clidd-bag", description=__doc__.splitlines()[0],
                                      epilog=" ".join(__doc__.split("\n\n", 1)[1].split()))
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for add in (_add_record, _add_process, _add_play, _add_info, _add_generate):
+    for add in (_add_record, _add_process, _add_play, _add_info, _add_recover,
+                _add_generate):
         add(sub)
     return parser
 
@@ -273,6 +294,13 @@ def _run_info(args, stop) -> int:
     return 0
 
 
+def _run_recover(args, stop) -> int:
+    from ..bagio import recover
+
+    print("\n".join(recover(args.path, args.output, args.overwrite, args.keep_partial).lines()))
+    return 0
+
+
 def _run_generate(args, stop) -> int:
     from .fixtures import generate
 
@@ -283,7 +311,7 @@ def _run_generate(args, stop) -> int:
 
 
 COMMANDS = {"process": _run_process, "record": _run_record, "play": _run_play,
-            "info": _run_info, "generate": _run_generate}
+            "info": _run_info, "recover": _run_recover, "generate": _run_generate}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,11 +3,15 @@
 Images are read in file-name order (OpenCV, unchanged bit depth), a video frame by frame.
 Stamps are ``start + k / rate``, or with ``stamps="filenames"`` the file names read as
 seconds (TUM style, e.g. 1311868169.163498.png). A camera YAML adds a CameraInfo per frame.
+
+Both recorders (this one and ``record --topics``) name their partial folder at start and save
+an MCAP chunk at least every :data:`SAVE_SECONDS`, so that a killed recorder loses at most
+that much and `clidd-bag recover` makes a bag of the rest.
 """
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +27,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".pgm", ".ppm", ".bmp", ".tif", ".tif
 ENCODINGS = ("auto", "mono8", "rgb8", "bgr8", "mono16")
 CODECS = ("jpeg", "png")
 DEFAULT_RATE_HZ = 10.0
+SAVE_SECONDS = 1.0  # what a killed recorder may lose; each save is an fsync
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,12 @@ def camera_info_topic(image_topic: str) -> str:
     if image_topic.endswith("/compressed"):
         parent = parent.rsplit("/", 1)[0]
     return f"{parent}/camera_info"
+
+
+def announce_partial(bag: BagWriter, log: Callable[[str], None]) -> None:
+    """Where the data is until the bag is closed, and what to do with it after a crash."""
+    log(f"writing into {bag.partial} until the bag is closed; if this process is killed, "
+        f"`clidd-bag recover {bag.partial}` makes {bag.path} of it")
 
 
 def _frames_from_folder(folder: Path) -> Iterator[tuple[str, np.ndarray]]:
@@ -109,7 +120,8 @@ def _compress(pixels: np.ndarray, encoding: str, codec: str, quality: int, head)
 
 
 def record_images(source: str | Path, output: str | Path, options: RecordOptions,
-                  overwrite: bool = False) -> dict[str, int]:
+                  overwrite: bool = False,
+                  log: Callable[[str], None] = print) -> dict[str, int]:
     """Write the frames of ``source`` to the bag ``output``; returns messages per topic."""
     source = Path(source)
     if options.encoding not in ENCODINGS:
@@ -132,8 +144,9 @@ def record_images(source: str | Path, output: str | Path, options: RecordOptions
     msgtype = "sensor_msgs/msg/CompressedImage" if options.compressed else \
         "sensor_msgs/msg/Image"
     image_cls = m.TYPES["sensor_msgs/msg/Image"]
-    with BagWriter(output, overwrite=overwrite,
-                   custom_data={"recorded_from": source.name}) as bag:
+    with BagWriter(output, overwrite=overwrite, custom_data={"recorded_from": source.name},
+                   chunk_seconds=SAVE_SECONDS) as bag:
+        announce_partial(bag, log)
         image_conn = bag.add_topic(options.topic, msgtype)
         info_conn = (bag.add_topic(camera_info_topic(options.topic),
                                    "sensor_msgs/msg/CameraInfo") if intrinsics else None)

@@ -16,6 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..bagio import BagError, BagReader, BagWriter
+from .bag_record import SAVE_SECONDS, announce_partial
 
 SENSOR_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
                 "sensor_msgs/msg/CameraInfo")
@@ -145,7 +146,8 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
                   overwrite: bool = False, stop: Callable[[], bool] = lambda: False,
                   log: Callable[[str], None] = print) -> dict[str, int]:
     """Record live ``topics`` into an MCAP bag until stopped, ``duration`` seconds after
-    subscribing, or ``idle_timeout`` seconds without a message once one has arrived."""
+    subscribing, or ``idle_timeout`` seconds without a message once one has arrived. What
+    arrived is on disk within :data:`SAVE_SECONDS`, for `clidd-bag recover` after a kill."""
     rclpy = _init_rclpy()
     from rclpy.qos import ReliabilityPolicy
 
@@ -153,7 +155,9 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
         node = rclpy.create_node("clidd_bag_record")
         types = _discover(node, rclpy, topics, discovery_timeout, stop)
         with BagWriter(output, overwrite=overwrite,
-                       custom_data={"recorded_live": ",".join(topics)}) as bag:
+                       custom_data={"recorded_live": ",".join(topics)},
+                       chunk_seconds=SAVE_SECONDS) as bag:
+            announce_partial(bag, log)
             last = [None]
             subscriptions = []
             for topic in topics:
@@ -174,6 +178,7 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             started = time.monotonic()
             while not stop():
                 rclpy.spin_once(node, timeout_sec=0.05)
+                bag.save_due()  # also when no message comes
                 now = time.monotonic()
                 if duration is not None and now - started >= duration:
                     break

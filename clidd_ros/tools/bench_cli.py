@@ -1,8 +1,8 @@
 """`clidd-bench`: one CLI, one subcommand per benchmark module.
 
 Each benchmark lives in its own module ``clidd_ros.tools.bench_<name>`` exposing
-``add_arguments(parser)`` and ``run(args) -> int``; modules are imported only when their
-subcommand runs, so ``--help`` stays fast.
+``add_arguments(parser)`` and ``run(args) -> int``; a module is imported only when its
+subcommand is parsed, so ``clidd-bench --help`` stays fast (the benchmarks import torch).
 """
 from __future__ import annotations
 
@@ -26,18 +26,28 @@ def _module(name: str):
     return importlib.import_module(f"clidd_ros.tools.bench_{name}")
 
 
+class _BenchmarkParser(argparse.ArgumentParser):
+    """A subcommand's parser: its benchmark module adds its arguments when this subcommand is
+    parsed (its --help included), not when the CLI is built."""
+
+    def __init__(self, *args, benchmark: str | None = None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._benchmark = benchmark
+
+    def parse_known_args(self, args=None, namespace=None):
+        if self._benchmark is not None:
+            name, self._benchmark = self._benchmark, None
+            _module(name).add_arguments(self)
+        return super().parse_known_args(args, namespace)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clidd-bench", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND",
+                                parser_class=_BenchmarkParser)
     for name, help_text in SUBCOMMANDS.items():
-        sp = sub.add_parser(name, help=help_text, description=help_text)
+        sp = sub.add_parser(name, help=help_text, description=help_text, benchmark=name)
         sp.add_argument("--out", default=None, help="folder for CSV / markdown / plots")
-        try:
-            _module(name).add_arguments(sp)
-        except ModuleNotFoundError as exc:
-            if exc.name != f"clidd_ros.tools.bench_{name}":
-                raise
-            sp.set_defaults(unavailable=True)
     return parser
 
 
@@ -50,9 +60,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    if getattr(args, "unavailable", False):
-        print(f"clidd-bench {args.command}: not implemented yet", file=sys.stderr)
-        return 2
     from ..runtime import shorten_gil_switch_interval, tune_allocator
 
     tune_allocator()  # as the nodes do, so that timings match what they run (machine lines)
