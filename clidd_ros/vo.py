@@ -15,7 +15,15 @@ the published Odometry uses (REP-105: odom -> camera frame).
 
 A step fails (the pose stays where it was, the failure is counted by reason) when there are
 too few matches, no essential matrix, or too few inliers; a matches message that does not
-decode, or no usable camera calibration, is a failure too. Nothing here raises on bad input.
+decode or holds non-finite coordinates, or no usable camera calibration, is a failure too.
+Nothing here raises on bad input.
+
+Covariance (docs/vo.md, "Covariance"): each step's comes from the Sampson fit on its inliers
+(first order, keypoint noise taken as the inlier threshold), with the translation's direction
+known to no better than ``MIN_DIRECTION_STD`` and its length only to ``SCALE_STD`` of itself
+(monocular scale is not observed); it is propagated to first order along the chained pose.
+Rows and columns are (x, y, z, rotation about x, y, z), the rotation a small angle about fixed
+axes, as in nav_msgs/Odometry.
 
 The same :class:`MatchesOdometry` drives the ``vo`` node and ``clidd-bag process --vo``
 (:func:`odometry_records`); :func:`odometry_message`, :func:`pose_stamped_message` and
@@ -33,7 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from msg_adapters import AdapterError, pointcloud2_to_matches
+from msg_adapters import AdapterError, check_finite, pointcloud2_to_matches
 from msg_adapters.message_classes import nested_class
 
 from .render.geometry import rotation_to_quaternion
@@ -52,6 +60,17 @@ DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
 _FAR_POINT_BASELINES = 1e6
 _REFINE_ROUNDS, _LM_ITERATIONS = 5, 10
 _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+
+# Covariance (docs/vo.md, "Covariance", measured on bags/textured_room). Standard deviation
+# of a step's length along its own direction, as a fraction of the length: monocular VO does
+# not observe scale, and `scale` (a constant) is only a guess of it.
+SCALE_STD = 1.0
+# ... and of its direction (radians) at least: with a few pixels of parallax the direction
+# error comes from keypoint bias more than from noise (CLIDD-A48: 4.4 deg median there).
+MIN_DIRECTION_STD = math.radians(5.0)
+# Variance (m^2, or (m/s)^2) of what a step says nothing about: the position with scale 0,
+# the velocity of a step without a time difference.
+UNOBSERVED_VARIANCE = 1e6
 
 
 class CameraError(ValueError):
@@ -89,6 +108,27 @@ def direction_error_deg(estimated: np.ndarray, truth: np.ndarray) -> float:
 def odom_from_camera(pose: np.ndarray) -> np.ndarray:
     """A pose in the first camera's optical frame, expressed in the REP-103 odom frame."""
     return make_pose(BODY_FROM_OPTICAL, np.zeros(3)) @ pose
+
+
+def rotated_covariance(rotation: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """A 6x6 (position, rotation) covariance re-expressed in axes rotated by ``rotation``."""
+    block = np.kron(np.eye(2), rotation)
+    return block @ covariance @ block.T
+
+
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """Axis times angle of a rotation matrix; cv2.Rodrigues gives zero below ~1e-5 rad, which
+    would zero the numerical derivatives of a small rotation."""
+    half = np.array([rotation[2, 1] - rotation[1, 2], rotation[0, 2] - rotation[2, 0],
+                     rotation[1, 0] - rotation[0, 1]]) / 2  # sin(angle) * axis
+    if np.linalg.norm(half) < 1e-3 and np.trace(rotation) > 0:
+        return half  # the angle differs from its sine by < 1e-9 rad here
+    return cv2.Rodrigues(rotation)[0].ravel()
+
+
+def skew(vector) -> np.ndarray:
+    x, y, z = vector
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 # ----------------------------------------------------------------------------- camera
@@ -195,6 +235,9 @@ class StepResult:
     inliers: int = 0
     motion: np.ndarray | None = None  # 4x4; translation scaled (unit-norm by default)
     reason: str = ""  # a FAILURE_REASONS entry when the step failed
+    # 6x6 of the motion in camera 0: (translation, rotation as exp(phi) R); None on failure
+    covariance: np.ndarray | None = None
+    detail: str = ""  # what was wrong with a malformed message
 
     @property
     def ok(self) -> bool:
@@ -229,16 +272,22 @@ def estimate_motion(points0: np.ndarray, points1: np.ndarray, settings: VOSettin
         essential, p0, p1, np.eye(3), distanceThresh=_FAR_POINT_BASELINES, mask=mask)
     if inliers < settings.min_inliers:
         return StepResult(count, int(inliers), reason=TOO_FEW_INLIERS)
-    rotation, translation, inliers = refine_motion(rotation, translation.ravel(), p0, p1,
-                                                   mask.ravel() > 0,
-                                                   settings.threshold_px / focal)
+    rotation, translation, selected = refine_motion(rotation, translation.ravel(), p0, p1,
+                                                    mask.ravel() > 0,
+                                                    settings.threshold_px / focal)
+    inliers = int(selected.sum())
     if inliers < settings.min_inliers:  # the refined model's inliers
         return StepResult(count, inliers, reason=TOO_FEW_INLIERS)
-    # recoverPose's convention is X1 = R X0 + t with |t| = 1; camera 1 in camera 0 is its
-    # inverse.
     length = settings.scale if scale is None else scale
-    motion = make_pose(rotation.T, -rotation.T @ translation * length)
-    return StepResult(count, inliers, motion)
+    covariance = motion_covariance(rotation, translation, length, p0[selected], p1[selected],
+                                   settings.threshold_px / focal)
+    return StepResult(count, inliers, _motion(rotation, translation, length), covariance=covariance)
+
+
+def _motion(rotation: np.ndarray, translation: np.ndarray, length: float) -> np.ndarray:
+    """recoverPose's convention is X1 = R X0 + t with |t| = 1; camera 1 in camera 0 is its
+    inverse, with the translation ``length`` long."""
+    return make_pose(rotation.T, -rotation.T @ translation * length)
 
 
 def sampson_errors(rotation: np.ndarray, translation: np.ndarray, h0: np.ndarray,
@@ -260,14 +309,18 @@ def _perturbed(rotation, translation, delta):
     return rotation @ cv2.Rodrigues(delta[:3])[0], moved / np.linalg.norm(moved)
 
 
+def _sampson_jacobian(rotation, translation, h0, h1, residuals, step=1e-7):
+    """d(Sampson distances) / d(the 5 parameters of _perturbed), by forward differences."""
+    return np.stack([(sampson_errors(*_perturbed(rotation, translation, step * axis), h0, h1)
+                      - residuals) / step for axis in np.eye(5)], axis=1)
+
+
 def _levenberg_marquardt(rotation, translation, h0, h1, iterations):
     """Least-squares Sampson refinement of (R, unit t) over the given correspondences."""
     residuals = sampson_errors(rotation, translation, h0, h1)
-    cost, damping, step = residuals @ residuals, 1e-3, 1e-7
+    cost, damping = residuals @ residuals, 1e-3
     for _ in range(iterations):
-        jacobian = np.stack([
-            (sampson_errors(*_perturbed(rotation, translation, step * axis), h0, h1)
-             - residuals) / step for axis in np.eye(5)], axis=1)
+        jacobian = _sampson_jacobian(rotation, translation, h0, h1, residuals)
         normal, gradient = jacobian.T @ jacobian, jacobian.T @ residuals
         while damping < 1e8:
             delta = -np.linalg.solve(normal + damping * np.diag(np.diag(normal) + 1e-12),
@@ -286,13 +339,13 @@ def _levenberg_marquardt(rotation, translation, h0, h1, iterations):
 
 def refine_motion(rotation: np.ndarray, translation: np.ndarray, p0: np.ndarray,
                   p1: np.ndarray, inliers: np.ndarray, threshold: float,
-                  rounds: int = _REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray, int]:
+                  rounds: int = _REFINE_ROUNDS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Polish a RANSAC pose: least squares on the inliers, re-select inliers (Sampson
     distance < ``threshold``, normalised units), repeat until the set settles.
 
     OpenCV's essential-matrix estimate comes from minimal samples and is noticeably less
     accurate than a fit to all inliers, most of all with many outliers. Returns
-    (R, unit t, inlier count) in recoverPose's convention.
+    (R, unit t) in recoverPose's convention and the inlier mask.
     """
     h0 = np.column_stack([p0, np.ones(len(p0))])
     h1 = np.column_stack([p1, np.ones(len(p1))])
@@ -304,7 +357,48 @@ def refine_motion(rotation: np.ndarray, translation: np.ndarray, p0: np.ndarray,
         if (selected == inliers).all() or selected.sum() < 5:
             break
         inliers = selected
-    return rotation, translation, int(inliers.sum())
+    return rotation, translation, inliers
+
+
+def motion_covariance(rotation: np.ndarray, translation: np.ndarray, length: float,
+                      p0: np.ndarray, p1: np.ndarray, noise: float,
+                      min_direction_std: float = MIN_DIRECTION_STD) -> np.ndarray:
+    """6x6 covariance of the motion :func:`_motion` builds from (R, unit t) fitted to the
+    inliers ``p0``, ``p1`` (normalised): (translation, rotation phi of exp(phi) R_motion),
+    both in camera 0.
+
+    First order: noise^2 (J^T J)^-1 over the 5 fitted parameters, mapped through the motion.
+    ``noise`` (normalised units) is the inlier threshold, not the residuals' spread: keypoint
+    errors are neither independent nor Gaussian, and on bags/textured_room the spread
+    (0.21 px for CLIDD-A48) made rotation errors 5x their predicted deviation, the threshold
+    (1 px) 1x. Then the translation: at least ``min_direction_std`` across it, SCALE_STD of
+    its length along it, which the fit does not see.
+    """
+    h0 = np.column_stack([p0, np.ones(len(p0))])
+    h1 = np.column_stack([p1, np.ones(len(p1))])
+    residuals = sampson_errors(rotation, translation, h0, h1)
+    jacobian = _sampson_jacobian(rotation, translation, h0, h1, residuals)
+    information = jacobian.T @ jacobian
+    # A tiny ridge keeps a degenerate fit (no parallax) finite: its variances become huge.
+    information += 1e-12 * max(np.trace(information), 1e-300) * np.eye(5)
+    parameters = noise ** 2 * np.linalg.inv(information)
+
+    nominal = _motion(rotation, translation, length)
+    step = 1e-6
+    columns = []
+    for axis in np.eye(5):
+        moved = _motion(*_perturbed(rotation, translation, step * axis), length)
+        phi = rotation_vector(moved[:3, :3] @ nominal[:3, :3].T)
+        columns.append(np.concatenate([moved[:3, 3] - nominal[:3, 3], phi]) / step)
+    mapping = np.stack(columns, axis=1)
+    covariance = mapping @ parameters @ mapping.T
+    if length > 0:
+        along = np.outer(nominal[:3, 3], nominal[:3, 3]) / length ** 2
+        covariance[:3, :3] += length ** 2 * (SCALE_STD ** 2 * along
+                                             + min_direction_std ** 2 * (np.eye(3) - along))
+    else:  # scale 0: orientation only, the position is not estimated
+        covariance[:3, :3] += UNOBSERVED_VARIANCE * np.eye(3)
+    return (covariance + covariance.T) / 2
 
 
 # ----------------------------------------------------------------------------- trajectory
@@ -322,6 +416,9 @@ class VisualOdometry:
             raise ValueError(reason)
         self.settings = settings
         self.pose = np.eye(4)
+        # Of the pose, in the first camera's frame (position, rotation about fixed axes): the
+        # first camera defines the frame, so it starts exact.
+        self.covariance = np.zeros((6, 6))
         self.steps = 0
         self.failures: Counter[str] = Counter()
 
@@ -334,14 +431,21 @@ class VisualOdometry:
     def apply(self, result: StepResult) -> StepResult:
         self.steps += 1
         if result.ok:
+            # First order: the step's errors, turned into this frame, add to the pose's, and
+            # the rotation error so far swings the step's translation.
+            rotation = self.pose[:3, :3]
+            carried = np.eye(6)
+            carried[:3, 3:] = -skew(rotation @ result.motion[:3, 3])
+            self.covariance = (carried @ self.covariance @ carried.T
+                               + rotated_covariance(rotation, result.covariance))
             self.pose = self.pose @ result.motion
         else:
             self.failures[result.reason] += 1
         return result
 
-    def fail(self, reason: str, matches: int = 0) -> StepResult:
+    def fail(self, reason: str, matches: int = 0, detail: str = "") -> StepResult:
         """Count a step that could not be attempted (malformed input, no calibration)."""
-        return self.apply(StepResult(matches, reason=reason))
+        return self.apply(StepResult(matches, reason=reason, detail=detail))
 
     @property
     def failure_count(self) -> int:
@@ -365,6 +469,7 @@ class OdometryRecord:
     stamp0: Stamp | None
     frame_id: str  # the camera frame (frame 1's header frame_id)
     pose: np.ndarray  # 4x4 camera in odom, after the step (unchanged on failure)
+    covariance: np.ndarray  # 6x6 of ``pose`` in odom (position, rotation about odom's axes)
     step: StepResult
     gap: bool = False  # frame 0 is not the previous message's frame 1: a step is missing
 
@@ -379,9 +484,27 @@ class OdometryRecord:
         """(linear, angular) velocity of the step in the camera frame (zeros without one)."""
         if not self.step.ok or self.dt <= 0:
             return np.zeros(3), np.zeros(3)
+        twist = _twist(self.step.motion[:3, :3], self.step.motion[:3, 3], self.dt)
+        return twist[:3], twist[3:]
+
+    @property
+    def twist_covariance(self) -> np.ndarray:
+        """6x6 of :attr:`velocity` in the camera frame: the step's covariance through the
+        velocity's first-order Jacobian (unobserved without a step or a time difference)."""
+        if not self.step.ok or self.dt <= 0:
+            return UNOBSERVED_VARIANCE * np.eye(6)
         rotation, translation = self.step.motion[:3, :3], self.step.motion[:3, 3]
-        angular = cv2.Rodrigues(rotation)[0].ravel() / self.dt
-        return rotation.T @ translation / self.dt, angular
+        nominal, step = _twist(rotation, translation, self.dt), 1e-6
+        jacobian = np.stack([
+            (_twist(cv2.Rodrigues(step * axis[3:])[0] @ rotation, translation + step * axis[:3],
+                    self.dt) - nominal) / step for axis in np.eye(6)], axis=1)
+        return jacobian @ self.step.covariance @ jacobian.T
+
+
+def _twist(rotation: np.ndarray, translation: np.ndarray, dt: float) -> np.ndarray:
+    """(linear, angular) velocity in camera 1 of the motion (rotation, translation) over dt."""
+    angular = rotation_vector(rotation) / dt
+    return np.concatenate([rotation.T @ translation / dt, angular])
 
 
 class GroundTruthScale:
@@ -459,8 +582,9 @@ class MatchesOdometry:
         stamp, frame_id = _header_stamp(matches_msg)
         try:
             matches = pointcloud2_to_matches(matches_msg)
-        except AdapterError:
-            return self._record(stamp, None, frame_id, self.vo.fail(MALFORMED))
+            check_finite(matches)
+        except AdapterError as exc:
+            return self._record(stamp, None, frame_id, self.vo.fail(MALFORMED, detail=str(exc)))
         gap = self._last_stamp is not None and matches.stamp0 != self._last_stamp
         self._last_stamp = matches.stamp1
         self.gaps += int(gap)
@@ -476,7 +600,8 @@ class MatchesOdometry:
         return self._record(stamp, matches.stamp0, frame_id, step, gap)
 
     def _record(self, stamp, stamp0, frame_id, step, gap=False) -> OdometryRecord:
-        return OdometryRecord(stamp, stamp0, frame_id, odom_from_camera(self.vo.pose), step, gap)
+        return OdometryRecord(stamp, stamp0, frame_id, odom_from_camera(self.vo.pose),
+                              rotated_covariance(BODY_FROM_OPTICAL, self.vo.covariance), step, gap)
 
 
 def odometry_records(pairs: Iterable[tuple[Any, Any]], settings: VOSettings | None = None,
@@ -521,14 +646,14 @@ def _pose(pose: np.ndarray) -> dict:
 def odometry_message(record: OdometryRecord, msg_cls: type, odom_frame: str,
                      child_frame: str):
     """nav_msgs/Odometry: pose of ``child_frame`` in ``odom_frame``, the step's velocity in
-    ``child_frame``. Covariances are not estimated and left zero. ``record.stamp`` must be set.
+    ``child_frame``, each with its covariance (module docstring). ``record.stamp`` must be set.
     """
     linear, angular = record.velocity
     return build_message(msg_cls, {
         "header": _header(record.stamp, odom_frame), "child_frame_id": child_frame,
-        "pose": {"pose": _pose(record.pose), "covariance": np.zeros(36)},
+        "pose": {"pose": _pose(record.pose), "covariance": record.covariance.ravel()},
         "twist": {"twist": {"linear": _xyz(linear), "angular": _xyz(angular)},
-                  "covariance": np.zeros(36)},
+                  "covariance": record.twist_covariance.ravel()},
     })
 
 

@@ -22,6 +22,7 @@ from .pointclouds import (
     MARKER_PREFIX,
     FeaturesMessage,
     MatchesMessage,
+    check_finite,
     features_to_cdr,
     features_to_pointcloud2,
     matches_to_pointcloud2,
@@ -32,8 +33,8 @@ from .pointclouds import (
 
 __all__ = [
     "AdapterError", "DESCRIPTOR_ENCODINGS", "FeaturesMessage", "MARKER_PREFIX", "MatchesMessage",
-    "compressed_to_numpy", "decode_compressed", "default_encoding", "features_to_cdr",
-    "features_to_pointcloud2",
+    "check_finite", "compressed_to_numpy", "decode_compressed", "default_encoding",
+    "features_to_cdr", "features_to_pointcloud2",
     "image_msg_to_extractor_input", "image_to_numpy", "make_header", "matches_to_pointcloud2",
     "numpy_to_image", "pixel_format", "pointcloud2_to_features", "pointcloud2_to_matches",
     "read_markers", "to_extractor_input",

@@ -362,6 +362,19 @@ def pointcloud2_to_features(msg) -> FeaturesMessage:
                            descriptor_encoding=encoding, header=msg.header)
 
 
+def check_finite(message: FeaturesMessage | MatchesMessage) -> None:
+    """AdapterError naming the first array of a decoded message that holds NaN or inf.
+
+    The layout promises finite values (is_dense), but the readers do not check them, to stay
+    views of the data; a consumer that computes with them (similarities, geometry) must, since
+    a NaN makes every comparison with it false and so any result arbitrary.
+    """
+    names = (("keypoints", "scores", "descriptors") if isinstance(message, FeaturesMessage)
+             else ("keypoints0", "keypoints1", "confidence"))
+    for name in names:
+        _require_finite(name, getattr(message, name))
+
+
 def _parse_stamp(text: str | None) -> tuple[int, int]:
     # ASCII digits only: str.isdigit() also accepts e.g. '²', which int() refuses.
     parts = _STAMP.fullmatch(text or "")

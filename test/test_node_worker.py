@@ -74,3 +74,18 @@ def test_call_after_stop_is_refused(worker):
     worker.stop()
     with pytest.raises(RuntimeError, match="test-worker is stopped"):
         worker.call(lambda: None)
+
+
+def test_a_frame_waiting_at_stop_or_put_after_it_is_a_drop(worker):
+    """received = processed + dropped (+ failed) must hold at exit: the frame still waiting
+    in the slot when the node stops, and one handed over afterwards, are drops."""
+    worker.put("frame 1")  # held in process() until the gate opens
+    assert wait_until(lambda: worker._slot is None)  # taken: frame 1 is in progress
+    worker.put("frame 2")  # waits in the slot
+    worker.stop(timeout=0.1)  # frame 1 is still held: stop returns before it is done
+    assert worker.drops == [1]
+    worker.put("frame 3")
+    assert worker.drops == [1, 1]
+    worker.gate.set()
+    worker.stop()
+    assert [item for item, _ in worker.processed] == ["frame 1"]

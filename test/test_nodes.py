@@ -517,6 +517,71 @@ def test_matcher_debug_image_side_by_side_from_the_images(ros):
     assert (canvas[:180, 260:] == cv2.cvtColor(right, cv2.COLOR_GRAY2BGR)).mean() > 0.2
 
 
+def test_matcher_refuses_non_finite_features_as_malformed(ros, capfd):
+    """NaN similarities make dual-softmax arbitrary: a features message with NaN keypoints,
+    scores or descriptors is malformed (counted, the warning throttled), never matched."""
+    from test_vo import with_nan_every_7th_float
+
+    matcher(ros, Parameter("diagnostics_period", value=0.2))
+    matches = ros.collect(PointCloud2, "matches")
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
+    ros.wait_for_publisher("matches")
+    (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
+    publish_until(pub, features_msg(kp0, d0, "A48", sec=1), matches)
+    count = len(matches)
+    sec = 100
+    while int(diagnostics_values(diagnostics, "matcher").get("malformed", 0)) < 3:
+        assert sec < 100 + 10 * TIMEOUT, diagnostics_values(diagnostics, "matcher")
+        poisoned = features_msg(kp1, d1, "A48", sec=sec)
+        poisoned.data = with_nan_every_7th_float(poisoned.data)
+        pub.publish(poisoned)
+        sec += 1
+        time.sleep(0.1)  # one at a time: the worker keeps only the newest
+    assert len(matches) == count
+    publish_until(pub, features_msg(kp1, d1, "A48", sec=2), matches)
+    decoded = pointcloud2_to_matches(matches[-1])
+    assert decoded.stamp0 == (1, 0) and decoded.stamp1 == (2, 0)  # the poisoned never paired
+    malformed = int(diagnostics_values(diagnostics, "matcher")["malformed"])
+    warnings = capfd.readouterr().err.count("skipped a malformed features message: keypoints")
+    assert 1 <= warnings < malformed
+
+
+def test_matcher_counts_features_lost_in_dds_per_topic(ros):
+    """A sensor-data subscription (keep last 1) loses much of a burst inside DDS; in sequential
+    mode each loss widens the frame gap of a match, so it is counted, per input topic, from
+    publication sequence gaps like the extractor's images."""
+    matcher(ros, Parameter("diagnostics_period", value=0.2))
+    matches = ros.collect(PointCloud2, "matches", 200)
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
+    ros.wait_for_publisher("matches")
+    (kp0, d0), _ = shifted_crops()
+    key = "lost_in_transport_features"
+
+    def accounted(values) -> int:
+        return int(values.get("received", 0)) + int(values.get(key, 0))
+
+    publish_until(pub, features_msg(kp0, d0, "A48", sec=0), matches)
+    time.sleep(1.0)  # a copy publish_until sent meanwhile has come by now
+    before = accounted(wait_for_diagnostics(diagnostics, "matcher", lambda v: key in v))
+    for sec in range(1, 101):
+        pub.publish(features_msg(kp0, d0, "A48", sec=sec))
+    last = features_msg(kp0, d0, "A48", sec=101)
+    sent = 100
+
+    class Counted:  # the burst's gap shows only once a later message comes through
+        def publish(self, msg):
+            nonlocal sent
+            sent += 1
+            pub.publish(msg)
+
+    publish_until(Counted(), last, matches)
+    values = wait_for_diagnostics(diagnostics, "matcher",
+                                  lambda v: accounted(v) == before + sent)
+    assert int(values[key]) > 0, values
+
+
 def test_matcher_pair_refuses_mismatched_dimensions(ros, capfd):
     node = matcher(ros, Parameter("mode", value="pair"), Parameter("method", value="mnn"))
     matches = ros.collect(PointCloud2, "matches")

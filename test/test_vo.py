@@ -12,9 +12,12 @@ from clidd_ros.render import quaternion_to_rotation, rotation_about
 from clidd_ros.vo import (
     BAD_CAMERA_INFO,
     MALFORMED,
+    MIN_DIRECTION_STD,
     NO_CAMERA_INFO,
     NO_MODEL,
+    SCALE_STD,
     TOO_FEW_MATCHES,
+    UNOBSERVED_VARIANCE,
     CameraError,
     CameraModel,
     GroundTruthScale,
@@ -22,9 +25,11 @@ from clidd_ros.vo import (
     VOSettings,
     direction_error_deg,
     make_pose,
+    motion_covariance,
     odometry_message,
     odometry_records,
     rotation_error_deg,
+    rotation_vector,
     transform_message,
 )
 from msg_adapters import matches_to_pointcloud2
@@ -57,6 +62,14 @@ def correspondences(step: np.ndarray, count=400, noise_px=0.3, outliers=0.0, see
     bad = rng.random(count) < outliers
     pixels1[bad] = rng.uniform([0, 0], [640, 480], (int(bad.sum()), 2))
     return pixels0, pixels1, bad
+
+
+def with_nan_every_7th_float(data) -> bytes:
+    """A PointCloud2's ``data`` with every 7th float32 NaN (keypoints, scores, descriptors or
+    match coordinates, depending on the layout)."""
+    floats = np.frombuffer(bytes(data), np.float32).copy()
+    floats[::7] = np.nan
+    return floats.tobytes()
 
 
 def errors(result, truth) -> tuple[float, float]:
@@ -250,3 +263,81 @@ def test_camera_info_rectified_uses_p_and_ignores_distortion():
     rectified = CameraModel.from_camera_info(info, rectified=True)
     np.testing.assert_array_equal(rectified.K, rectified_k)
     assert rectified.distortion.size == 0
+
+
+# ----------------------------------------------------------------------------- covariance
+
+def test_step_covariance_predicts_the_errors_of_the_fit():
+    """The first-order machinery (Sampson Jacobian, its mapping to the motion) is right: with
+    the true noise and no direction floor, the errors of 40 fits have the predicted spread
+    (chi-square per degree of freedom near 1); the published covariance, with the noise taken
+    as the inlier threshold (1 px here, 3x the noise) and the floor, bounds them."""
+    step, camera, noise_px = motion(), CameraModel(K), 0.3
+    direction_true = step[:3, 3] / np.linalg.norm(step[:3, 3])
+    predicted, published = [], []
+    for seed in range(40):
+        pixels0, pixels1, _ = correspondences(step, noise_px=noise_px, seed=seed)
+        result = VisualOdometry().step(pixels0, pixels1, camera)
+        rotation = result.motion[:3, :3].T  # recoverPose's convention: X1 = R X0 + t
+        translation = -rotation @ result.motion[:3, 3]
+        with_true_noise = motion_covariance(
+            rotation, translation, 1.0, camera.normalise(pixels0), camera.normalise(pixels1),
+            noise_px / camera.focal, min_direction_std=0.0)
+        phi = rotation_vector(result.motion[:3, :3] @ step[:3, :3].T)
+        # The direction error in the plane across the estimated translation.
+        across = np.linalg.svd(result.motion[None, :3, 3])[2][1:]
+        error = across @ (result.motion[:3, 3] - direction_true)
+        for covariance, out in ((with_true_noise, predicted), (result.covariance, published)):
+            assert np.allclose(covariance, covariance.T)
+            assert np.linalg.eigvalsh(covariance).min() > 0
+            out.append((phi @ np.linalg.solve(covariance[3:, 3:], phi) / 3,
+                        error @ np.linalg.solve(across @ covariance[:3, :3] @ across.T,
+                                                error) / 2))
+    rotation_chi2, direction_chi2 = np.mean(predicted, axis=0)
+    assert 0.5 < rotation_chi2 < 2.0 and 0.5 < direction_chi2 < 2.0, (rotation_chi2,
+                                                                      direction_chi2)
+    assert (np.mean(published, axis=0) < 0.5).all()  # conservative
+    # Along the translation the length is unknown (monocular): SCALE_STD of it, dominating.
+    along = result.motion[:3, 3] @ result.covariance[:3, :3] @ result.motion[:3, 3]
+    assert along == pytest.approx(SCALE_STD ** 2, rel=1e-3)
+    across_std = np.sqrt(np.linalg.eigvalsh(result.covariance[:3, :3])[:2])
+    assert (across_std >= MIN_DIRECTION_STD * 0.999).all()
+
+
+def test_chained_covariance_grows_in_odom_axes_and_scale_zero_leaves_position_open():
+    forward = motion(degrees=0.0, translation=(0.0, 0.0, 0.5))
+    pixels0, pixels1, _ = correspondences(forward)
+    records = list(odometry_records([(matches_msg(pixels0, pixels1, k, k + 1), camera_info())
+                                     for k in range(3)], VOSettings(scale=0.5)))
+    assert all(r.step.ok for r in records)
+    traces = [np.trace(r.covariance[:3, :3]) for r in records]
+    assert traces[0] > 0 and traces[0] < traces[1] < traces[2]
+    first = records[0].covariance
+    # Forward is odom +x: the unknown length lies along x, 100 % of the 0.5 m step.
+    assert np.argmax(np.diag(first)[:3]) == 0
+    assert first[0, 0] == pytest.approx((SCALE_STD * 0.5) ** 2, rel=0.01)
+    assert (np.diag(first)[3:] > 0).all()
+    # The twist (camera frame): 0.5 m/s along the optical axis, known to SCALE_STD.
+    twist = records[0].twist_covariance
+    assert np.argmax(np.diag(twist)[:3]) == 2 and twist[2, 2] == pytest.approx(0.25, rel=0.01)
+    assert np.linalg.eigvalsh(twist).min() > 0
+    odom = odometry_message(records[2], TYPES["nav_msgs/msg/Odometry"], "odom", "cam")
+    np.testing.assert_allclose(np.asarray(odom.pose.covariance).reshape(6, 6),
+                               records[2].covariance)
+    np.testing.assert_allclose(np.asarray(odom.twist.covariance).reshape(6, 6),
+                               records[2].twist_covariance)
+
+    orientation_only = list(odometry_records([(matches_msg(pixels0, pixels1, 0, 1),
+                                               camera_info())], VOSettings(scale=0.0)))[0]
+    assert orientation_only.step.ok
+    np.testing.assert_allclose(np.diag(orientation_only.covariance)[:3], UNOBSERVED_VARIANCE)
+    assert (np.diag(orientation_only.covariance)[3:] < 1e-3).all()
+
+
+def test_non_finite_match_coordinates_are_malformed():
+    pixels0, pixels1, _ = correspondences(motion())
+    poisoned = matches_msg(pixels0, pixels1, 0, 1)
+    poisoned.data = with_nan_every_7th_float(poisoned.data)
+    (record,) = odometry_records([(poisoned, camera_info())])
+    assert record.step.reason == MALFORMED and "keypoints0" in record.step.detail
+    assert "NaN" in record.step.detail

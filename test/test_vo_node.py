@@ -18,7 +18,7 @@ from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, PointCloud2  # noqa: E402
 from test_nodes import Ros, wait_for_diagnostics, wait_until  # noqa: E402
-from test_vo import K, correspondences, motion  # noqa: E402
+from test_vo import K, correspondences, motion, with_nan_every_7th_float  # noqa: E402
 
 from clidd_ros.nodes.vo_node import tf_message_class  # noqa: E402
 from msg_adapters import matches_to_pointcloud2  # noqa: E402
@@ -82,18 +82,29 @@ def test_matches_in_odometry_out_and_bad_messages_counted(ros):
     position = odom.pose.pose.position
     np.testing.assert_allclose([position.x, position.y, position.z], [0.5, 0, 0], atol=0.02)
     assert pose.pose.position.x == pytest.approx(position.x)
+    # Honest covariances, never zeros: the unknown monocular scale (100 % of the 0.5 m step)
+    # along odom x, the pose's; along the optical axis z, the velocity's (0.5 m/s).
+    for covariance, forward in ((odom.pose.covariance, 0), (odom.twist.covariance, 2)):
+        covariance = np.asarray(covariance).reshape(6, 6)
+        np.testing.assert_allclose(covariance, covariance.T)
+        assert np.linalg.eigvalsh(covariance).min() > 0
+        assert np.argmax(np.diag(covariance)) == forward
+        assert covariance[forward, forward] == pytest.approx(0.25, rel=0.01)
 
     short = matches(pixels0[:6], pixels1[:6], 2, 3)
     malformed = matches(pixels0, pixels1, 3, 4)
     malformed.fields = [f for f in malformed.fields if f.name != "y0"]
     truncated = matches(pixels0, pixels1, 4, 5)
     truncated.data = truncated.data[:100]
-    for msg in (short, malformed, truncated):
+    not_finite = matches(pixels0, pixels1, 5, 6)  # would be a no_model failure, not malformed
+    not_finite.data = with_nan_every_7th_float(not_finite.data)
+    for msg in (short, malformed, truncated, not_finite):
         matches_pub.publish(msg)
-    values = wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("failures") == "4")
-    assert values["failures_too_few_matches"] == "1" and values["failures_malformed"] == "2"
+    values = wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("failures") == "5")
+    assert values["failures_too_few_matches"] == "1" and values["failures_malformed"] == "3"
+    assert values["failures_no_model"] == "0"
     assert values["tracked"] == "1" and values["failed"] == "0"
-    matches_pub.publish(matches(pixels0, pixels1, 5, 6))  # still alive: a second step
+    matches_pub.publish(matches(pixels0, pixels1, 6, 7))  # still alive: a second step
     assert wait_until(lambda: len(odometry) == 2)
     np.testing.assert_allclose(odometry[-1].pose.pose.position.x, 1.0, atol=0.04)
     values = wait_for_diagnostics(diagnostics, "vo", lambda v: v.get("tracked") == "2")

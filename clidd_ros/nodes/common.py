@@ -221,7 +221,8 @@ class SequenceGaps:
 
 
 class NewestWorker:
-    """Processes only the newest item on its own thread; what it overwrites is a drop.
+    """Processes only the newest item on its own thread; what it overwrites is a drop, and so
+    is an item still waiting at ``stop`` or handed over after it.
 
     ``put`` is what subscription callbacks call: O(1), never blocks on processing, so no
     queue can build up; ``process(item, received)`` runs on the worker thread, where
@@ -247,9 +248,10 @@ class NewestWorker:
 
     def put(self, item) -> None:
         with self._cond:
-            dropped = self._slot is not None
-            self._slot = (item, time.perf_counter())
-            self._cond.notify()
+            dropped = self._slot is not None or self._stop
+            if not self._stop:
+                self._slot = (item, time.perf_counter())
+                self._cond.notify()
         if dropped:
             self._on_drop()
         # Release the GIL now, so the worker starts at once: otherwise the caller (an
@@ -298,9 +300,13 @@ class NewestWorker:
             self._jobs.clear()
 
     def stop(self, timeout: float = 5.0) -> None:
+        """Finish the item in progress (waiting up to ``timeout``); the one waiting is dropped."""
         with self._cond:
             self._stop = True
+            pending, self._slot = self._slot, None
             self._cond.notify()
+        if pending is not None:  # counted here, before the join, so a slow item cannot hide it
+            self._on_drop()
         self._thread.join(timeout)
 
 

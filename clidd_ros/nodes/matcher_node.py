@@ -3,8 +3,9 @@
 ``mode: sequential`` matches each message on ``features`` with the previous one;
 ``mode: pair`` matches ``features0`` with ``features1`` (stereo, two cameras), paired by
 approximate time (``slop``). Matching runs on a :class:`~clidd_ros.nodes.common.NewestWorker`,
-so a slow match drops stale work (counted) instead of queueing it. Thin glue over
-:class:`clidd_ros.pipeline.FrameMatcher`.
+so a slow match drops stale work (counted) instead of queueing it. Features messages lost
+inside DDS are counted per input topic from publication sequence gaps (in sequential mode each
+one widens the frame gap of a match). Thin glue over :class:`clidd_ros.pipeline.FrameMatcher`.
 """
 from __future__ import annotations
 
@@ -31,6 +32,7 @@ from .common import (
     Health,
     NewestWorker,
     Param,
+    SequenceGaps,
     StartupError,
     check_params,
     declare_params,
@@ -84,7 +86,12 @@ def _node_class():
     from rclpy.node import Node
     from sensor_msgs.msg import Image, PointCloud2
 
-    from msg_adapters import AdapterError, image_msg_to_extractor_input, numpy_to_image
+    from msg_adapters import (
+        AdapterError,
+        check_finite,
+        image_msg_to_extractor_input,
+        numpy_to_image,
+    )
 
     class MatcherNode(Node):
         """The matcher node (see the module docstring)."""
@@ -96,10 +103,14 @@ def _node_class():
                 self.matcher = FrameMatcher(MatchSettings().updated(values))
             except ValueError as exc:
                 raise StartupError(str(exc)) from exc
+            self._pair_mode = values["mode"] == "pair"
+            sides = ("0", "1") if self._pair_mode else ("",)
+            self._lost_keys = [f"lost_in_transport_features{side}" for side in sides]
             self.health = Health(self.get_logger(), ("received", "matched", "malformed",
                                                      "incompatible", "unpaired",
-                                                     "debug_without_images"),
+                                                     "debug_without_images", *self._lost_keys),
                                  warn_on=("malformed", "incompatible"))
+            self._gaps = [SequenceGaps() for _ in sides]
             self._pairs = SequentialPairs()
             self._sync = ApproximateSync(values["slop"], values["sync_queue_size"])
             self._sync_lock = threading.Lock()
@@ -111,8 +122,6 @@ def _node_class():
                                        name="clidd-matcher")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
             group = MutuallyExclusiveCallbackGroup()  # the synchroniser sees one at a time
-            self._pair_mode = values["mode"] == "pair"
-            sides = ("0", "1") if self._pair_mode else ("",)
             self._subscriptions_kept = [
                 self.create_subscription(PointCloud2, f"features{side}",
                                          self._features_callback(index), qos,
@@ -135,8 +144,11 @@ def _node_class():
 
         # -- frames -----------------------------------------------------------------------
         def _features_callback(self, side: int):
-            def callback(msg) -> None:
+            def callback(msg, info) -> None:
                 self.health.counters.add("received")
+                lost = self._gaps[side].lost(info)
+                if lost:
+                    self.health.counters.add(self._lost_keys[side], lost)
                 if not self._pair_mode:
                     self.worker.put((msg,))
                     return
@@ -153,12 +165,15 @@ def _node_class():
         def _process(self, messages: tuple, received: float) -> None:
             try:
                 frames = [decode_features(msg) for msg in messages]
-            except MalformedInput as exc:
+                for frame in frames:  # NaN similarities would make any match arbitrary
+                    check_finite(frame)
+            except (MalformedInput, AdapterError) as exc:
                 self.health.counters.add("malformed")
                 self.health.warn(f"skipped a malformed features message: {exc}")
                 return
             pair = tuple(frames) if self._pair_mode else self._pairs.push(frames[0])
-            if pair is None:
+            if pair is None:  # the first frame: nothing to match it with yet
+                self.health.counters.add("unpaired")
                 return
             result = self.matcher.match(*pair)
             if isinstance(result, Incompatible):

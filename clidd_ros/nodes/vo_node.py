@@ -3,7 +3,10 @@
 Thin rclpy glue over :class:`clidd_ros.vo.MatchesOdometry` (the same object that
 ``clidd-bag process --vo`` runs). Every matches message is processed in arrival order in the
 subscription callback (a chained trajectory cannot skip a step, so nothing is dropped on
-purpose); a message that cannot give a pose is a counted failure and the pose stays put.
+purpose); a message that cannot give a pose (too few matches or inliers, no calibration, or
+malformed: undecodable, or non-finite coordinates) is a counted failure and the pose stays put,
+so at exit received = tracked + failures + failed. Odometry carries the covariance of the pose
+and of the twist (:mod:`clidd_ros.vo`, docs/vo.md).
 TF (odom -> camera) is published only when tf2_msgs is installed.
 """
 from __future__ import annotations
@@ -174,18 +177,19 @@ def _node_class():
                                  "previous message's frame 1): the trajectory skips a step")
             if not record.step.ok:
                 self.health.counters.add("failures")
-                detail = f": {self.tracker.camera_error}" if self.tracker.camera_error else ""
+                detail = record.step.detail or self.tracker.camera_error
+                detail = f": {detail}" if detail else ""
                 self.health.warn(f"no pose for this frame pair ({record.step.reason}, "
                                  f"{record.step.matches} matches, {record.step.inliers} "
                                  f"inliers){detail}; keeping the last pose")
                 return
-            self.health.counters.add("tracked")
             child = self._child_frame or record.frame_id or DEFAULT_CHILD_FRAME
             self._odom_pub.publish(odometry_message(record, Odometry, self._odom_frame, child))
             self._pose_pub.publish(pose_stamped_message(record, PoseStamped, self._odom_frame))
             if self._tf_pub is not None:
                 self._tf_pub.publish(transform_message(record, self._tf_cls, self._odom_frame,
                                                        child))
+            self.health.counters.add("tracked")  # last: a message that raised is only failed
 
         def _on_set_parameters(self, changes) -> SetParametersResult:
             reason = check_params(PARAMS, changes)
