@@ -126,11 +126,27 @@ def _set_threads(threads: int | None) -> None:
         cv2.setNumThreads(threads)
 
 
-def write_results(out: Path | None, results: list[dict]) -> None:
-    """results.json (everything) and results.csv (the scalar columns) in ``out``."""
+def markdown_table(results: list[dict], columns: list[str], scenes: bool = False) -> str:
+    """The rows as a markdown table of ``columns`` (and AUC@10 per scene)."""
+    names = list(results[0]["scenes"]) if scenes else []
+    header = ["method", *columns, *(f"{n} AUC@10" for n in names)]
+    lines = ["| " + " | ".join(header) + " |",
+             "|---|" + "---:|" * (len(header) - 1)]
+    for row in results:
+        cells = [row["method"], *(f"{row[c]:.1f}" for c in columns),
+                 *(f"{row['scenes'][n]['AUC@10']:.1f}" for n in names)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(out: Path | None, results: list[dict], table: str | None = None) -> None:
+    """results.json (everything), results.csv (the scalar columns) and, when given, the
+    markdown ``table`` as results.md in ``out``."""
     if out is None or not results:
         return
     out.mkdir(parents=True, exist_ok=True)
+    if table is not None:
+        (out / "results.md").write_text(table)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     columns = [k for k, v in results[0].items() if not isinstance(v, (dict, list))]
     with open(out / "results.csv", "w", newline="") as handle:
@@ -181,7 +197,8 @@ def run_real_homography(args) -> int:
         print(f"{row['method']:<28}" + "".join(f"{row[f'MHA@{t}']:>8.1f}" for t in thresholds)
               + f"{row['precision@3']:>8.1f}{row['matches']:>7.0f}{row['inliers']:>6.0f}"
               f"{row['seconds_per_image']:>8.3f}", flush=True)
-    write_results(args.out, results)
+    write_results(args.out, results, markdown_table(
+        results, [f"MHA@{t}" for t in thresholds] + ["precision@3", "matches", "inliers"]))
     return 0
 
 
@@ -215,7 +232,9 @@ def run_pose(args) -> int:
         print(f"{row['method']:<28}" + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
               + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
               + " ".join(f"{summary[n]['AUC@10']:.1f}" for n in names), flush=True)
-    write_results(args.out, results)
+    write_results(args.out, results, markdown_table(
+        results, [f"AUC@{t}" for t in AUC_THRESHOLDS] + ["matches", "inliers", "fps"],
+        scenes=True))
     if args.plot and args.out:
         plot_auc_vs_fps(results, args.out / "auc_vs_fps.png",
                         f"{pairs} real pose pairs, {args.max_keypoints} keypoints")

@@ -22,6 +22,16 @@ def _scale_range(text: str) -> tuple[float, float]:
     return low, high
 
 
+def _loss_weights(text: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected DS,OP,US (three numbers >= 0), got {text!r}")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clidd-train", description=__doc__)
     parser.add_argument("--variant", required=True, choices=list(VARIANTS))
@@ -44,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--schedule", choices=("cosine", "step"), default="cosine",
                         help="lr schedule: cosine decay to 1 %% of --lr, or the paper's halving "
                              "per third of the budget (default: %(default)s)")
+    parser.add_argument("--loss-weights", type=_loss_weights, default=None,
+                        help="w_DS,w_OP,w_US instead of the paper's table for the variant")
     parser.add_argument("--warmup", type=int, default=100,
                         help="iterations of linear lr warm-up (default: %(default)s)")
     ranges = HomographyRanges()
@@ -91,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
                       threads=args.threads, seed=args.seed, schedule=args.schedule,
-                      warmup_iterations=args.warmup,
+                      warmup_iterations=args.warmup, weights_override=args.loss_weights,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

@@ -48,10 +48,12 @@ class TrainConfig:
     checkpoint_every: int = 200
     threads: int = 2
     homography: HomographyRanges = field(default_factory=HomographyRanges)
+    weights_override: tuple[float, float, float] | None = None  # (w_DS, w_OP, w_US)
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
-        return LOSS_WEIGHTS[self.variant]
+        """The paper's (w_DS, w_OP, w_US) for the variant unless overridden."""
+        return tuple(self.weights_override or LOSS_WEIGHTS[self.variant])
 
 
 def _pad(points: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
