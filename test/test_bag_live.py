@@ -1,6 +1,7 @@
 """Live replay over DDS: `clidd-bag play` -> clidd-extractor -> clidd-matcher (separate
-processes) -> `clidd-bag record --topics` (our rclpy recorder writing with rosbags). At rate
-1.0 the recorded bag must hold features for >= 95 % of the frames, identical to an offline
+processes) -> `clidd-bag record --topics` (our rclpy recorder writing with rosbags). At a
+replay rate the CPU keeps up with (1.0, or lower where the extractor measured in the same test
+is slow) the recorded bag must hold features for >= 95 % of the frames, identical to an offline
 `clidd-bag process` run with the same settings, and the same matches for the same pairs."""
 from __future__ import annotations
 
@@ -26,6 +27,10 @@ BIN = REPO / ".venv" / "bin"
 EXTRACTOR = {"device": "cpu", "max_keypoints": 256, "max_image_size": 160}
 MATCHER = {"method": "mnn", "threshold": 0.0}
 RATE_HZ = fixtures.FIXTURES["planar_flight"][2]
+# The live run shares the CPUs among four processes (player, extractor, matcher, recorder) on
+# top of the load the measurement already sees: a frame period of 4x the extractor's own time
+# per frame keeps it from being overwritten by the next one.
+HEADROOM = 4.0
 
 pytestmark = pytest.mark.slow
 
@@ -82,6 +87,12 @@ def warm_throughput(weights) -> float:
     return len(images) / (time.perf_counter() - start)
 
 
+def replay_rate(offline_fps: float) -> float:
+    """The bag's rate scaled down so that a frame period is HEADROOM x the extractor's time per
+    frame; 0.05 at least (20 frames in 40 s), 1.0 at most."""
+    return min(1.0, max(0.05, offline_fps / (HEADROOM * RATE_HZ)))
+
+
 def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     for tool in ("clidd-extractor", "clidd-matcher"):
         if not (BIN / tool).exists():
@@ -89,6 +100,10 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     weights = tmp_path / "A48_test.pt"  # random weights, but the same in every process
     torch.manual_seed(0)
     torch.save(build_model(get_config("A48")).state_dict(), weights)
+    offline_fps = warm_throughput(weights)
+    rate = replay_rate(offline_fps)
+    period_s = 1.0 / (RATE_HZ * rate)
+    idle_s = max(5.0, 3 * period_s)  # the recorder stops this long after the last message
     mono = fixtures.MONO_TOPIC
     offline = tmp_path / "offline"
     summary = process_bag(BAGS / "planar_flight", offline, [mono],
@@ -102,7 +117,8 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     processes = []
     try:
         recorder = start([*bag_cli, "record", live, "--topics", "/features", "/matches",
-                          "--idle-timeout", "5", "--discovery-timeout", "90"], env,
+                          "--idle-timeout", str(idle_s),
+                          "--discovery-timeout", "90"], env,
                          tmp_path / "recorder.log")
         processes.append(recorder)
         processes.append(start([BIN / "clidd-extractor", *ros_params(
@@ -118,13 +134,13 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
                       processes[2], 60)
         player = subprocess.run(
             [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono, "--remap",
-             f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", "1.0",
+             f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", str(rate),
              # the player's writer has the extractor's reader; the delay is for the other end
              "--start-delay", "3"],
-            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=120 + 20 * period_s)
         assert player.returncode == 0, player.stderr
         assert "/image 20" in player.stdout
-        recorder.wait(timeout=60)
+        recorder.wait(timeout=60 + idle_s)
         assert recorder.returncode == 0, (tmp_path / "recorder.log").read_text()
     finally:
         stop_all(processes)
@@ -134,14 +150,13 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     received = {stamp_ns(m.header): pointcloud2_to_features(m)
                 for _, m in read_topic(live, "/features")}
     assert len(reference) == 20
-    offline_fps = warm_throughput(weights)
     stamps = sorted(reference)
     share = len(received.keys() & reference.keys()) / len(reference)
     missing = [stamps.index(s) for s in stamps if s not in received]
-    print(f"live replay at rate 1.0: features for {share:.0%} of the frames (missing "
+    print(f"live replay at rate {rate:.2f}: features for {share:.0%} of the frames (missing "
           f"{missing}); the extractor alone runs at {offline_fps:.1f} frames/s here")
-    # How many frames a loaded CPU keeps up with is the bar at the end; first: what arrived
-    # is what the offline run computed for the same frames.
+    # How many frames arrived is the bar at the end; first: what arrived is what the offline
+    # run computed for the same frames.
     assert received and received.keys() <= reference.keys(), sorted(received)
     for stamp, features in received.items():
         np.testing.assert_allclose(features.keypoints, reference[stamp].keypoints, atol=1e-3)
@@ -157,13 +172,10 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
         ref = offline_pairs[m.stamp0, m.stamp1]
         np.testing.assert_array_equal(m.indices0, ref.indices0)
         np.testing.assert_array_equal(m.indices1, ref.indices1)
-    if share < 0.95 and offline_fps < 1.5 * RATE_HZ:
-        pytest.skip(f"the >= 95 % bar needs a CPU that keeps up: {offline_fps:.1f} "
-                    f"frames/s < 1.5 x {RATE_HZ:.0f} Hz here (received {share:.0%}; the "
-                    "features and matches that arrived agree with the offline run)")
     logs = "\n".join((tmp_path / f"{name}.log").read_text()[-1500:]
                      for name in ("extractor", "matcher", "recorder"))
-    assert share >= 0.95, f"missing frames {missing}; the logs:\n{logs}"
+    assert share >= 0.95, (f"missing frames {missing} at rate {rate:.2f} ({offline_fps:.1f} "
+                           f"frames/s measured); the logs:\n{logs}")
 
 
 def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain_id):

@@ -1,14 +1,13 @@
 """Real sequences from ../shared (KITTI, TUM): image folder -> bag with `clidd-bag record`
-into a temporary folder (never committed) -> `clidd-bag process`; every frame must be
-processed, and the inlier ratio of the matches under essential-matrix RANSAC with the given
-intrinsics is reported. Skipped when ../shared is absent."""
+into a temporary folder (never committed) -> `clidd-bag process` with the shipped A48; every
+frame must be processed, and the inlier ratio of the matches under essential-matrix RANSAC
+with the given intrinsics must reach a floor. Skipped when ../shared is absent."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
 from bag_helpers import read_topic
-from test_bag_process import shipped_a48_available
 
 from clidd_ros.bagio.messages import load_intrinsics
 from clidd_ros.tools.bag_cli import main
@@ -16,15 +15,10 @@ from msg_adapters import pointcloud2_to_matches
 
 pytestmark = [pytest.mark.shared, pytest.mark.slow]
 SEQUENCES = {"kitti_000100": "rate", "tum_fr2_desk": "filenames"}
+# Shipped A48, dual-softmax, 512 keypoints: measured 70.8 % (KITTI) and 71.2 % (TUM); the
+# floor leaves ten points of margin for other CPUs' rounding and RANSAC's draws.
+INLIER_RATIO_FLOOR = 0.60
 TOPIC = "/camera/image_raw"
-
-
-def weights_args() -> tuple[list[str], str]:
-    if shipped_a48_available():
-        return [], "shipped A48, dual_softmax"
-    # Random weights give no dual-softmax matches above threshold; MNN still pairs them.
-    return ["--weights", "random", "--method", "mnn", "--threshold", "0"], \
-        "random weights (shipped A48 not there yet), mnn"
 
 
 def inlier_ratio(matches, intrinsics) -> tuple[int, int]:
@@ -61,9 +55,8 @@ def test_real_sequence_bag_is_fully_processed(shared_dir, tmp_path, name, record
     images = read_topic(bag, TOPIC)
     assert len(images) == len(frames) and len(read_topic(bag, "/camera/camera_info")) == \
         len(frames)
-    extra, label = weights_args()
     assert main(["process", str(bag), str(output), "--device", "cpu", "--max-keypoints",
-                 "512", "--no-progress", *extra]) == 0
+                 "512", "--no-progress"]) == 0
     features = read_topic(output, f"{TOPIC}/features")
     assert [m.header.stamp for _, m in features] == [m.header.stamp for _, m in images]
     matches = read_topic(output, f"{TOPIC}/matches")
@@ -72,6 +65,6 @@ def test_real_sequence_bag_is_fully_processed(shared_dir, tmp_path, name, record
     assert total > 0
     ratio = inliers / total
     record_property(f"{name}_inlier_ratio", ratio)
-    print(f"{name} ({label}): {len(features)} frames, {total} matches, "
+    print(f"{name} (shipped A48, dual_softmax): {len(features)} frames, {total} matches, "
           f"essential-matrix RANSAC inlier ratio {ratio:.1%}")
-    assert 0.0 <= ratio <= 1.0
+    assert ratio >= INLIER_RATIO_FLOOR, f"{name}: inlier ratio {ratio:.1%}"

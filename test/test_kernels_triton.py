@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 import torch
 import torch.nn as nn
@@ -49,9 +50,43 @@ def interpreter_env(monkeypatch):
         monkeypatch.setenv("TRITON_INTERPRET", "1")
 
 
-def run_both(cfg, batch, count, **kwargs):
+def _tf32(x: np.ndarray) -> np.ndarray:
+    """fp32 rounded to TF32's 10 mantissa bits, to nearest with ties away from zero (what
+    the tensor cores' cvt.rna.tf32.f32 does)."""
+    bits = np.ascontiguousarray(x, np.float32).view(np.uint32)
+    return ((bits + np.uint32(0x1000)) & np.uint32(0xFFFFE000)).view(np.float32)
+
+
+@pytest.fixture
+def tensor_core_dots(monkeypatch):
+    """Under the interpreter, fp32 tl.dot honours input_precision as the GPU does: "tf32"
+    rounds both operands to TF32, "tf32x3" adds the two cross terms of the operands' TF32
+    remainders (the interpreter alone computes exact fp32 whatever the setting)."""
+    if ON_GPU:
+        return
+    from triton._C.libtriton import ir
+    from triton.runtime import interpreter
+
+    exact = interpreter.InterpreterBuilder.create_dot
+
+    def create_dot(self, a, b, d, input_precision, max_num_imprecise_acc):
+        if a.data.dtype != np.float32 or input_precision == ir.INPUT_PRECISION.IEEE:
+            return exact(self, a, b, d, input_precision, max_num_imprecise_acc)
+        a_hi, b_hi = _tf32(a.data), _tf32(b.data)
+        product = np.matmul(a_hi, b_hi)
+        if input_precision == ir.INPUT_PRECISION.TF32x3:
+            a_lo, b_lo = _tf32(a.data - a_hi), _tf32(b.data - b_hi)
+            product = np.matmul(a_hi, b_lo) + np.matmul(a_lo, b_hi) + product
+        return interpreter.TensorHandle(product + d.data, d.dtype.scalar)
+
+    monkeypatch.setattr(interpreter.InterpreterBuilder, "create_dot", create_dot)
+
+
+def run_both(cfg, batch, count, blocks=None, precision=kernels.DEFAULT_PRECISION, **kwargs):
+    """(fused, torch) descriptors; blocks and precision go to the fused kernels only."""
     inputs = make_inputs(cfg, batch, count, device=DEVICE)
-    fused = kernels.describe_triton(*inputs, max_offset=MAX_OFFSET, **kwargs)
+    fused = kernels.describe_triton(*inputs, max_offset=MAX_OFFSET, blocks=blocks,
+                                    precision=precision, **kwargs)
     reference = describe_torch(*inputs, max_offset=MAX_OFFSET, **kwargs)
     return fused, reference
 
@@ -145,6 +180,78 @@ def test_gradients(variant, monkeypatch):
         grads.append(torch.autograd.grad(out, leaves, grad_out))
     for fused, reference in zip(*grads, strict=True):
         torch.testing.assert_close(fused, reference, atol=1e-4, rtol=1e-4)
+
+
+def test_backward_is_the_derivative_of_the_fused_forward():
+    """For every input, <grad, v> from backward == the central difference of the Triton forward
+    along a random v: the recompute differentiates what the kernels compute, not only what
+    torch computes."""
+    cfg = get_config("T64")
+    leaves = list(make_inputs(cfg, 2, 40, device=DEVICE))
+    image = leaves.pop(2)
+    leaves = [*leaves.pop(0), *leaves]  # maps, keypoints, weights and biases
+    gen = torch.Generator().manual_seed(5)
+    grad_out = torch.randn(2, 40, cfg.c_desc, generator=gen).to(DEVICE)
+
+    def loss(tensors):
+        *maps, kp, pw, pb, aw, ab = tensors
+        out = kernels.describe_triton(maps, kp, image, pw, pb, aw, ab, max_offset=MAX_OFFSET)
+        return (out.double() * grad_out).sum()
+
+    variables = [t.clone().requires_grad_(True) for t in leaves]
+    grads = torch.autograd.grad(loss(variables), variables)
+    # Small enough that few bilinear taps cross a pixel edge (at 1e-3 the predictor weight's
+    # difference is 30 % off, in float64 too), large enough over the fp32 forward's rounding
+    # (about 0.03 in these differences).
+    eps = 1e-4
+    for index, (leaf, grad) in enumerate(zip(leaves, grads, strict=True)):
+        direction = torch.randn(leaf.shape, generator=gen).to(DEVICE)
+
+        def moved(sign, index=index, direction=direction):
+            return [t + sign * eps * direction if k == index else t
+                    for k, t in enumerate(leaves)]
+
+        with torch.no_grad():
+            numeric = (loss(moved(1)) - loss(moved(-1))).item() / (2 * eps)
+        predicted = (grad.double() * direction).sum().item()
+        assert numeric == pytest.approx(predicted, rel=5e-2, abs=5e-2), index
+
+
+def _chunks(variant: str, blocks: dict[str, int]) -> tuple[int, int]:
+    """(channel chunks of the widest level, sample groups) the descriptor loops run for a
+    configuration of the autotuner once clipped to the variant's shapes."""
+    cfg = get_config(variant)
+    clipped = kernels._descriptor_blocks(cfg.channels, cfg.m, blocks["BLOCK_K"],
+                                         blocks["BLOCK_M"], blocks["BLOCK_C"])
+    widest = max(range(3), key=lambda level: cfg.channels[level])
+    return (triton.cdiv(cfg.channels[widest], clipped[f"BLOCK_C{widest + 1}"]),
+            triton.cdiv(cfg.m, clipped["BLOCK_M"]))
+
+
+GPU_CONFIGS = [c.kwargs for c in kernels._descriptor_tuned.configs]
+
+
+@pytest.mark.parametrize("blocks", GPU_CONFIGS,
+                         ids=["k{BLOCK_K}-m{BLOCK_M}-c{BLOCK_C}".format(**c) for c in GPU_CONFIGS])
+def test_gpu_block_configurations_and_precision_match_torch(blocks, tensor_core_dots):
+    """Every configuration the GPU autotuner may pick, with the GPU's tf32x3 products: L64's
+    widest level (96 channels) takes several channel chunks and its 16 samples several groups,
+    and 150 keypoints span several keypoint blocks with a partial last one."""
+    assert _chunks("L64", blocks) >= (2, 4)
+    cfg = get_config("L64")
+    block = (blocks["BLOCK_K"], blocks["BLOCK_M"], blocks["BLOCK_C"])
+    fused, reference = run_both(cfg, 2, 150, blocks=block, precision="tf32x3")
+    assert max_diff(fused, reference) <= TOL
+
+
+def test_tf32x3_products_are_needed_for_the_tolerance(tensor_core_dots):
+    """The reason the GPU path pays for three passes: single TF32 products miss the 1e-4 bar
+    that tf32x3 meets (and the emulation above is live). Measured with the emulation: 1.9e-4
+    and 3e-7."""
+    cfg = get_config("L64")
+    errors = {precision: max_diff(*run_both(cfg, 2, 150, precision=precision))
+              for precision in ("tf32", "tf32x3")}
+    assert errors["tf32x3"] <= TOL < errors["tf32"], errors
 
 
 def test_gradients_of_some_inputs_only():

@@ -120,14 +120,25 @@ def test_cuda_without_gpu_is_a_clear_start_up_error(spawn, ros_domain_id):
     assert "CUDA is not available" in node.output() and "Traceback" not in node.output()
 
 
-def test_shipped_weights_missing_names_the_file(spawn, ros_domain_id):
-    from clidd_ros.model.weights import shipped_path
+def run_without_shipped_weights(tmp_path: Path, module: str,
+                                *args: str) -> subprocess.CompletedProcess:
+    """``module``'s main in its own process whose shipped-weights folder is an empty one: a
+    checkout before any weights were shipped, without touching the real folder."""
+    empty = tmp_path / "no_weights"
+    empty.mkdir()
+    code = ("import sys; from pathlib import Path; import clidd_ros.model.weights as w; "
+            f"w.WEIGHTS_DIR = Path({str(empty)!r}); w.MANIFEST = w.WEIGHTS_DIR / 'manifest.json'; "
+            f"from {module} import main; sys.exit(main())")
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True,
+                          env=os.environ.copy(), timeout=120)
 
-    if shipped_path("A48").is_file():
-        pytest.skip("shipped A48 weights are present")
-    node = spawn("clidd-extractor", "-p", "device:=cpu")
-    assert node.proc.wait(120) == 2
-    assert str(shipped_path("A48")) in node.output()
+
+def test_shipped_weights_missing_names_the_file(tmp_path, ros_domain_id):
+    done = run_without_shipped_weights(tmp_path, "clidd_ros.nodes.extractor_node",
+                                       "--ros-args", "-p", "device:=cpu")
+    output = done.stdout + done.stderr
+    assert done.returncode == 2, output
+    assert str(tmp_path / "no_weights" / "A48.pt") in output and "Traceback" not in output
 
 
 def test_extractor_process_remap_namespace_params_file(ros, spawn):
@@ -262,11 +273,7 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
         assert (out / "matches.png").is_file()
 
 
-def test_demo_refuses_without_shipped_weights(ros_domain_id):
-    from clidd_ros.model.weights import shipped_path
-
-    if shipped_path("A48").is_file():
-        pytest.skip("shipped A48 weights are present")
-    done = subprocess.run([sys.executable, "-m", "clidd_ros.tools.demo"], capture_output=True,
-                          text=True, timeout=120)
-    assert done.returncode == 2 and str(shipped_path("A48")) in done.stderr
+def test_demo_refuses_without_shipped_weights(tmp_path, ros_domain_id):
+    done = run_without_shipped_weights(tmp_path, "clidd_ros.tools.demo")
+    assert done.returncode == 2, done.stderr
+    assert str(tmp_path / "no_weights" / "A48.pt") in done.stderr

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -11,6 +12,7 @@ import torch.nn.functional as F
 from clidd_ros.model.weights import WeightsError, sha256_of
 from clidd_ros.training.data import HomographyRanges, make_pair, random_homography, warp_points
 from clidd_ros.training.losses import (
+    TEMPERATURE,
     dual_softmax_loss,
     orthogonal_procrustes_loss,
     procrustes_targets,
@@ -104,7 +106,7 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     # --init: a new run (fresh log and lr schedule) from the exported weights starts where
     # the first run ended, not where a random network starts.
     tuned = TrainConfig(variant="A48", cache=str(cache), out=str(tmp_path / "tuned"),
-                        iterations=5, batch_size=2, lr=1e-4, threads=1)
+                        iterations=5, batch_size=2, lr=1e-4, threads=1, warmup_iterations=0)
     train(tuned, init=exported)
     tuned_log = np.genfromtxt(tmp_path / "tuned" / "log.csv", delimiter=",", names=True)
     assert len(tuned_log) == 5 and tuned_log["lr"][0] == pytest.approx(1e-4)
@@ -178,3 +180,92 @@ def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp
     again = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
     assert again["metrics"] == {"MHA@3": 98.0}
     assert again["fine_tuned_from"] == entry["fine_tuned_from"]
+
+
+# ----------------------------------------------------------------------------- known answers
+# Each loss term on inputs whose value follows from the formula by hand, so that a wrong sign,
+# transpose, mask or temperature in any one term fails here even when the total still falls.
+
+@pytest.mark.parametrize("temperature", [TEMPERATURE, 2.0])
+def test_dual_softmax_reaches_its_analytic_minimum_on_identical_orthonormal_descriptors(
+        temperature):
+    # S = I: every row and column holds one exp(t) and n - 1 ones.
+    n = 16
+    a = torch.eye(n, dtype=torch.float64)
+    visible = torch.ones(n, dtype=torch.bool)
+    expected = 2 * math.log1p((n - 1) * math.exp(-temperature))
+    loss = dual_softmax_loss(a, a, visible, temperature=temperature)
+    assert loss.item() == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # A derangement: each diagonal entry is 0 and the exp(t) sits elsewhere in its row/column.
+    shuffled = a[torch.roll(torch.arange(n), 1)]
+    expected = 2 * math.log(math.exp(temperature) + n - 1)
+    assert dual_softmax_loss(a, shuffled, visible, temperature=temperature).item() == \
+        pytest.approx(expected, rel=1e-9)
+
+
+def test_dual_softmax_ignores_invisible_points():
+    n = 16
+    a = torch.eye(n, dtype=torch.float64)
+    b = a.clone()
+    visible = torch.arange(n) % 2 == 0
+    b[~visible] = a[0]  # invisible rows point at a visible one: they must not compete
+    expected = 2 * math.log1p((visible.sum().item() - 1) * math.exp(-TEMPERATURE))
+    assert dual_softmax_loss(a, b, visible).item() == pytest.approx(expected, rel=1e-9)
+
+
+def _unit_perpendicular(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    noise = torch.randn(x.shape, generator=generator)
+    return F.normalize(noise - (noise * x).sum(1, keepdim=True) * x, dim=1)
+
+
+def test_procrustes_recovers_a_known_rotation_and_scores_the_remaining_angle():
+    generator = torch.Generator().manual_seed(3)
+    teacher = F.normalize(torch.randn(2000, 64, generator=generator), dim=1)
+    target = procrustes_targets(teacher, 16)
+    rotation, _ = torch.linalg.qr(torch.randn(16, 16, generator=generator))
+    aligned = target @ rotation  # loss 0: test_procrustes_loss_is_zero_for_a_rotated_...
+    # Every student row at 60 degrees from its rotated target: cosine 1/2 once the rotation is
+    # found, so (1 - 1/2)^2; random perpendicular parts let a fitted rotation gain only a little.
+    tilted = 0.5 * aligned + math.sqrt(0.75) * _unit_perpendicular(aligned, generator)
+    assert orthogonal_procrustes_loss(tilted, teacher).item() == pytest.approx(0.25, rel=0.05)
+    # Unrelated unit vectors: cosines near 0, so the loss just under 1 (0.91 measured: what a
+    # rotation fitted to noise gains).
+    unrelated = F.normalize(torch.randn(2000, 16, generator=generator), dim=1)
+    assert 0.8 < orthogonal_procrustes_loss(unrelated, teacher).item() < 1.0
+
+
+def test_procrustes_target_of_a_full_rank_teacher_is_a_rotation_of_it():
+    generator = torch.Generator().manual_seed(4)
+    teacher = F.normalize(torch.randn(300, 16, generator=generator), dim=1)
+    target = procrustes_targets(teacher, 16)
+    gram = lambda x: x @ x.t()  # noqa: E731 - a rotation keeps every pairwise cosine
+    torch.testing.assert_close(gram(target), gram(teacher))
+    assert orthogonal_procrustes_loss(teacher, teacher).item() < 1e-8
+
+
+def _peaked_logits(keypoints: list[tuple[int, int]], peak: float, size: int = 32
+                   ) -> torch.Tensor:
+    logits = torch.full((1, 1, size, size), -1e4, dtype=torch.float64)
+    for x, y in keypoints:
+        logits[0, 0, y, x] = peak
+    return logits
+
+
+def test_unfold_softmax_known_values():
+    cells = (32 // 8) ** 2
+    # One keypoint in each of three cells (x != y, so a swapped axis misses them), the logit
+    # peak on exactly those pixels: those cells cost log(1 + exp(-peak)), empty ones ~0.
+    pixels = [(3, 1), (12, 5), (29, 22)]
+    keypoints = torch.tensor(pixels, dtype=torch.float64) + torch.tensor([0.4, -0.3])
+    loss = unfold_softmax_loss(_peaked_logits(pixels, 10.0), [keypoints])
+    assert loss.item() == pytest.approx(3 / cells * math.log1p(math.exp(-10.0)), rel=1e-6)
+    swapped = [(y, x) for x, y in pixels]
+    assert unfold_softmax_loss(_peaked_logits(swapped, 10.0), [keypoints]).item() > 1000
+    # A flat map: every window is uniform over 64 pixels and the dustbin, whatever the target.
+    flat = torch.zeros(1, 1, 32, 32, dtype=torch.float64)
+    assert unfold_softmax_loss(flat, [keypoints]).item() == pytest.approx(math.log(65))
+    # Two keypoints in one cell share the target: log 2 at best, reached with equal peaks.
+    pair = [(1, 1), (6, 6)]
+    loss = unfold_softmax_loss(_peaked_logits(pair, 30.0),
+                               [torch.tensor(pair, dtype=torch.float64)])
+    assert loss.item() == pytest.approx(math.log(2) / cells, rel=1e-6)

@@ -4,22 +4,26 @@ Two launches per call, whatever the variant:
 
 1. ``_offsets_kernel``: for a block of keypoints, one bilinear sample per predictor level at
    the keypoint, projected on chip to the ``S * M * 2`` offsets (bias, clamp); the only
-   intermediate written to global memory is this (B, N, S*M*2) offsets tensor.
+   intermediate the kernels write to global memory is this (B, N, S*M*2) offsets tensor.
 2. ``_descriptor_kernel``: for a block of keypoints, the 3*M deformable samples of every
    level, each (keypoints x channels) tile multiplied at once by its slice of the aggregation
    weight and accumulated in registers (the layer-wise partial products), then bias and the
    optional L2 normalisation; only the (B, N, C_desc) descriptors are stored.
 
 No (N, C_sum * M) sample tensor and no per-level partial descriptor ever reaches global
-memory. Feature maps are read channels-last (NHWC, converted here), fp32 or fp16; samples
-and accumulation are fp32, fp32 products use 3xTF32 (about fp32 accuracy), fp16 maps use fp16
-products with fp32 accumulation; the output is fp32. Semantics are those of
+memory. Before the launches the wrapper makes copies, freed when the call returns: the three
+feature maps in NHWC (skipped for maps already channels-last; U128 at 480x640 in fp32:
+3,148,800 values = 12.6 MB), the predictor weight transposed (C_in, P) and the aggregation
+weight as (M, C_sum, D) (U128: 0.3 MB and 6.8 MB, 3.4 MB in fp16). Feature maps are fp32
+or fp16; samples and accumulation are fp32, fp32 products use 3xTF32 (about fp32 accuracy),
+fp16 maps use fp16 products with fp32 accumulation; the output is fp32. Semantics are those of
 :mod:`.torch_ops`, including the ablations (single-level predictor, shared sampler).
 Backward recomputes the chunked torch path chunk by chunk (:class:`_DescribeTriton`), so
 training memory stays bounded too.
 
 Under ``TRITON_INTERPRET=1`` (read when this module is imported) the kernels run on CPU
-tensors with a single block configuration; that is how CI proves equality with the torch path.
+tensors with one block configuration unless ``blocks`` is given; that is how CI proves
+equality with the torch path, the GPU's block configurations included.
 """
 from __future__ import annotations
 
@@ -36,8 +40,8 @@ LEVELS = 3
 # Fixed when the kernels are decorated (import time), as Triton itself does.
 INTERPRETED = interpreter_mode()
 # fp32 products on GPU: three TF32 tensor-core passes (about fp32 accuracy, the 1e-4 bar);
-# the interpreter computes exact fp32 products whatever the setting.
-PRECISION = tl.constexpr("ieee" if INTERPRETED else "tf32x3")
+# the interpreter computes exact fp32 products whatever the setting (tests can emulate TF32).
+DEFAULT_PRECISION = "ieee" if INTERPRETED else "tf32x3"
 
 
 @triton.jit
@@ -92,7 +96,7 @@ def _bilinear_tile(base, chans, channels, p00, p01, p10, p11, w00, w01, w10, w11
 def _predict_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
                    w_ptr, chan_start, p_count,
                    C: tl.constexpr, P_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
-                   BLOCK_C: tl.constexpr):
+                   BLOCK_C: tl.constexpr, PRECISION: tl.constexpr):
     """acc (BLOCK_K, P_PAD) += point samples of one level @ its predictor weight slice."""
     p00, p01, p10, p11, w00, w01, w10, w11 = _corners(
         kx[:, None], ky[:, None], scale_x, scale_y, batch, height, width, C)
@@ -112,7 +116,7 @@ def _offsets_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, w_ptr, b_ptr, ou
                     n, n_bucket, p_count, scale_x, scale_y, max_offset,
                     C1: tl.constexpr, C2: tl.constexpr, C3: tl.constexpr,
                     PRED_LEVELS: tl.constexpr, HAS_BIAS: tl.constexpr, P_PAD: tl.constexpr,
-                    BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr):
+                    PRECISION: tl.constexpr, BLOCK_K: tl.constexpr, BLOCK_C: tl.constexpr):
     """Clamped offsets (B, N, P) for a block of keypoints; w_ptr: the (C_in, P) transposed
     predictor weight. n_bucket (log2 of N, clipped) only keys the autotuner."""
     pid = tl.program_id(0)
@@ -124,13 +128,14 @@ def _offsets_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, w_ptr, b_ptr, ou
     ky = tl.load(kp_ptr + rows * 2 + 1, mask=row_mask, other=0.0)
     acc = tl.zeros((BLOCK_K, P_PAD), dtype=tl.float32)
     acc = _predict_level(acc, f1, batch, h1, w1, kx, ky, scale_x, scale_y,
-                         w_ptr, 0, p_count, C1, P_PAD, BLOCK_K, BLOCK_C)
+                         w_ptr, 0, p_count, C1, P_PAD, BLOCK_K, BLOCK_C, PRECISION)
     if PRED_LEVELS >= 2:
         acc = _predict_level(acc, f2, batch, h2, w2, kx, ky, scale_x, scale_y,
-                             w_ptr, C1, p_count, C2, P_PAD, BLOCK_K, BLOCK_C)
+                             w_ptr, C1, p_count, C2, P_PAD, BLOCK_K, BLOCK_C, PRECISION)
     if PRED_LEVELS >= 3:
         acc = _predict_level(acc, f3, batch, h3, w3, kx, ky, scale_x, scale_y,
-                             w_ptr, C1 + C2, p_count, C3, P_PAD, BLOCK_K, BLOCK_C)
+                             w_ptr, C1 + C2, p_count, C3, P_PAD, BLOCK_K, BLOCK_C,
+                             PRECISION)
     outs = tl.arange(0, P_PAD)
     out_mask = outs < p_count
     if HAS_BIAS:
@@ -144,7 +149,8 @@ def _offsets_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, w_ptr, b_ptr, ou
 def _aggregate_level(acc, feat, batch, height, width, kx, ky, scale_x, scale_y,
                      off_rows, row_mask, off_set, w_ptr, chan_start, c_sum, d_count,
                      C: tl.constexpr, M: tl.constexpr, D_PAD: tl.constexpr,
-                     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr):
+                     BLOCK_K: tl.constexpr, BLOCK_M: tl.constexpr, BLOCK_C: tl.constexpr,
+                     PRECISION: tl.constexpr):
     """acc (BLOCK_K, D_PAD) += the level's M samples @ their aggregation weight slices.
 
     BLOCK_M samples at a time: their (BLOCK_K, BLOCK_M * BLOCK_C) tile meets the matching
@@ -181,7 +187,7 @@ def _descriptor_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, off_ptr, w_pt
                        out_ptr, n, n_bucket, p_count, c_sum, d_count, scale_x, scale_y,
                        C1: tl.constexpr, C2: tl.constexpr, C3: tl.constexpr, M: tl.constexpr,
                        SHARED: tl.constexpr, HAS_BIAS: tl.constexpr, NORMALIZE: tl.constexpr,
-                       D_PAD: tl.constexpr, BLOCK_K: tl.constexpr,
+                       D_PAD: tl.constexpr, PRECISION: tl.constexpr, BLOCK_K: tl.constexpr,
                        BLOCK_M: tl.constexpr, BLOCK_C1: tl.constexpr, BLOCK_C2: tl.constexpr,
                        BLOCK_C3: tl.constexpr):
     """Descriptors (B, N, D) fp32 for a block of keypoints, from the offsets of kernel 1;
@@ -198,13 +204,13 @@ def _descriptor_kernel(f1, f2, f3, h1, w1, h2, w2, h3, w3, kp_ptr, off_ptr, w_pt
     acc = tl.zeros((BLOCK_K, D_PAD), dtype=tl.float32)
     acc = _aggregate_level(acc, f1, batch, h1, w1, kx, ky, scale_x, scale_y, offs, row_mask,
                            0, w_ptr, 0, c_sum, d_count, C1, M, D_PAD, BLOCK_K, BLOCK_M,
-                           BLOCK_C1)
+                           BLOCK_C1, PRECISION)
     acc = _aggregate_level(acc, f2, batch, h2, w2, kx, ky, scale_x, scale_y, offs, row_mask,
                            0 if SHARED else 1, w_ptr, C1, c_sum, d_count, C2, M, D_PAD,
-                           BLOCK_K, BLOCK_M, BLOCK_C2)
+                           BLOCK_K, BLOCK_M, BLOCK_C2, PRECISION)
     acc = _aggregate_level(acc, f3, batch, h3, w3, kx, ky, scale_x, scale_y, offs, row_mask,
                            0 if SHARED else 2, w_ptr, C1 + C2, c_sum, d_count, C3, M, D_PAD,
-                           BLOCK_K, BLOCK_M, BLOCK_C3)
+                           BLOCK_K, BLOCK_M, BLOCK_C3, PRECISION)
     outs = tl.arange(0, D_PAD)
     out_mask = outs < d_count
     if HAS_BIAS:
@@ -276,6 +282,7 @@ _descriptor_tuned = triton.autotune(
 # Under the interpreter the cost is per operation, not per element: one fixed configuration
 # with every sample and every channel of a level in one tile keeps CI runs short.
 _INTERPRET_BLOCK_K = 32
+WHOLE_LEVEL = 1 << 30  # a block_c that the clipping turns into the level's width
 
 
 def _pad(value: int) -> int:
@@ -316,7 +323,8 @@ def _check(features, keypoints, predictor_weight, aggregation_weight) -> tuple[i
 
 
 def _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
-             aggregation_weight, aggregation_bias, max_offset, normalize) -> torch.Tensor:
+             aggregation_weight, aggregation_bias, max_offset, normalize, blocks,
+             precision) -> torch.Tensor:
     sets, pred_levels = _check(features, keypoints, predictor_weight, aggregation_weight)
     batch, count, _ = keypoints.shape
     c_desc, c_sum, m = aggregation_weight.shape
@@ -344,18 +352,19 @@ def _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
     offsets_args = (*maps, *sizes, kp, pred_w, pred_b, offsets, count, n_bucket, p_count,
                     2.0 / width, 2.0 / height, float(max_offset))
     offsets_meta = dict(PRED_LEVELS=pred_levels, HAS_BIAS=predictor_bias is not None,
-                        P_PAD=_pad(p_count), **shape)
+                        P_PAD=_pad(p_count), PRECISION=precision, **shape)
     descriptor_args = (*maps, *sizes, kp, offsets, agg_w, agg_b, out, count, n_bucket, p_count,
                        c_sum, c_desc, 2.0 / width, 2.0 / height)
     descriptor_meta = dict(M=m, SHARED=sets == 1, HAS_BIAS=aggregation_bias is not None,
-                           NORMALIZE=normalize, D_PAD=_pad(c_desc), **shape)
-    if INTERPRETED:
-        grid = (triton.cdiv(count, _INTERPRET_BLOCK_K), batch)
+                           NORMALIZE=normalize, D_PAD=_pad(c_desc), PRECISION=precision,
+                           **shape)
+    if blocks is not None or INTERPRETED:
+        block_k, block_m, block_c = blocks or (_INTERPRET_BLOCK_K, m, WHOLE_LEVEL)
+        grid = (triton.cdiv(count, block_k), batch)
         _offsets_kernel[grid](*offsets_args, **offsets_meta,
-                              **_offsets_blocks(channels, _INTERPRET_BLOCK_K, 1 << 30))
+                              **_offsets_blocks(channels, block_k, block_c))
         _descriptor_kernel[grid](*descriptor_args, **descriptor_meta,
-                                 **_descriptor_blocks(channels, m, _INTERPRET_BLOCK_K, m,
-                                                      1 << 30))
+                                 **_descriptor_blocks(channels, m, block_k, block_m, block_c))
     else:
         grid = lambda meta: (triton.cdiv(count, meta["BLOCK_K"]), batch)
         _offsets_tuned[grid](*offsets_args, **offsets_meta)
@@ -367,19 +376,21 @@ class _DescribeTriton(torch.autograd.Function):
     """Triton forward; backward recomputes the torch path chunk by chunk (bounded memory)."""
 
     @staticmethod
-    def forward(ctx, image_size, max_offset, normalize, keypoints, predictor_weight,
-                predictor_bias, aggregation_weight, aggregation_bias, *features):
+    def forward(ctx, image_size, max_offset, normalize, blocks, precision, keypoints,
+                predictor_weight, predictor_bias, aggregation_weight, aggregation_bias,
+                *features):
         ctx.settings = (image_size, max_offset, normalize)
         ctx.save_for_backward(keypoints, predictor_weight, predictor_bias, aggregation_weight,
                               aggregation_bias, *features)
         return _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
-                        aggregation_weight, aggregation_bias, max_offset, normalize)
+                        aggregation_weight, aggregation_bias, max_offset, normalize, blocks,
+                        precision)
 
     @staticmethod
     def backward(ctx, grad_out):
         image_size, max_offset, normalize = ctx.settings
         keypoints, *originals = ctx.saved_tensors
-        needs_kp, wanted = ctx.needs_input_grad[3], ctx.needs_input_grad[4:]
+        needs_kp, wanted = ctx.needs_input_grad[5], ctx.needs_input_grad[6:]
         # fp32 recompute (grid_sample wants one dtype); gradients go back in the input dtypes.
         leaves = [t.detach().to(torch.float32).requires_grad_(need) if t is not None else None
                   for t, need in zip(originals, wanted, strict=True)]
@@ -408,7 +419,7 @@ class _DescribeTriton(torch.autograd.Function):
             kp_grad = (torch.cat(kp_grads, dim=1) if kp_grads
                        else torch.zeros_like(keypoints, dtype=torch.float32))
             kp_grad = kp_grad.to(keypoints.dtype)
-        return (None, None, None, kp_grad, *grads)
+        return (None, None, None, None, None, kp_grad, *grads)
 
 
 def describe_triton(
@@ -422,12 +433,17 @@ def describe_triton(
     *,
     max_offset: float = 128.0,
     normalize: bool = True,
+    blocks: tuple[int, int, int] | None = None,
+    precision: str = DEFAULT_PRECISION,
 ) -> torch.Tensor:
     """Descriptors (B, N, C_desc) fp32 from the fused kernels; same semantics as describe_torch.
 
     Differentiable with respect to the feature maps, keypoints and weights (backward through
-    the chunked torch path).
+    the chunked torch path). For tests: ``blocks`` = (BLOCK_K, BLOCK_M, BLOCK_C), clipped to
+    the shapes as the autotuner's configurations are, replaces the autotuner (GPU) or the one
+    interpreter configuration; ``precision`` is the fp32 ``tl.dot`` input precision.
     """
     return _DescribeTriton.apply(tuple(image_size), float(max_offset), bool(normalize),
+                                 None if blocks is None else tuple(blocks), precision,
                                  keypoints, predictor_weight, predictor_bias,
                                  aggregation_weight, aggregation_bias, *features)
