@@ -403,6 +403,14 @@ class ApproximateSync:
             self.unpaired += 1
         return None
 
+    def drain(self) -> int:
+        """Empty both queues (at stop: these items will never be paired); how many there were."""
+        count = sum(len(queue) for queue in self._queues)
+        for queue in self._queues:
+            queue.clear()
+        self.unpaired += count
+        return count
+
     def _prune(self, side: int, before: float) -> None:
         queue = self._queues[side]
         while queue and queue[0][0] < before:

@@ -97,6 +97,29 @@ def test_matcher_exit_line_adds_up_with_a_frame_waiting_at_the_stop(ros, spawn):
     assert (counts["unpaired"], counts["malformed"]) == (1, 1) and counts["dropped"] >= 1
 
 
+def test_matcher_pair_mode_exit_line_adds_up(ros, spawn):
+    """Pair mode counts messages in ``received`` and ``unpaired``, pairs in the outcomes:
+    received = 2 x (matched + incompatible + dropped + malformed + failed) + unpaired, with
+    the messages still waiting for a partner at exit counted as unpaired."""
+    node = spawn("clidd-matcher", "-p", "mode:=pair", *RELIABLE_ARGS)
+    diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+    pubs = [publish_to(ros, node, PointCloud2, f"features{side}") for side in "01"]
+    rng = np.random.default_rng(1)
+    keypoints = rng.uniform(0, 640, (256, 2)).astype(np.float32)
+    descriptors = rng.normal(size=(256, 48)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    for sec in range(3):  # three pairs, then one frame on side 0 whose partner never comes
+        for pub in pubs:
+            pub.publish(features_msg(keypoints, descriptors, "A48", sec=sec))
+    pubs[0].publish(features_msg(keypoints, descriptors, "A48", sec=10))
+    wait_for_diagnostics(diagnostics, "matcher", lambda v: v.get("received") == "7")
+    counts = exit_counts(node, "clidd-matcher")
+    pairs = (counts["matched"] + counts["incompatible"] + counts["dropped"]
+             + counts["malformed"] + counts["failed"])
+    assert counts["received"] == 7 == 2 * pairs + counts["unpaired"], counts
+    assert counts["unpaired"] == 1, counts
+
+
 def test_vo_exit_line_adds_up(ros, spawn):
     node = spawn("clidd-vo", "-p", "diagnostics_period:=0.1")
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")

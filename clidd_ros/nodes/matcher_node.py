@@ -235,6 +235,10 @@ def _node_class():
 
         def close(self) -> None:
             self.worker.stop()
+            with self._sync_lock:  # what waits for a partner at exit will never get one
+                waiting = self._sync.drain()
+            if waiting:
+                self.health.counters.add("unpaired", waiting)
 
     return MatcherNode
 
