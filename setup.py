@@ -26,6 +26,7 @@ SCRIPTS = {
     "clidd-bench": "clidd_ros.tools.bench_cli:main",
     "clidd-train": "clidd_ros.tools.train_cli:main",
     "clidd-eval": "clidd_ros.tools.eval_cli:main",
+    "clidd-export": "clidd_ros.tools.export_cli:main",
 }
 
 setup(
@@ -58,6 +59,8 @@ setup(
         "ros": ["ros-jazzy-rclpy", "ros-jazzy-common-interfaces", "ros-jazzy-rmw-fastrtps-cpp"],
         "gpu": ["triton>=3.0"],
         "train": ["kornia>=0.7"],
+        # CPU inference engines: Extractor(backend="onnxruntime" | "openvino"), clidd-export.
+        "engines": ["onnx>=1.16", "onnxruntime>=1.18", "openvino>=2024.0"],
         "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
     },
     zip_safe=False,

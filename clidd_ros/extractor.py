@@ -3,6 +3,14 @@
 Keypoint convention: (x, y) in input-image pixels, float32, where integer values are pixel
 centres (OpenCV's convention). The network runs on the image resized so that H and W are
 multiples of 32 (and the longer side at most ``max_image_size``); keypoints are mapped back.
+
+Backends: ``torch`` (the reference), ``triton`` (fused description kernel, CUDA) and the CPU
+engines ``onnxruntime`` and ``openvino`` (:mod:`clidd_ros.engines`), which run the same
+network exported to ONNX, fixed-size graphs per network size, cached on disk. With an
+engine, keypoint selection (NMS, top-k, sub-pixel) is still the torch code on the engine's
+logits, and the dense part is one graph: ``timings_ms["backbone"]`` then holds backbone and
+detection head together and ``timings_ms["detect"]`` is 0; a gray image goes into the
+engine's gray graph as one channel.
 """
 from __future__ import annotations
 
@@ -14,10 +22,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .engines import ENGINES
 from .kernels import resolve_backend
 from .model import build_model, fuse_bn, get_config
 from .model.postprocess import select_keypoints
-from .model.weights import WeightsError, load_into, read_state_dict, shipped_state_dict
+from .model.weights import (
+    WeightsError,
+    load_into,
+    load_manifest,
+    read_state_dict,
+    sha256_of,
+    shipped_state_dict,
+)
 
 MIN_SIDE = 32
 
@@ -49,8 +65,9 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return torch.device(device)
 
 
-def image_to_tensor(image: np.ndarray) -> torch.Tensor:
-    """Validate an HxW (uint8/uint16/float32) or HxWx3 uint8 RGB image -> (1, 3, H, W) in [0, 1]."""
+def image_to_tensor(image: np.ndarray, gray_channels: int = 3) -> torch.Tensor:
+    """Validate an HxW (uint8/uint16/float32) or HxWx3 uint8 RGB image -> (1, 3, H, W) in [0, 1]
+    (a gray image in all three channels; ``gray_channels=1``: (1, 1, H, W) for a gray one)."""
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim == 2:
@@ -73,7 +90,7 @@ def image_to_tensor(image: np.ndarray) -> torch.Tensor:
         tensor /= scale
     else:
         tensor = torch.nan_to_num_(tensor).clamp_(0.0, 1.0)
-    tensor = tensor[None, None].expand(1, 3, height, width) if image.ndim == 2 else \
+    tensor = tensor[None, None].expand(1, gray_channels, height, width) if image.ndim == 2 else \
         tensor.permute(2, 0, 1)[None]
     return tensor.contiguous()
 
@@ -96,6 +113,9 @@ class Extractor:
 
     ``weights``: None = the shipped weights of ``variant``; a path = our own or an official
     release file (plain state dict, loaded with weights_only=True); "random" = random init.
+    ``backend``: auto (triton on CUDA when installed, else torch), torch, triton, onnxruntime
+    or openvino (CPU engines: ``device`` auto then means the CPU; a missing engine package is
+    an EngineUnavailable error naming ``pip install .[engines]``).
     """
 
     def __init__(
@@ -120,7 +140,8 @@ class Extractor:
             raise ValueError(f"max_image_size must be >= {MIN_SIDE}, got {max_image_size}")
         self.config = get_config(variant, **ablation)
         self.variant = self.config.name
-        self.device = resolve_device(device)
+        self.device = resolve_device("cpu" if backend in ENGINES and device == "auto"
+                                     else device)
         self.backend = resolve_backend(backend, self.device)
         self.max_keypoints = int(max_keypoints)
         self.nms_radius = int(nms_radius)
@@ -129,6 +150,7 @@ class Extractor:
         self.subpixel = subpixel
         self._fuse = fuse
         self.weights_source = "random" if weights == "random" else str(weights or "shipped")
+        self._engine = None  # an engines.network.EngineNetwork for the engine backends
         network = build_model(self.config)
         if weights is None:
             load_into(network, shipped_state_dict(self.variant), f"shipped {self.variant} weights")
@@ -139,6 +161,18 @@ class Extractor:
     def _set_network(self, network: torch.nn.Module) -> None:
         network = network.eval()
         self.model = (fuse_bn(network) if self._fuse else network).to(self.device)
+        if self.backend in ENGINES:
+            from .engines.network import EngineNetwork
+            self._engine = EngineNetwork(self.backend, self.model, weights=self.weights_source,
+                                         weights_sha256=self.weights_sha256())
+
+    def weights_sha256(self) -> str | None:
+        """sha256 of the weights file (None for random weights), for the engine's sidecar."""
+        if self.weights_source == "random":
+            return None
+        if self.weights_source == "shipped":
+            return load_manifest()["variants"][self.variant]["sha256"]
+        return sha256_of(Path(self.weights_source))
 
     def load_official(self, path: str | Path) -> None:
         """Load an authors' release file (A48.pth ... U128.pth) into this extractor."""
@@ -165,8 +199,7 @@ class Extractor:
         if height % 32 or width % 32 or height < MIN_SIDE or width < MIN_SIDE:
             raise ValueError(f"H and W must be multiples of 32 (>= 32), got {height}x{width}")
         images = images.to(self.device, torch.float32)
-        levels = self.model.backbone(images)
-        logits = self.model.detect(levels)
+        logits, levels = self._dense(images)
         selected = select_keypoints(logits, self.max_keypoints, self.nms_radius,
                                     self.score_threshold, subpixel=self.subpixel)
         counts = [len(k) for k, _ in selected]
@@ -174,7 +207,7 @@ class Extractor:
         padded = images.new_zeros(len(selected), n_max, 2)
         for b, (kps, _) in enumerate(selected):
             padded[b, :len(kps)] = kps
-        descriptors = self.model.describe(levels, padded, (height, width), backend=self.backend)
+        descriptors = self._describe(levels, padded, (height, width))
         return [(kps, scores, descriptors[b, :len(kps)])
                 for b, (kps, scores) in enumerate(selected)]
 
@@ -192,7 +225,8 @@ class Extractor:
     @torch.inference_mode()
     def _extract(self, image: np.ndarray, start: float) -> Features:
         timings = {}
-        tensor = image_to_tensor(image)
+        # An engine has a graph for gray images (dense_gray): no three-channel copy for it.
+        tensor = image_to_tensor(image, gray_channels=3 if self._engine is None else 1)
         height, width = tensor.shape[-2:]
         net_h, net_w = network_size(height, width, self.max_image_size)
         tensor = tensor.to(self.device)
@@ -200,19 +234,13 @@ class Extractor:
             tensor = F.interpolate(tensor, size=(net_h, net_w), mode="bilinear",
                                    align_corners=False, antialias=True)
         timings["preprocess"] = _lap(start, self.device)
-        t = time.perf_counter()
-        levels = self.model.backbone(tensor)
-        timings["backbone"] = _lap(t, self.device)
-        t = time.perf_counter()
-        logits = self.model.detect(levels)
-        timings["detect"] = _lap(t, self.device)
+        logits, levels = self._dense(tensor, timings)
         t = time.perf_counter()
         (keypoints, scores), = select_keypoints(logits, self.max_keypoints, self.nms_radius,
                                                 self.score_threshold, subpixel=self.subpixel)
         timings["postprocess"] = _lap(t, self.device)
         t = time.perf_counter()
-        descriptors = self.model.describe(levels, keypoints[None], (net_h, net_w),
-                                          backend=self.backend)[0]
+        descriptors = self._describe(levels, keypoints[None], (net_h, net_w))[0]
         timings["describe"] = _lap(t, self.device)
         # Network pixel centres -> input pixel centres.
         scale = keypoints.new_tensor([width / net_w, height / net_h])
@@ -224,6 +252,31 @@ class Extractor:
             image_size=(int(height), int(width)),
             timings_ms=timings,
         )
+
+    def _dense(self, images: torch.Tensor, timings: dict[str, float] | None = None
+               ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Logits and the three levels; with ``timings``, the backbone and detect stages."""
+        start = time.perf_counter()
+        if self._engine is not None:
+            logits, levels = self._engine.dense(images)
+            if timings is not None:
+                timings["backbone"] = _lap(start, self.device)
+                timings["detect"] = 0.0  # inside the engine's dense graph
+            return logits, levels
+        levels = self.model.backbone(images)
+        if timings is not None:
+            timings["backbone"] = _lap(start, self.device)
+            start = time.perf_counter()
+        logits = self.model.detect(levels)
+        if timings is not None:
+            timings["detect"] = _lap(start, self.device)
+        return logits, levels
+
+    def _describe(self, levels: list[torch.Tensor], keypoints: torch.Tensor,
+                  net_size: tuple[int, int]) -> torch.Tensor:
+        if self._engine is not None:
+            return self._engine.describe(levels, keypoints, net_size)
+        return self.model.describe(levels, keypoints, net_size, backend=self.backend)
 
 
 def _lap(start: float, device: torch.device) -> float:

@@ -38,13 +38,13 @@ from msg_adapters import (
 )
 
 from .extractor import Extractor, Features, network_size
+from .kernels import BACKENDS
 from .matching import METHODS, match
 from .model.config import VARIANTS
 from .variant_select import PAPER_ORDER, Decision, select_variant
 
 AUTO_VARIANT = "auto"  # the variant chosen by clidd_ros.variant_select on the first image
 DEVICES = ("auto", "cpu", "cuda")
-BACKENDS = ("auto", "torch", "triton")
 DESCRIPTOR_ENCODINGS = ("float32", "int8")
 WEIGHTS_SHIPPED = ""
 WARM_UP_SIDE = 64

@@ -1,4 +1,9 @@
-"""Description-head kernels: a fused Triton kernel (GPU) and a chunked torch path (CPU)."""
+"""Description-head kernels: a fused Triton kernel (GPU) and a chunked torch path (CPU).
+
+``resolve_backend`` also accepts the CPU engines (``onnxruntime``, ``openvino``,
+:mod:`clidd_ros.engines`): they run the whole network, not only this head, so the Extractor
+routes them; here they only need to be installed and on the CPU.
+"""
 from __future__ import annotations
 
 import os
@@ -6,9 +11,10 @@ from collections.abc import Sequence
 
 import torch
 
+from ..engines import ENGINES, require_engine
 from .torch_ops import describe_torch, describe_unfused
 
-BACKENDS = ("auto", "torch", "triton")
+BACKENDS = ("auto", "torch", "triton", *ENGINES)
 
 
 def triton_available() -> bool:
@@ -30,6 +36,9 @@ def resolve_backend(backend: str, device: torch.device) -> str:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if backend == "torch":
         return "torch"
+    if backend in ENGINES:
+        require_engine(backend, device.type)  # EngineUnavailable says how to install it
+        return backend
     usable = triton_available() and (device.type == "cuda" or interpreter_mode())
     if backend == "triton" and not usable:
         reason = "triton is not installed" if not triton_available() else (
@@ -62,6 +71,7 @@ def describe(
     chosen = resolve_backend(backend, keypoints.device)
     args = (features, keypoints, image_size, predictor_weight, predictor_bias,
             aggregation_weight, aggregation_bias)
+    # An engine computes this head as describe_torch does (same graph, traced from it).
     if chosen == "triton":
         from .triton_ops import describe_triton
         return describe_triton(*args, max_offset=max_offset, normalize=normalize)

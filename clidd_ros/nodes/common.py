@@ -1,8 +1,11 @@
 """Utilities shared by the clidd_ros nodes: parameter tables, the newest-only worker,
-latency statistics, /diagnostics and the ``main`` wrapper (``--help``, ``--ros-args``, signals).
+latency statistics, /diagnostics, the node body and its two bases (plain rclpy ``Node``, or
+``LifecycleNode`` with ``managed: true``), and the ``main`` wrapper (``--help``,
+``--ros-args``, signals).
 """
 from __future__ import annotations
 
+import functools
 import math
 import sys
 import threading
@@ -72,9 +75,13 @@ def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
 
     A start-up value outside the choices raises ValueError: the node refuses to
     start instead of running with a setting it would reject at run time.
+    A parameter already declared (a managed node configured before) keeps its current value.
     """
     values = {}
     for param in params:
+        if node.has_parameter(param.name):
+            values[param.name] = node.get_parameter(param.name).value
+            continue
         values[param.name] = node.declare_parameter(param.name, param.default,
                                                     param.descriptor()).value
     problems = [p.problem(values[p.name]) for p in params]
@@ -165,6 +172,12 @@ DIAGNOSTICS_PARAMS = (
           float_range=(0.1, 60.0), read_only=True),
 )
 
+MANAGED_PARAMS = (
+    Param("managed", False, "Run as a lifecycle (managed) node: start unconfigured and wait "
+          "for configure / activate on ~/change_state (README, Managed nodes); false = "
+          "configure and activate at start-up.", read_only=True),
+)
+
 
 class LatencyWindow:
     """The last ``size`` latencies (ms) with percentiles."""
@@ -226,7 +239,8 @@ class NewestWorker:
 
     ``put`` is what subscription callbacks call: O(1), never blocks on processing, so no
     queue can build up; ``process(item, received)`` runs on the worker thread, where
-    ``received`` is the ``time.perf_counter()`` of the ``put``.
+    ``received`` is the ``time.perf_counter()`` of the ``put``. ``pause`` (a managed node's
+    deactivate) finishes the item in progress and drops what waits or comes until ``resume``.
 
     The worker is also the one thread that runs a node's torch work (``call``): libgomp gives
     every thread that starts parallel work its own thread pool, and with a second pool (a
@@ -243,13 +257,14 @@ class NewestWorker:
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._cond = threading.Condition()
         self._stop = False
+        self._paused = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def put(self, item) -> None:
         with self._cond:
-            dropped = self._slot is not None or self._stop
-            if not self._stop:
+            dropped = self._slot is not None or self._stop or self._paused
+            if not (self._stop or self._paused):
                 self._slot = (item, time.perf_counter())
                 self._cond.notify()
         if dropped:
@@ -258,10 +273,11 @@ class NewestWorker:
         # executor thread) keeps it while it rebuilds its wait set, ~0.4 ms per frame.
         time.sleep(0)
 
-    def call(self, function: Callable[[], Any]) -> Any:
+    def call(self, function: Callable[[], Any], timeout: float | None = None) -> Any:
         """``function()`` run on the worker thread after the frame in progress (frames wait
-        meanwhile): its result, or its exception raised here. On the worker thread itself
-        (from a frame's own processing) it runs at once."""
+        meanwhile): its result, or its exception raised here (TimeoutError after ``timeout``
+        seconds). On the worker thread itself (from a frame's own processing) it runs at
+        once."""
         if threading.current_thread() is self._thread:
             return function()
         future: Future = Future()
@@ -270,7 +286,24 @@ class NewestWorker:
                 raise RuntimeError(f"{self._thread.name} is stopped")
             self._jobs.append((function, future))
             self._cond.notify()
-        return future.result()
+        return future.result(timeout)
+
+    def pause(self, timeout: float = 5.0) -> None:
+        """Take no items until ``resume``: the one waiting and those put meanwhile are drops;
+        returns when the item in progress is done (waiting up to ``timeout``)."""
+        with self._cond:
+            self._paused = True
+            pending, self._slot = self._slot, None
+        if pending is not None:
+            self._on_drop()
+        try:
+            self.call(lambda: None, timeout)
+        except (TimeoutError, RuntimeError):  # a stuck item, or already stopped
+            pass
+
+    def resume(self) -> None:
+        with self._cond:
+            self._paused = False
 
     def _run(self) -> None:
         while True:
@@ -403,6 +436,191 @@ class StartupError(RuntimeError):
     """A node cannot start with the given parameters; main() prints it and exits 2."""
 
 
+class NodeBody:
+    """What one node does, phase by phase; :func:`build_node` puts it on one of two bases.
+
+    Unmanaged (the default) the node runs configure and activate in its constructor and
+    refuses to start (StartupError) when they fail. With ``managed: true`` it is an rclpy
+    ``LifecycleNode`` that starts unconfigured and runs each phase on its transition:
+
+    * configure: declare the parameters (first time; afterwards their current values are
+      read) and ``_load(values)``: build the core, torch work on the worker thread; a failure
+      raises StartupError and leaves nothing behind, so the node stays unconfigured.
+    * activate: ``_start(values)`` creates the publishers, subscriptions and timers; the ones
+      it created are recorded and are all the node publishes and listens with.
+    * deactivate: the subscriptions are destroyed, then ``_stop()`` finishes the work in
+      progress (what waits is dropped and counted), then the publishers and timers go.
+    * cleanup: ``_unload()`` frees what ``_load`` built (the network, the worker thread).
+
+    ``_on_set_parameters`` is called while unconfigured too: it then only checks the values,
+    which the next configure applies. A body defines NODE_NAME and PARAMS; its attribute
+    names must not collide with rclpy's ``Node``/``LifecycleNode`` ones.
+    """
+
+    NODE_NAME = ""
+    PARAMS: Sequence[Param] = ()
+    health: Health | None = None
+    _body_values: dict[str, Any] | None = None  # the loaded configuration; None: unconfigured
+    _body_entities: tuple[list, list, list] | None = None  # of the active state; None: inactive
+    _body_callbacks = False
+
+    def _load(self, values: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def _start(self, values: dict[str, Any]) -> None:
+        raise NotImplementedError
+
+    def _stop(self) -> None:
+        """The work in progress finishes here (subscriptions are gone, publishers are not)."""
+
+    def _unload(self) -> None:
+        raise NotImplementedError
+
+    def _on_set_parameters(self, changes):
+        raise NotImplementedError
+
+    @property
+    def loaded(self) -> bool:
+        return self._body_values is not None
+
+    @property
+    def active(self) -> bool:
+        return self._body_entities is not None
+
+    def configure_body(self) -> None:
+        values = declare_params(self, self.PARAMS)
+        if not self._body_callbacks:
+            self._body_callbacks = True
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            after = getattr(self, "_after_set_parameters", None)
+            if after is not None:
+                self.add_post_set_parameters_callback(after)
+        self._load(values)
+        self._body_values = values
+
+    def _entities(self) -> tuple[set, set, set]:
+        return set(self.publishers), set(self.subscriptions), set(self.timers)
+
+    def activate_body(self) -> None:
+        """``_start``, recording what it created (also when it raises: deactivate_body then
+        removes that again)."""
+        before = self._entities()
+        try:
+            self._start(self._body_values)
+        finally:
+            self._body_entities = tuple(list(now - then) for now, then in
+                                        zip(self._entities(), before, strict=True))
+
+    def deactivate_body(self) -> None:
+        publishers, subscriptions, timers = self._body_entities
+        self._body_entities = None
+        for subscription in subscriptions:
+            self.destroy_subscription(subscription)
+        self._stop()
+        for timer in timers:
+            self.destroy_timer(timer)
+        for publisher in publishers:
+            self.destroy_publisher(publisher)
+
+    def cleanup_body(self) -> None:
+        self._body_values = None
+        self._unload()
+
+    def teardown_body(self) -> None:
+        """Back to unconfigured from any state (exit, shutdown, error)."""
+        if self.active:
+            self.deactivate_body()
+        if self.loaded:
+            self.cleanup_body()
+
+    def close(self) -> None:
+        """run_node's and the tests' shutdown protocol: deactivate and clean up what is up."""
+        self.teardown_body()
+
+
+@functools.cache
+def _bases() -> tuple[type, type]:
+    """(unmanaged, managed) node bases, made on first use (rclpy is imported lazily)."""
+    from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+    from rclpy.node import Node
+    from rclpy.task import Future as RclpyFuture
+
+    class UnmanagedNode(Node):
+        finished = None  # run_node spins until SIGINT/SIGTERM
+
+        def __init__(self, context=None, **kwargs):
+            super().__init__(self.NODE_NAME, context=context, **kwargs)
+            self.configure_body()
+            self.activate_body()
+
+    class ManagedNode(LifecycleNode):
+        def __init__(self, context=None, **kwargs):
+            super().__init__(self.NODE_NAME, context=context, **kwargs)
+            self.finished = RclpyFuture()  # done after the shutdown transition: run_node returns
+            self.get_logger().info("managed: unconfigured, waiting for the configure "
+                                   "transition on ~/change_state")
+
+        def _transition(self, name: str, step: Callable[[], None], on_failure=None):
+            try:
+                step()
+            except Exception as exc:  # the reason is logged: ChangeState only says failed
+                if on_failure is not None:
+                    on_failure()
+                self.get_logger().error(f"{name} failed: {exc}")
+                return TransitionCallbackReturn.FAILURE
+            self.get_logger().info(f"{name}: done")
+            return TransitionCallbackReturn.SUCCESS
+
+        def on_configure(self, state):
+            return self._transition("configure", self.configure_body)
+
+        def on_activate(self, state):
+            return self._transition("activate", self.activate_body, self.deactivate_body)
+
+        def on_deactivate(self, state):
+            return self._transition("deactivate", self.deactivate_body)
+
+        def on_cleanup(self, state):
+            return self._transition("cleanup", self.cleanup_body)
+
+        def on_shutdown(self, state):
+            result = self._transition("shutdown", self.teardown_body)
+            self.finished.set_result(True)
+            return result
+
+        def on_error(self, state):
+            return self._transition("error processing", self.teardown_body)
+
+    return UnmanagedNode, ManagedNode
+
+
+def managed_requested(node_name: str, context, kwargs: dict[str, Any]) -> bool:
+    """The ``managed`` parameter, read before the node exists (it chooses the node's base):
+    from a short-lived node of the same name and arguments, so --ros-args -p,
+    --params-file and parameter_overrides count as they will for the node itself."""
+    from rclpy.node import Node
+
+    probe = Node(node_name, context=context, **{**kwargs, "start_parameter_services": False,
+                                                "enable_rosout": False})
+    try:
+        (param,) = MANAGED_PARAMS
+        return bool(probe.declare_parameter(param.name, param.default,
+                                            param.descriptor()).value)
+    finally:
+        probe.destroy_node()
+
+
+def build_node(body: type, context=None, body_kwargs: dict[str, Any] | None = None,
+               **kwargs):
+    """``body`` (a NodeBody) as an rclpy node in ``context``: a LifecycleNode when its
+    ``managed`` parameter is true, else a Node configured and activated at once. ``kwargs``
+    go to rclpy's Node, ``body_kwargs`` to the body alone."""
+    base = _bases()[managed_requested(body.NODE_NAME, context, kwargs)]
+    node_class = type(body.__name__, (body, base), {
+        "__doc__": body.__doc__, "__module__": body.__module__, "__qualname__": body.__name__})
+    return node_class(context=context, **(body_kwargs or {}), **kwargs)
+
+
 def run_node(args: Sequence[str] | None, prog: str, help_text: str,
              make_node: Callable[[Any], Any]) -> int:
     """The body of each node's ``main``: --help, rclpy.init(args), spin, clean shutdown."""
@@ -438,7 +656,10 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         try:
-            executor.spin()
+            if node.finished is None:
+                executor.spin()
+            else:  # managed: until the shutdown transition (its reply is sent first)
+                executor.spin_until_future_complete(node.finished)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         finally:
@@ -448,9 +669,12 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
         if node is not None:
             node.close()
             # stderr, not the node's logger: a signal has already shut rclpy (and /rosout) down
-            counts = node.health.counters.snapshot()
-            print(f"{prog}: stopped; counted " + ", ".join(
-                f"{name} {value}" for name, value in counts.items()), file=sys.stderr)
+            if node.health is None:  # a managed node never configured
+                print(f"{prog}: stopped; never configured", file=sys.stderr)
+            else:
+                counts = node.health.counters.snapshot()
+                print(f"{prog}: stopped; counted " + ", ".join(
+                    f"{name} {value}" for name, value in counts.items()), file=sys.stderr)
             node.destroy_node()
         if context.ok():
             rclpy.shutdown(context=context)

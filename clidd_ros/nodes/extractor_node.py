@@ -17,10 +17,10 @@ from __future__ import annotations
 import threading
 import time
 
+from ..kernels import BACKENDS
 from ..model.config import VARIANTS
 from ..pipeline import (
     AUTO_VARIANT,
-    BACKENDS,
     DESCRIPTOR_ENCODINGS,
     ExtractorSettings,
     FeaturePipeline,
@@ -29,16 +29,18 @@ from ..pipeline import (
 )
 from .common import (
     DIAGNOSTICS_PARAMS,
+    MANAGED_PARAMS,
     QOS_PARAMS,
     Diagnostics,
     Health,
     LatencyWindow,
     NewestWorker,
+    NodeBody,
     Param,
     SequenceGaps,
     StartupError,
+    build_node,
     check_params,
-    declare_params,
     logged_matches,
     qos_profile,
     run_node,
@@ -74,8 +76,9 @@ PARAMS = (
     Param("weights", "", "Weights: empty = the shipped weights of the variant (sha256-checked), "
           "'random' = random init (tests only), or a path to a .pt/.pth state dict."),
     Param("device", "auto", "auto (CUDA if present, else CPU, logged), cpu, cuda or cuda:N."),
-    Param("backend", "auto", "Description kernel; triton needs CUDA, auto picks it there.",
-          choices=BACKENDS),
+    Param("backend", "auto", "auto, torch, triton (fused description kernel, needs CUDA; auto "
+          "picks it there), or a CPU engine: onnxruntime, openvino (pip install .[engines]; "
+          "graphs cached in ~/.cache/clidd_ros/engines).", choices=BACKENDS),
     Param("max_keypoints", 1024, "Most keypoints per image (top scores after NMS).",
           int_range=(1, 65536)),
     Param("nms_radius", 2, "Non-maximum suppression radius in network pixels.",
@@ -92,6 +95,7 @@ PARAMS = (
           "is published only while someone subscribes to it."),
     *QOS_PARAMS,
     *DIAGNOSTICS_PARAMS,
+    *MANAGED_PARAMS,
 )
 
 HELP = usage("clidd-extractor", SUMMARY, PARAMS, TOPICS)
@@ -100,39 +104,49 @@ HELP = usage("clidd-extractor", SUMMARY, PARAMS, TOPICS)
 def _node_class():
     from rcl_interfaces.msg import SetParametersResult
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
     from sensor_msgs.msg import CompressedImage, Image, PointCloud2
 
     from msg_adapters import numpy_to_image
 
-    class ExtractorNode(Node):
+    class ExtractorNode(NodeBody):
         """The extractor node (see the module docstring)."""
 
+        NODE_NAME = NODE_NAME
+        PARAMS = PARAMS
+
         def __init__(self, context=None, select=None, **kwargs):
-            super().__init__(NODE_NAME, context=context, **kwargs)
-            values = declare_params(self, PARAMS)
+            self._select = select
+            self.pipeline = None
+            self._selected_lock = threading.Lock()
+            super().__init__(context=context, **kwargs)
+
+        # -- phases (NodeBody: configure, activate, deactivate, cleanup) --------------------
+        def _load(self, values) -> None:
             settings = ExtractorSettings.from_mapping(values)
             self.health = Health(self.get_logger(), ("received", "processed",
                                                      "lost_in_transport", "malformed"),
                                  warn_on=("malformed",))
             # Every model is built, warmed up and run on the worker thread (see NewestWorker).
-            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
-                                       name="clidd-extractor")
+            worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
+                                  name="clidd-extractor")
             try:
                 # Serialized here: publishing bytes skips rclpy's conversion of the message.
-                self.pipeline = self.worker.call(lambda: FeaturePipeline(
-                    settings, values["descriptor_encoding"], select=select, serialized=True))
+                self.pipeline = worker.call(lambda: FeaturePipeline(
+                    settings, values["descriptor_encoding"], select=self._select,
+                    serialized=True))
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
-                self.worker.stop()
+                worker.stop()
                 raise StartupError(str(exc)) from exc
-            self._selected_lock = threading.Lock()
+            self.worker = worker
             self._log_extractor("started with")
             self._publish_debug = values["publish_debug_image"]
-            self._gaps = SequenceGaps()
             self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
             self._own_ms = LatencyWindow()  # latency minus that: this node's own cost
+            self._report_selected()  # clears a start-up override: only the node sets it
 
+        def _start(self, values) -> None:
+            self._gaps = SequenceGaps()  # a new subscription: sequence numbers start afresh
             self._features_pub = self.create_publisher(
                 PointCloud2, "features", 10,
                 event_callbacks=logged_matches(self, "features", publisher=True))
@@ -148,9 +162,14 @@ def _node_class():
             self.diagnostics = Diagnostics(
                 self, "extractor", lambda: str(self.pipeline.extractor.device),
                 self._diagnostic_values, values["diagnostics_period"], rate_key="processed")
-            self.add_on_set_parameters_callback(self._on_set_parameters)
-            self.add_post_set_parameters_callback(self._after_set_parameters)
-            self._report_selected()  # clears a start-up override: only the node sets it
+            self.worker.resume()
+
+        def _stop(self) -> None:
+            self.worker.pause()  # the frame in progress is published, the waiting one dropped
+
+        def _unload(self) -> None:
+            self.worker.stop()
+            self.pipeline = None  # the network goes with it (and the worker thread)
 
         # -- frames -----------------------------------------------------------------------
         def _on_image(self, msg, info) -> None:
@@ -191,6 +210,8 @@ def _node_class():
                 return SetParametersResult(
                     successful=False, reason="variant_selected is read-only: it reports what "
                     f"variant auto chose (now {selected!r})")
+            if self.pipeline is None:  # unconfigured: the next configure loads these values
+                return SetParametersResult(successful=True)
             current = self.pipeline.settings
             wanted = current.updated(values)
             if wanted != current:
@@ -213,7 +234,7 @@ def _node_class():
 
         # -- variant auto -----------------------------------------------------------------
         def _selected(self) -> str:
-            decision = self.pipeline.decision
+            decision = self.pipeline.decision if self.pipeline is not None else None
             return decision.variant if decision is not None else ""
 
         def _report_selected(self) -> None:
@@ -268,10 +289,6 @@ def _node_class():
                 values["auto_variant"] = "pending (the next image times the candidates)"
             return level, message, values
 
-        def close(self) -> None:
-            """Stop the worker (the frame in progress finishes)."""
-            self.worker.stop()
-
     return ExtractorNode
 
 
@@ -281,7 +298,7 @@ def make_node(context=None, select=None, **kwargs):
     ``select`` replaces :func:`clidd_ros.variant_select.select_variant` for ``variant: auto``
     (tests inject fake timings with it).
     """
-    return _node_class()(context=context, select=select, **kwargs)
+    return build_node(_node_class(), context, {"select": select}, **kwargs)
 
 
 def main(args=None) -> int:

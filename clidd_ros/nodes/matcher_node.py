@@ -27,15 +27,17 @@ from ..pipeline import (
 )
 from .common import (
     DIAGNOSTICS_PARAMS,
+    MANAGED_PARAMS,
     QOS_PARAMS,
     Diagnostics,
     Health,
     NewestWorker,
+    NodeBody,
     Param,
     SequenceGaps,
     StartupError,
+    build_node,
     check_params,
-    declare_params,
     logged_matches,
     qos_profile,
     run_node,
@@ -75,6 +77,7 @@ PARAMS = (
           "subscribes to the image topic(s) only when true.", read_only=True),
     *QOS_PARAMS,
     *DIAGNOSTICS_PARAMS,
+    *MANAGED_PARAMS,
 )
 
 HELP = usage("clidd-matcher", SUMMARY, PARAMS, TOPICS)
@@ -83,7 +86,6 @@ HELP = usage("clidd-matcher", SUMMARY, PARAMS, TOPICS)
 def _node_class():
     from rcl_interfaces.msg import SetParametersResult
     from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-    from rclpy.node import Node
     from sensor_msgs.msg import Image, PointCloud2
 
     from msg_adapters import (
@@ -93,33 +95,42 @@ def _node_class():
         numpy_to_image,
     )
 
-    class MatcherNode(Node):
+    class MatcherNode(NodeBody):
         """The matcher node (see the module docstring)."""
 
+        NODE_NAME = NODE_NAME
+        PARAMS = PARAMS
+
         def __init__(self, context=None, **kwargs):
-            super().__init__(NODE_NAME, context=context, **kwargs)
-            values = declare_params(self, PARAMS)
+            self.matcher = None
+            self._sync_lock = threading.Lock()
+            super().__init__(context=context, **kwargs)
+
+        # -- phases (NodeBody: configure, activate, deactivate, cleanup) --------------------
+        def _load(self, values) -> None:
             try:
-                self.matcher = FrameMatcher(MatchSettings().updated(values))
+                matcher = FrameMatcher(MatchSettings().updated(values))
             except ValueError as exc:
                 raise StartupError(str(exc)) from exc
             self._pair_mode = values["mode"] == "pair"
-            sides = ("0", "1") if self._pair_mode else ("",)
-            self._lost_keys = [f"lost_in_transport_features{side}" for side in sides]
+            self._sides = ("0", "1") if self._pair_mode else ("",)
+            self._lost_keys = [f"lost_in_transport_features{side}" for side in self._sides]
             self.health = Health(self.get_logger(), ("received", "matched", "malformed",
                                                      "incompatible", "unpaired",
                                                      "debug_without_images", *self._lost_keys),
                                  warn_on=("malformed", "incompatible"))
-            self._gaps = [SequenceGaps() for _ in sides]
-            self._pairs = SequentialPairs()
             self._sync = ApproximateSync(values["slop"], values["sync_queue_size"])
-            self._sync_lock = threading.Lock()
+            self.matcher = matcher
+            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
+                                       name="clidd-matcher")
 
+        def _start(self, values) -> None:
+            sides = self._sides
+            self._gaps = [SequenceGaps() for _ in sides]  # new subscriptions: new numbers
+            self._pairs = SequentialPairs()  # no pair across an inactive stretch
             self._matches_pub = self.create_publisher(
                 PointCloud2, "matches", 10,
                 event_callbacks=logged_matches(self, "matches", publisher=True))
-            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
-                                       name="clidd-matcher")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
             group = MutuallyExclusiveCallbackGroup()  # the synchroniser sees one at a time
             self._subscriptions_kept = [
@@ -140,7 +151,18 @@ def _node_class():
             self.diagnostics = Diagnostics(
                 self, "matcher", lambda: self.matcher.settings.method,
                 self._diagnostic_values, values["diagnostics_period"], rate_key="matched")
-            self.add_on_set_parameters_callback(self._on_set_parameters)
+            self.worker.resume()
+
+        def _stop(self) -> None:
+            self.worker.pause()  # the pair in progress is published, the waiting one dropped
+            with self._sync_lock:  # what waits for a partner now will never get one
+                waiting = self._sync.drain()
+            if waiting:
+                self.health.counters.add("unpaired", waiting)
+
+        def _unload(self) -> None:
+            self.worker.stop()
+            self.matcher = None
 
         # -- frames -----------------------------------------------------------------------
         def _features_callback(self, side: int):
@@ -212,6 +234,8 @@ def _node_class():
         # -- parameters -------------------------------------------------------------------
         def _on_set_parameters(self, changes) -> SetParametersResult:
             reason = check_params(PARAMS, changes)
+            if self.matcher is None:  # unconfigured: the next configure applies the values
+                return SetParametersResult(successful=reason is None, reason=reason or "")
             values = {change.name: change.value for change in changes}
             settings = self.matcher.settings.updated(values)
             reason = reason or settings.problem()
@@ -233,19 +257,12 @@ def _node_class():
                 "threshold": settings.threshold, "ratio": settings.ratio,
             }
 
-        def close(self) -> None:
-            self.worker.stop()
-            with self._sync_lock:  # what waits for a partner at exit will never get one
-                waiting = self._sync.drain()
-            if waiting:
-                self.health.counters.add("unpaired", waiting)
-
     return MatcherNode
 
 
 def make_node(context=None, **kwargs):
     """A MatcherNode in ``context`` (rclpy must be initialised); kwargs go to rclpy Node."""
-    return _node_class()(context=context, **kwargs)
+    return build_node(_node_class(), context, **kwargs)
 
 
 def main(args=None) -> int:

@@ -25,13 +25,15 @@ from ..vo import (
 )
 from .common import (
     DIAGNOSTICS_PARAMS,
+    MANAGED_PARAMS,
     QOS_PARAMS,
     Diagnostics,
     Health,
+    NodeBody,
     Param,
     StartupError,
+    build_node,
     check_params,
-    declare_params,
     logged_matches,
     qos_profile,
     run_node,
@@ -81,6 +83,7 @@ PARAMS = (
     *(replace(p, default=_QOS[p.name][0], description=_QOS[p.name][1] or p.description)
       for p in QOS_PARAMS),
     *DIAGNOSTICS_PARAMS,
+    *MANAGED_PARAMS,
 )
 DEFAULT_CHILD_FRAME = "camera"
 
@@ -99,15 +102,20 @@ def _node_class():
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry
     from rcl_interfaces.msg import SetParametersResult
-    from rclpy.node import Node
     from sensor_msgs.msg import CameraInfo, PointCloud2
 
-    class VoNode(Node):
+    class VoNode(NodeBody):
         """The vo node (see the module docstring)."""
 
+        NODE_NAME = NODE_NAME
+        PARAMS = PARAMS
+
         def __init__(self, context=None, **kwargs):
-            super().__init__(NODE_NAME, context=context, **kwargs)
-            values = declare_params(self, PARAMS)
+            self.tracker = None
+            super().__init__(context=context, **kwargs)
+
+        # -- phases (NodeBody: configure, activate, deactivate, cleanup) --------------------
+        def _load(self, values) -> None:
             settings = VOSettings().updated(values)
             reason = settings.problem()
             if reason:
@@ -119,19 +127,22 @@ def _node_class():
             self.health = Health(self.get_logger(), ("received", "tracked", "failures",
                                                      "gaps"), warn_on=("failures", "gaps"))
             self._last_step = None
+            self._tf_cls = tf_message_class() if values["publish_tf"] else None
+            if self._tf_cls is None and values["publish_tf"]:
+                self.get_logger().info("tf2_msgs is not installed: publishing no TF "
+                                       "(odom and pose are published)")
 
+        def _start(self, values) -> None:
+            # Nothing runs outside the executor, so deactivate needs no _stop: the trajectory
+            # goes on from the last pose at the next activate (the skipped messages a gap).
             self._odom_pub = self.create_publisher(
                 Odometry, "odom", 10, event_callbacks=logged_matches(self, "odom", publisher=True))
             self._pose_pub = self.create_publisher(
                 PoseStamped, "pose", 10,
                 event_callbacks=logged_matches(self, "pose", publisher=True))
-            self._tf_cls = tf_message_class() if values["publish_tf"] else None
             self._tf_pub = None
             if self._tf_cls is not None:
                 self._tf_pub = self.create_publisher(self._tf_cls, "/tf", 100)
-            elif values["publish_tf"]:
-                self.get_logger().info("tf2_msgs is not installed: publishing no TF "
-                                       "(odom and pose are published)")
             qos = qos_profile(values["qos_depth"], values["qos_reliability"])
             self._subscriptions_kept = [
                 self.create_subscription(
@@ -141,7 +152,7 @@ def _node_class():
                                          self.tracker.set_camera_info,
                                          qos_profile(1, "best_effort")),
             ]
-            if ground_truth is not None:
+            if self.tracker.ground_truth is not None:
                 self._subscriptions_kept.append(self.create_subscription(
                     PoseStamped, values["ground_truth_topic"], self._on_ground_truth,
                     qos_profile(100, "reliable")))
@@ -150,7 +161,9 @@ def _node_class():
             self.diagnostics = Diagnostics(self, "vo", lambda: "monocular",
                                            self._diagnostic_values,
                                            values["diagnostics_period"], rate_key="tracked")
-            self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        def _unload(self) -> None:
+            self.tracker = None
 
         def _on_ground_truth(self, msg) -> None:
             p = msg.pose.position
@@ -193,6 +206,8 @@ def _node_class():
 
         def _on_set_parameters(self, changes) -> SetParametersResult:
             reason = check_params(PARAMS, changes)
+            if self.tracker is None:  # unconfigured: the next configure applies the values
+                return SetParametersResult(successful=reason is None, reason=reason or "")
             settings = self.tracker.vo.settings.updated({c.name: c.value for c in changes})
             reason = reason or settings.problem()
             if reason:
@@ -216,15 +231,12 @@ def _node_class():
                 level, message = 2, f"camera_info unusable: {self.tracker.camera_error}"
             return level, message, values
 
-        def close(self) -> None:
-            """Nothing runs outside the executor; here for run_node's shutdown protocol."""
-
     return VoNode
 
 
 def make_node(context=None, **kwargs):
     """A VoNode in ``context`` (rclpy must be initialised); kwargs go to rclpy Node."""
-    return _node_class()(context=context, **kwargs)
+    return build_node(_node_class(), context, **kwargs)
 
 
 def main(args=None) -> int:

@@ -26,7 +26,7 @@ EXTRACTOR_OPTIONS = (  # (flag, ExtractorSettings field, type, help)
     ("--variant", "variant", str, "CLIDD variant (A48, N64, ...; default A48)"),
     ("--weights", "weights", str, "'' = shipped weights (default), 'random', or a .pt/.pth path"),
     ("--device", "device", str, "auto (default), cpu, cuda or cuda:N"),
-    ("--backend", "backend", str, "auto (default), torch or triton"),
+    ("--backend", "backend", str, "auto (default), torch, triton, onnxruntime or openvino"),
     ("--max-keypoints", "max_keypoints", int, "most keypoints per image (default 1024)"),
     ("--nms-radius", "nms_radius", int, "NMS radius in network pixels (default 2)"),
     ("--score-threshold", "score_threshold", float, "minimum detection logit (default none)"),

@@ -1,0 +1,52 @@
+"""CPU inference engines behind ``Extractor(backend=...)``: ONNX Runtime and OpenVINO.
+
+The torch network stays the reference (and the training path); an engine backend runs the
+same deployment-form network, exported to ONNX by :mod:`clidd_ros.engines.export`, as two
+graphs: the dense part (image -> detection logits and the three feature levels) and the
+description head (levels + keypoints -> unit-norm descriptors). NMS, top-k and the optional
+sub-pixel refinement stay in torch on the engine's logits, so keypoints follow the torch
+rules exactly. Graphs are exported once per (variant, weights, network size) into the user's
+cache folder (:mod:`clidd_ros.engines.cache`).
+
+This module only names the engines and says whether they are installed: it imports neither
+torch nor an engine, so ``clidd_ros.kernels`` can resolve backends with it. The engine
+packages are an optional extra (``pip install .[engines]``); without them every other
+backend works as before and asking for an engine is a clear error.
+"""
+from __future__ import annotations
+
+import importlib.util
+
+ENGINES = ("onnxruntime", "openvino")
+INSTALL_HINT = "pip install .[engines]"
+
+
+class EngineUnavailable(RuntimeError):
+    """An engine backend was asked for but cannot run here (package missing, not a CPU)."""
+
+
+def engine_installed(name: str) -> bool:
+    """True when the engine's Python package can be imported (checked without importing it)."""
+    return importlib.util.find_spec(name) is not None
+
+
+def installed_engines() -> tuple[str, ...]:
+    return tuple(name for name in ENGINES if engine_installed(name))
+
+
+def require_engine(name: str, device_type: str = "cpu") -> None:
+    """Raise EngineUnavailable, saying what to do, when ``name`` cannot run on this device."""
+    if name not in ENGINES:
+        raise ValueError(f"engine must be one of {ENGINES}, got {name!r}")
+    if device_type != "cpu":
+        raise EngineUnavailable(f"backend={name!r} runs on the CPU; the device is "
+                                f"{device_type!r} (use device='cpu', or backend 'torch' / "
+                                "'triton' on a GPU)")
+    if not engine_installed(name):
+        raise EngineUnavailable(f"backend={name!r} needs the {name!r} Python package, which is "
+                                f"not installed: {INSTALL_HINT} (from the clidd_ros source "
+                                f"folder) or pip install {name}")
+
+
+__all__ = ["ENGINES", "INSTALL_HINT", "EngineUnavailable", "engine_installed",
+           "installed_engines", "require_engine"]

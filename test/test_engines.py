@@ -1,0 +1,228 @@
+"""CPU engine backends (ONNX Runtime, OpenVINO) behind Extractor: equal to torch, cached."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import clidd_ros.engines as engines
+import clidd_ros.engines.cache as cache_module
+from clidd_ros.engines import EngineUnavailable, installed_engines
+from clidd_ros.engines.cache import CACHE_ENV, cache_dir
+from clidd_ros.engines.export import parameters_sha256
+from clidd_ros.extractor import Extractor, image_to_tensor
+from clidd_ros.kernels import BACKENDS, resolve_backend
+from clidd_ros.model.config import VARIANTS
+from clidd_ros.render import procedural_texture
+
+INSTALLED = installed_engines()
+needs_engines = pytest.mark.skipif(not INSTALLED, reason="no engine installed (pip install "
+                                   ".[engines]); the dev requirements install both")
+SIZE = (128, 160)  # small: nine variants x two engines stay within about a minute here
+TOL = 1e-4
+MIN_SHARED = 0.99
+KEYPOINT_TOL = 1e-3
+
+
+@pytest.fixture(scope="module", autouse=True)
+def engine_cache(tmp_path_factory):
+    """One private cache folder for this module (graphs exported once, shared by tests)."""
+    with pytest.MonkeyPatch.context() as patch:
+        folder = tmp_path_factory.mktemp("engine_cache")
+        patch.setenv(CACHE_ENV, str(folder))
+        yield folder
+
+
+def assert_same_features(reference, features) -> float:
+    """>= 99 % of torch's keypoints found again (any other one may only differ where the
+    detection scores tie within 1e-4); descriptors and scores of the shared ones within 1e-4.
+    Returns the shared fraction."""
+    assert features.descriptors.shape[1] == reference.descriptors.shape[1]
+    # The same keypoint: the same pixel (sub-pixel ones: within 1e-3 px, the soft-argmax of
+    # logits that differ by float rounding).
+    distance = np.abs(reference.keypoints[:, None] - features.keypoints[None]).max(axis=2)
+    nearest = distance.argmin(axis=1)
+    pairs = [(i, j) for i, j in enumerate(nearest) if distance[i, j] <= KEYPOINT_TOL]
+    shared = len(pairs) / max(len(reference), 1)
+    assert len(features) == len(reference)
+    assert shared >= MIN_SHARED, f"only {shared:.1%} of the keypoints are the same"
+    ref_index, got_index = (np.array(side) for side in zip(*pairs, strict=True))
+    np.testing.assert_allclose(features.descriptors[got_index],
+                               reference.descriptors[ref_index], rtol=0, atol=TOL)
+    np.testing.assert_allclose(features.scores[got_index], reference.scores[ref_index],
+                               rtol=0, atol=TOL)
+    if shared < 1.0:  # the differing ones sit at the score of the last keypoint kept
+        tail = np.sort(reference.scores)[:len(reference) - len(pairs)]
+        assert np.all(np.abs(tail - reference.scores.min()) <= TOL)
+    return shared
+
+
+@needs_engines
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_every_variant_equal_to_torch(variant):
+    rgb = procedural_texture(*SIZE, seed=VARIANTS[variant].c_sum)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)  # through the engine's gray graph
+    seed = VARIANTS[variant].c_desc + VARIANTS[variant].c3
+    torch.manual_seed(seed)
+    reference_extractor = Extractor(variant, weights="random", device="cpu", backend="torch",
+                                    max_keypoints=512)
+    references = [reference_extractor(image) for image in (rgb, gray)]
+    assert min(len(reference) for reference in references) > 100
+    for engine in INSTALLED:
+        torch.manual_seed(seed)  # the same random network
+        extractor = Extractor(variant, weights="random", backend=engine, max_keypoints=512)
+        assert parameters_sha256(extractor.model) == parameters_sha256(reference_extractor.model)
+        assert extractor.backend == engine and extractor.device.type == "cpu"
+        for image, reference in zip((rgb, gray), references, strict=True):
+            assert_same_features(reference, extractor(image))
+
+
+@needs_engines
+@pytest.mark.parametrize("engine", INSTALLED)
+def test_shipped_a48_equal_to_torch_with_subpixel_and_resize(engine):
+    rgb = procedural_texture(300, 400, seed=21)
+    settings = dict(max_keypoints=1024, subpixel=True, max_image_size=320)
+    reference = Extractor("A48", device="cpu", backend="torch", **settings)
+    extractor = Extractor("A48", backend=engine, **settings)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    for image in (rgb, gray, gray.astype(np.uint16) * 257, gray.astype(np.float32) / 255):
+        features = extractor(image)
+        assert features.image_size == (300, 400)
+        assert assert_same_features(reference(image), features) >= MIN_SHARED
+    assert features.timings_ms["detect"] == 0.0  # one dense graph: in "backbone"
+    assert set(features.timings_ms) == set(reference(rgb).timings_ms)
+
+
+@needs_engines
+@pytest.mark.parametrize("ablation", [{"predictor": "single"}, {"sampler": "shared"}])
+def test_ablations_equal_to_torch(ablation):
+    """The ablation switches change the head's shapes: the graphs (and their cache key) too."""
+    image = procedural_texture(*SIZE, seed=8)
+    torch.manual_seed(8)
+    reference = Extractor("M64", weights="random", device="cpu", backend="torch", **ablation)
+    for engine in INSTALLED:
+        torch.manual_seed(8)
+        extractor = Extractor("M64", weights="random", backend=engine, **ablation)
+        assert_same_features(reference(image), extractor(image))
+
+
+@needs_engines
+@pytest.mark.parametrize("engine", INSTALLED)
+def test_batch_and_empty_results(engine):
+    extractor = Extractor("N64", weights="random", backend=engine, max_keypoints=256)
+    images = torch.stack([image_to_tensor(procedural_texture(*SIZE, seed=s))[0]
+                          for s in (4, 5)])
+    batch = extractor.extract_tensor(images)
+    for b, (keypoints, _, descriptors) in enumerate(batch):
+        single = extractor.extract_tensor(images[b:b + 1])[0]
+        torch.testing.assert_close(keypoints, single[0])
+        torch.testing.assert_close(descriptors, single[2], rtol=0, atol=TOL)
+    assert batch[0][2].shape == (len(batch[0][0]), 64)
+    # ONNX Runtime's description graph was slower than the torch head: it uses the latter.
+    assert extractor._engine._runner(SIZE).describes == (engine == "openvino")
+    none = Extractor("N64", weights="random", backend=engine, score_threshold=1e9)(
+        procedural_texture(*SIZE, seed=4))
+    assert len(none) == 0 and none.descriptors.shape == (0, 64)
+
+
+@needs_engines
+def test_graphs_are_cached_per_weights_and_size(engine_cache):
+    engine = INSTALLED[0]
+    image = procedural_texture(*SIZE, seed=6)
+    first = Extractor("S64", backend=engine)
+    first(image)
+    assert first._engine.exported == [SIZE]
+    folders = {p.name for p in engine_cache.iterdir() if not p.name.startswith(".")}
+    assert any(name.startswith(f"S64_{SIZE[0]}x{SIZE[1]}_") for name in folders)
+    restarted = Extractor("S64", backend=INSTALLED[-1])  # a restart: nothing exported again
+    restarted(image)
+    assert restarted._engine.exported == []
+    restarted(procedural_texture(96, 128, seed=6))  # a new network size: a new pair
+    assert restarted._engine.exported == [(96, 128)]
+    other_weights = Extractor("S64", weights="random", backend=engine)
+    other_weights(image)
+    assert other_weights._engine.exported == [SIZE]
+    # A damaged graph is noticed by its sha256 and exported again.
+    folder = next(p for p in engine_cache.iterdir() if p.name.startswith("S64_96x128_"))
+    dense = next(folder.glob("*.dense.onnx"))
+    dense.write_bytes(dense.read_bytes()[:100])
+    again = Extractor("S64", backend=engine)
+    again(procedural_texture(96, 128, seed=6))
+    assert again._engine.exported == [(96, 128)]
+    assert not [p for p in engine_cache.iterdir() if p.name.startswith(".")]  # no staging left
+
+
+def test_concurrent_export_keeps_the_first_one(tmp_path, monkeypatch):
+    """Two processes exporting the same graphs: the one renamed into place first stays."""
+    model = Extractor("A48", weights="random", device="cpu", backend="torch").model
+    real_export = cache_module.export_onnx
+    winner = {}
+
+    def export_while_another_process_wins(model, net_size, folder, prefix, **kwargs):
+        if not winner:  # the other process: exports into the final folder meanwhile
+            winner["started"] = True
+            winner["paths"], _ = cache_module.cached_graphs(model, net_size, root=tmp_path)
+            winner["mtime"] = winner["paths"]["dense"].stat().st_mtime_ns
+        return real_export(model, net_size, folder, prefix, **kwargs)
+
+    monkeypatch.setattr(cache_module, "export_onnx", export_while_another_process_wins)
+    paths, exported = cache_module.cached_graphs(model, (64, 64), root=tmp_path)
+    assert exported and paths == winner["paths"]
+    assert paths["dense"].stat().st_mtime_ns == winner["mtime"]
+    assert [p.name for p in tmp_path.iterdir()] == [paths["dense"].parent.name]
+
+
+def test_cache_folder_follows_the_user_cache_convention(monkeypatch, tmp_path):
+    monkeypatch.delenv(CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "clidd_ros" / "engines"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_dir() == tmp_path / "home" / ".cache" / "clidd_ros" / "engines"
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "mine"))
+    assert cache_dir() == tmp_path / "mine"
+
+
+def test_missing_engine_is_a_clear_error(monkeypatch):
+    monkeypatch.setattr(engines, "engine_installed", lambda name: False)
+    for engine in engines.ENGINES:
+        assert engine in BACKENDS
+        with pytest.raises(EngineUnavailable, match=r"pip install \.\[engines\]"):
+            Extractor("A48", weights="random", backend=engine)
+    # auto and torch do not need them.
+    assert Extractor("A48", weights="random", device="cpu").backend == "torch"
+
+
+def test_engines_run_on_the_cpu_only():
+    with pytest.raises(EngineUnavailable, match="runs on the CPU"):
+        resolve_backend("openvino", torch.device("cuda"))
+    with pytest.raises(ValueError, match="backend must be one of"):
+        resolve_backend("tensorrt", torch.device("cpu"))
+
+
+def test_torch_backend_imports_no_engine():
+    """The package works without the engines: the torch path never imports them."""
+    code = ("import sys, numpy as np; from clidd_ros import Extractor; "
+            "f = Extractor('A48', weights='random', device='cpu')(np.zeros((64, 64), np.uint8)); "
+            "print(sorted(m for m in ('onnx', 'onnxruntime', 'openvino') if m in sys.modules))")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=120, check=True).stdout
+    assert out.strip() == "[]"
+
+
+@needs_engines
+def test_the_per_frame_pipeline_accepts_every_engine():
+    """The nodes and `clidd-bag process` build their Extractor from ExtractorSettings."""
+    from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline
+
+    assert "not one of" in ExtractorSettings(backend="tensorrt").problem()
+    for engine in INSTALLED:
+        settings = ExtractorSettings(backend=engine, weights="random")
+        assert settings.problem() is None
+        assert FeaturePipeline(settings).extractor.backend == engine
