@@ -38,9 +38,21 @@ def engine_cache(tmp_path_factory):
         yield folder
 
 
+def _ties(points, scores, other, radius: int = 2) -> np.ndarray:
+    """Per keypoint: does ``other`` hold one within the NMS radius (or at the top-k cut)
+    whose detection score is the same within 1e-4? Such a keypoint is a tie, which float
+    rounding may resolve either way (NMS keeps a pixel equal to its window's max)."""
+    if len(points) == 0:
+        return np.zeros(0, bool)
+    near = np.abs(points[:, None] - other.keypoints[None]).max(axis=2) <= radius
+    same = np.abs(scores[:, None] - other.scores[None]) <= TOL
+    at_cut = np.abs(scores - other.scores.min()) <= TOL if len(other) else np.zeros_like(scores)
+    return (near & same).any(axis=1) | at_cut
+
+
 def assert_same_features(reference, features) -> float:
-    """>= 99 % of torch's keypoints found again (any other one may only differ where the
-    detection scores tie within 1e-4); descriptors and scores of the shared ones within 1e-4.
+    """>= 99 % of torch's keypoints found again, and every other one (on either side) a tie
+    within 1e-4 of a detection score; descriptors and scores of the shared ones within 1e-4.
     Returns the shared fraction."""
     assert features.descriptors.shape[1] == reference.descriptors.shape[1]
     # The same keypoint: the same pixel (sub-pixel ones: within 1e-3 px, the soft-argmax of
@@ -49,16 +61,16 @@ def assert_same_features(reference, features) -> float:
     nearest = distance.argmin(axis=1)
     pairs = [(i, j) for i, j in enumerate(nearest) if distance[i, j] <= KEYPOINT_TOL]
     shared = len(pairs) / max(len(reference), 1)
-    assert len(features) == len(reference)
     assert shared >= MIN_SHARED, f"only {shared:.1%} of the keypoints are the same"
     ref_index, got_index = (np.array(side) for side in zip(*pairs, strict=True))
     np.testing.assert_allclose(features.descriptors[got_index],
                                reference.descriptors[ref_index], rtol=0, atol=TOL)
     np.testing.assert_allclose(features.scores[got_index], reference.scores[ref_index],
                                rtol=0, atol=TOL)
-    if shared < 1.0:  # the differing ones sit at the score of the last keypoint kept
-        tail = np.sort(reference.scores)[:len(reference) - len(pairs)]
-        assert np.all(np.abs(tail - reference.scores.min()) <= TOL)
+    for mine, other, kept in ((reference, features, ref_index), (features, reference, got_index)):
+        rest = np.setdiff1d(np.arange(len(mine)), kept)
+        ties = _ties(mine.keypoints[rest], mine.scores[rest], other)
+        assert ties.all(), f"keypoints {mine.keypoints[rest][~ties]} differ without a tie"
     return shared
 
 
