@@ -38,19 +38,34 @@ def engine_cache(tmp_path_factory):
         yield folder
 
 
-def _ties(points, scores, other, radius: int = 2) -> np.ndarray:
-    """Per keypoint: does ``other`` hold one within the NMS radius (or at the top-k cut)
-    whose detection score is the same within 1e-4? Such a keypoint is a tie, which float
-    rounding may resolve either way (NMS keeps a pixel equal to its window's max)."""
+def _ties(points, scores, other, logits=None, radius: int = 2) -> np.ndarray:
+    """Per keypoint: is it a tie, which float rounding may resolve either way? Ties: ``other``
+    holds a keypoint within the NMS radius (or at the top-k cut) whose detection score is the
+    same within 1e-4; or, given torch's (H, W) ``logits``, the keypoint's NMS window holds
+    another pixel within 1e-4 of the window's max, the keypoint's own logit being one of them
+    (NMS keeps a pixel equal to its window's max)."""
     if len(points) == 0:
         return np.zeros(0, bool)
     near = np.abs(points[:, None] - other.keypoints[None]).max(axis=2) <= radius
     same = np.abs(scores[:, None] - other.scores[None]) <= TOL
     at_cut = np.abs(scores - other.scores.min()) <= TOL if len(other) else np.zeros_like(scores)
-    return (near & same).any(axis=1) | at_cut
+    ties = (near & same).any(axis=1) | at_cut
+    if logits is not None:
+        for k, (x, y) in enumerate(np.round(points).astype(int)):
+            window = logits[max(y - radius, 0):y + radius + 1, max(x - radius, 0):x + radius + 1]
+            top = window.max()
+            ties[k] |= logits[y, x] >= top - TOL and (window >= top - TOL).sum() >= 2
+    return ties
 
 
-def assert_same_features(reference, features) -> float:
+@torch.inference_mode()
+def torch_logits(extractor: Extractor, image: np.ndarray) -> np.ndarray:
+    """The torch network's (H, W) detection logits of an image of a network size."""
+    levels = extractor.model.backbone(image_to_tensor(image))
+    return extractor.model.detect(levels)[0, 0].numpy()
+
+
+def assert_same_features(reference, features, logits=None) -> float:
     """>= 99 % of torch's keypoints found again, and every other one (on either side) a tie
     within 1e-4 of a detection score; descriptors and scores of the shared ones within 1e-4.
     Returns the shared fraction."""
@@ -69,7 +84,7 @@ def assert_same_features(reference, features) -> float:
                                rtol=0, atol=TOL)
     for mine, other, kept in ((reference, features, ref_index), (features, reference, got_index)):
         rest = np.setdiff1d(np.arange(len(mine)), kept)
-        ties = _ties(mine.keypoints[rest], mine.scores[rest], other)
+        ties = _ties(mine.keypoints[rest], mine.scores[rest], other, logits)
         assert ties.all(), f"keypoints {mine.keypoints[rest][~ties]} differ without a tie"
     return shared
 
@@ -91,7 +106,8 @@ def test_every_variant_equal_to_torch(variant):
         assert parameters_sha256(extractor.model) == parameters_sha256(reference_extractor.model)
         assert extractor.backend == engine and extractor.device.type == "cpu"
         for image, reference in zip((rgb, gray), references, strict=True):
-            assert_same_features(reference, extractor(image))
+            assert_same_features(reference, extractor(image), torch_logits(reference_extractor,
+                                                                           image))
 
 
 @needs_engines
