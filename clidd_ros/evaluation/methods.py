@@ -47,12 +47,9 @@ class Method:
 
 def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs) -> Method:
     from ..extractor import Extractor
-    from ..model.weights import sha256_of, shipped_path
 
     extractor = Extractor(variant, weights=weights, device="cpu", max_keypoints=max_keypoints,
                           **kwargs)
-    source = shipped_path(extractor.variant) if weights is None else weights
-    sha256 = None if source == "random" else sha256_of(Path(source))
 
     def detect(rgb):
         features = extractor(rgb)
@@ -63,7 +60,7 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
         label += f" ({Path(str(weights)).name})"
     if kwargs.get("subpixel"):
         label += " subpixel"
-    return Method(label, detect, weights_sha256=sha256)
+    return Method(label, detect, weights_sha256=extractor.weights_sha256())
 
 
 def opencv_method(name: str, max_keypoints: int = 1024) -> Method:

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..model.weights import sha256_of
 from .data import list_images, load_rgb, random_crops
 
 TEACHER_KEYPOINTS = 1024
@@ -56,21 +57,13 @@ def image_list_sha256(images: str | Path) -> str:
     return digest.hexdigest()
 
 
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def cache_provenance(cache_file: str | Path) -> dict:
     """What a cache file records of its making, plus its own sha256 and crop count."""
     cache_file = Path(cache_file)
     with np.load(cache_file) as data:
         recorded = json.loads(str(data["provenance"])) if "provenance" in data.files else {}
         crops = int(len(data["counts"]))
-    return {"file": str(cache_file), "sha256": file_sha256(cache_file), "crops": crops,
+    return {"file": str(cache_file), "sha256": sha256_of(cache_file), "crops": crops,
             **recorded}
 
 
@@ -103,7 +96,7 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     provenance = {"images": str(Path(images).resolve()), "image_count": len(files),
                   "images_sha256": image_list_sha256(images),
                   "teacher": Path(teacher_weights).name,
-                  "teacher_sha256": file_sha256(teacher_weights), "crop_size": crop_size,
+                  "teacher_sha256": sha256_of(Path(teacher_weights)), "crop_size": crop_size,
                   "crops_per_image": crops_per_image, "seed": seed}
     crops, keypoints, descriptors, counts = [], [], [], []
     for path in tqdm(files, desc="teacher cache", unit="img"):
