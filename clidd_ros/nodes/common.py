@@ -448,8 +448,8 @@ class NodeBody:
       raises StartupError and leaves nothing behind, so the node stays unconfigured.
     * activate: ``_start(values)`` creates the publishers, subscriptions and timers; the ones
       it created are recorded and are all the node publishes and listens with.
-    * deactivate: the subscriptions are destroyed, then ``_stop()`` finishes the work in
-      progress (what waits is dropped and counted), then the publishers and timers go.
+    * deactivate: ``_stop()`` finishes the work in progress (what waits or arrives is dropped
+      and counted), then the subscriptions, timers and publishers go.
     * cleanup: ``_unload()`` frees what ``_load`` built (the network, the worker thread).
 
     ``_on_set_parameters`` is called while unconfigured too: it then only checks the values,
@@ -471,7 +471,7 @@ class NodeBody:
         raise NotImplementedError
 
     def _stop(self) -> None:
-        """The work in progress finishes here (subscriptions are gone, publishers are not)."""
+        """The work in progress finishes here; new items are dropped (all entities still exist)."""
 
     def _unload(self) -> None:
         raise NotImplementedError
@@ -514,9 +514,11 @@ class NodeBody:
     def deactivate_body(self) -> None:
         publishers, subscriptions, timers = self._body_entities
         self._body_entities = None
+        # The frame in progress may still read its message's buffer, which goes with its
+        # subscription: finish it first (what arrives meanwhile is dropped, counted).
+        self._stop()
         for subscription in subscriptions:
             self.destroy_subscription(subscription)
-        self._stop()
         for timer in timers:
             self.destroy_timer(timer)
         for publisher in publishers:
