@@ -42,6 +42,7 @@ from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa
 SUCCESS = TransitionCallbackReturn.SUCCESS
 ros, spawn = test_nodes_process.ros, test_nodes_process.spawn  # that file's fixtures, shared
 MANAGED = ["-p", "managed:=true"]
+ATTEMPT_TIMEOUT = 10.0  # one service call's wait before it is asked again
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)  # the vo's `matches`
 # Transitions by label, as `ros2 lifecycle set NODE LABEL` sends them.
 CONFIGURE, CLEANUP, ACTIVATE, DEACTIVATE = "configure", "cleanup", "activate", "deactivate"
@@ -56,17 +57,33 @@ class Lifecycle:
         assert self._change.wait_for_service(TIMEOUT) and self._get.wait_for_service(TIMEOUT)
 
     @staticmethod
-    def _call(client, request):
-        future = client.call_async(request)
-        assert wait_until(future.done, TIMEOUT), f"no reply from {client.srv_name}"
-        return future.result()
+    def _call(client, request, took_effect=lambda: False):
+        """The reply, asking again when it is lost: ``wait_for_service`` is true once the
+        server reads requests, which can be before its reply writer has matched this client's
+        reader (a reply then never arrives). A request that ``took_effect()`` is not sent again
+        (None is returned)."""
+        deadline = time.monotonic() + TIMEOUT
+        while True:
+            future = client.call_async(request)
+            if wait_until(future.done, ATTEMPT_TIMEOUT):
+                return future.result()
+            client.remove_pending_request(future)
+            if took_effect():
+                return None
+            assert time.monotonic() < deadline, f"no reply from {client.srv_name}"
 
     def state(self) -> str:
         return self._call(self._get, GetState.Request()).current_state.label
 
-    def change(self, transition: str) -> bool:
+    def change(self, transition: str, took_effect=None) -> bool:
+        """Whether ``transition`` succeeded; a lost reply counts as success when the state has
+        moved (or ``took_effect()``)."""
+        if took_effect is None:
+            before = self.state()
+            took_effect = lambda: self.state() != before  # noqa: E731
         request = ChangeState.Request(transition=Transition(label=transition))
-        return self._call(self._change, request).success
+        reply = self._call(self._change, request, took_effect)
+        return True if reply is None else reply.success
 
     def go(self, transition: str, expected_state: str) -> None:
         assert self.change(transition), f"{transition} failed"
@@ -74,7 +91,7 @@ class Lifecycle:
 
     def shutdown(self, node: NodeProcess, prog: str) -> None:
         """The shutdown transition from the current state: the process then exits with 0."""
-        assert self.change("shutdown")
+        assert self.change("shutdown", took_effect=lambda: node.proc.poll() is not None)
         assert node.proc.wait(TIMEOUT) == 0, node.output()
         assert f"{prog}: stopped;" in node.output()
 
