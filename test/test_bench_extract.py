@@ -56,15 +56,45 @@ def _row(method, fps, keypoints=1024, device="cpu"):
 
 
 def test_bars_report_met_and_not_met_with_figures():
-    rows = [_row("CLIDD-A48", 100.0), _row("ALIKED-N32", 4.0), _row("ORB", 150.0)]
+    rows = [_row("CLIDD-A48", 100.0), {**_row("CLIDD-A48", 80.0), "backend": "torch"},
+            _row("ALIKED-N32", 4.0), {**_row("ORB", 150.0), "keypoints_mean": 1010.0},
+            {**_row("CLIDD-M64", 30.0), "backend": "torch"},
+            {**_row("CLIDD-M64", 42.0), "backend": "openvino"}]
     accuracy = [{"method": "CLIDD-A48", "dataset": "synthetic", "setting": "default",
                  "MHA@3": "70.0", "weights": "shipped"},
                 {"method": "ORB", "dataset": "synthetic", "setting": "default", "MHA@3": "50"}]
-    aliked, orb = bench_extract.check_bars(rows, accuracy)
+    aliked, orb, m64 = bench_extract.check_bars(rows, accuracy)
     assert aliked.startswith("A48 >= 20x") and ": met (100.0 vs 4.0 FPS = 25.0x)" in aliked
-    assert "NOT met (100.0 vs 150.0 FPS)" in orb and "A48 70.0 vs ORB 50.0: higher" in orb
+    assert "NOT met (100.0 vs 150.0 FPS, ORB found 1010 keypoints" in orb
+    assert "A48 70.0 vs ORB 50.0: higher" in orb
+    # each variant at its fastest backend; the M64 bar compares that backend with torch
+    assert m64 == "M64 >= 1.3x its torch FPS: met (42.0 on openvino vs 30.0 on torch = 1.40x)"
+    rows[-1]["fps"] = 33.0
+    assert "NOT met (33.0 on openvino vs 30.0 on torch = 1.10x)" in \
+        bench_extract.check_bars(rows, accuracy)[2]
     missing = bench_extract.check_bars([_row("CLIDD-A48", 1.0, keypoints=4096)], [])
     assert all("not measured" in line for line in missing)
+
+
+def test_fair_images_give_orb_its_budget():
+    """Validation photos on which ORB finds >= 95 % of the budget, the same ones for every
+    method; a budget no photo reaches falls back to the photos where ORB finds the most."""
+    from clidd_ros.tools.report import SHARED_VAL_IMAGES
+
+    if not SHARED_VAL_IMAGES.is_dir():
+        pytest.skip("../shared/data/images/val is absent")
+    from clidd_ros.evaluation.methods import opencv_method
+
+    chosen = bench_extract.benchmark_images(None, 1024)
+    assert 1 <= len(chosen.images) <= bench_extract.FAIR_IMAGES
+    detect = opencv_method("ORB", 1024).detect
+    assert all(image.shape == (480, 640, 3) for image in chosen.images)
+    assert all(len(detect(image)[0]) >= 0.95 * 1024 for image in chosen.images)
+    assert "on which ORB finds >= 95% of 1024" in chosen.source
+    unreachable = bench_extract.benchmark_images(None, 10**6)
+    assert "ORB finds at most" in unreachable.source
+    image = bench_extract.cycling(chosen.images)
+    assert [image() is chosen.images[i % len(chosen.images)] for i in range(10)] == [True] * 10
 
 
 def test_target_and_list_parsing():

@@ -1,11 +1,15 @@
 """`clidd-bench extract`: extraction speed of the nine CLIDD variants beside ORB, SIFT, ALIKED.
 
-Protocol (the paper's runtime table): one 480x640 RGB image (a validation photo resized, or a
-synthetic texture when ../shared is absent), ``--keypoints`` budgets (default 1024 and 4096),
-for every variant on every available device/backend (cpu/torch; cuda/torch and cuda/triton
-when present). Each row: one untimed warm-up, then up to ``--repeat`` calls (at least 3,
-stopping early when a row has used ``--row-seconds``); latency of the whole call image ->
-numpy keypoints + descriptors, FPS = 1000 / mean latency, p50 / p99 (with n calls p99 is
+Protocol (the paper's runtime table): 480x640 RGB images, ``--keypoints`` budgets (default
+1024 and 4096), for every variant on every available device/backend (cpu/torch, cpu/onnxruntime
+and cpu/openvino where installed; cuda/torch and cuda/triton when present). The images are the
+same for every method of a budget: up to ``FAIR_IMAGES`` validation photographs (resized) on
+which ORB finds at least ``FAIR_SHARE`` of the budget, so ORB is timed doing the work it is
+asked for (a photo where it finds fewer keypoints flatters its time); each call takes the next
+image. With ``--image``, or when ../shared is absent (a synthetic texture), one image. Every
+row prints the keypoints found. Each row: one untimed warm-up, then up to ``--repeat`` calls
+(at least 3, stopping early when a row has used ``--row-seconds``); latency of the whole call
+image -> numpy keypoints + descriptors, FPS = 1000 / mean latency, p50 / p99 (with n calls p99 is
 close to the maximum unless n >= 100), and for CLIDD the median of each stage of
 ``Features.timings_ms`` (preprocess, backbone, detect, postprocess = NMS + top-k, describe).
 
@@ -33,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import statistics
 import sys
 import time
@@ -49,6 +54,8 @@ from .report import command_line, machine_lines, markdown_table, read_csv, write
 
 DEFAULT_OUT = Path("bench_output/extract")
 SIZE = (480, 640)  # (H, W), the paper's runtime protocol
+FAIR_IMAGES = 8
+FAIR_SHARE = 0.95
 STAGES = ("preprocess", "backbone", "detect", "postprocess", "describe")
 ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n32")
 PAPER_FPS = {"A48": 881.1, "N64": 842.7, "T64": 803.5, "S64": 746.4, "M64": 625.1,
@@ -56,6 +63,7 @@ PAPER_FPS = {"A48": 881.1, "N64": 842.7, "T64": 803.5, "S64": 746.4, "M64": 625.
              "ALIKED-T16": 52.5, "ALIKED-N16": 31.4, "ALIKED-N32": 29.7}
 PAPER_BASELINE_GFLOPS = {"ALIKED-T16": 1.37, "ALIKED-N16": 4.05, "ALIKED-N32": 4.62}
 BAR_ALIKED_RATIO = 20.0
+BAR_ENGINE_SPEEDUP = 1.3  # M64 on the best CPU engine against torch eager
 FIELDS = ("method", "family", "device", "backend", "weights", "keypoints", "keypoints_mean",
           "fps", "p50_ms", "p99_ms", "runs", *[f"{s}_ms" for s in STAGES], "peak_mib",
           "params", "paper_fps")
@@ -176,25 +184,63 @@ def flop_rows(variants: list[str], keypoints: list[int]) -> list[dict]:
 
 # ------------------------------------------------------------------------------ subjects
 
-def benchmark_image(path: Path | None) -> np.ndarray:
+@dataclass
+class BenchImages:
+    """The images of one keypoint budget and how they were chosen (for the report)."""
+
+    images: list[np.ndarray]
+    source: str
+
+
+def benchmark_images(path: Path | None, keypoints: int) -> BenchImages:
+    """``path`` resized; else the validation photos on which ORB finds >= FAIR_SHARE of
+    ``keypoints`` (at most FAIR_IMAGES, in name order; the photos closest to it when none
+    does); else, without ../shared, a synthetic texture."""
     import cv2
 
+    from ..evaluation.methods import opencv_method
     from ..training.data import list_images, load_rgb
     from ..variant_select import timing_image
     from .report import SHARED_VAL_IMAGES
 
-    if path is None and SHARED_VAL_IMAGES.is_dir():
-        path = list_images(SHARED_VAL_IMAGES)[0]
-    if path is None:
-        return timing_image(SIZE)
     height, width = SIZE
-    return cv2.resize(load_rgb(Path(path)), (width, height), interpolation=cv2.INTER_AREA)
+
+    def resized(file: Path) -> np.ndarray:
+        return cv2.resize(load_rgb(file), (width, height), interpolation=cv2.INTER_AREA)
+
+    if path is not None:
+        return BenchImages([resized(Path(path))], f"{path} resized to {width}x{height}")
+    if not SHARED_VAL_IMAGES.is_dir():
+        return BenchImages([timing_image(SIZE)], "a synthetic texture (no ../shared)")
+    detect = opencv_method("ORB", keypoints).detect
+    found = []
+    for file in list_images(SHARED_VAL_IMAGES):
+        image = resized(file)
+        found.append((len(detect(image)[0]), image))
+        if sum(count >= FAIR_SHARE * keypoints for count, _ in found) == FAIR_IMAGES:
+            break
+    fair = [image for count, image in found if count >= FAIR_SHARE * keypoints]
+    if fair:
+        return BenchImages(fair, f"{len(fair)} validation photos ({width}x{height}) on which "
+                                 f"ORB finds >= {FAIR_SHARE:.0%} of {keypoints} keypoints")
+    found.sort(key=lambda item: -item[0])
+    best = found[:FAIR_IMAGES]
+    return BenchImages([image for _, image in best],
+                       f"{len(best)} validation photos ({width}x{height}): ORB finds at most "
+                       f"{best[0][0]} of {keypoints} keypoints on any of them")
+
+
+def cycling(images: list[np.ndarray]) -> Callable[[], np.ndarray]:
+    """The next image on each call (the same sequence for every method)."""
+    sequence = itertools.cycle(images)
+    return lambda: next(sequence)
 
 
 def available_targets() -> list[tuple[str, str]]:
+    from ..engines import installed_engines
     from ..kernels import triton_available
 
-    targets = [("cpu", "torch")]
+    targets = [("cpu", "torch"), *(("cpu", engine) for engine in installed_engines())]
     if torch.cuda.is_available():
         targets.append(("cuda", "torch"))
         if triton_available():
@@ -218,17 +264,18 @@ def shipped_available(variant: str) -> bool:
     return variant in load_manifest().get("variants", {}) and shipped_path(variant).is_file()
 
 
-def clidd_subject(variant: str, device: str, backend: str, keypoints: int, image: np.ndarray,
-                  random_weights: bool) -> Subject:
+def clidd_subject(variant: str, device: str, backend: str, keypoints: int,
+                  images: list[np.ndarray], random_weights: bool) -> Subject:
     from ..extractor import Extractor
     from ..model import count_parameters
 
     weights = None if not random_weights and shipped_available(variant) else "random"
     extractor = Extractor(variant, weights=weights, device=device, backend=backend,
                           max_keypoints=keypoints)
+    image = cycling(images)
 
     def call():
-        features = extractor(image)
+        features = extractor(image())
         return len(features), features.timings_ms
 
     return Subject(f"CLIDD-{variant}", "CLIDD", str(extractor.device), extractor.backend,
@@ -236,14 +283,15 @@ def clidd_subject(variant: str, device: str, backend: str, keypoints: int, image
                    count_parameters(extractor.model)["total"], extractor.device)
 
 
-def opencv_subject(name: str, keypoints: int, image: np.ndarray) -> Subject:
+def opencv_subject(name: str, keypoints: int, images: list[np.ndarray]) -> Subject:
     from ..evaluation.methods import opencv_method
 
     detect = opencv_method(name, keypoints).detect
-    return Subject(name, "OpenCV", "cpu", "opencv", "", lambda: (len(detect(image)[0]), {}))
+    image = cycling(images)
+    return Subject(name, "OpenCV", "cpu", "opencv", "", lambda: (len(detect(image())[0]), {}))
 
 
-def aliked_subject(name: str, keypoints: int, image: np.ndarray, weights_dir: Path
+def aliked_subject(name: str, keypoints: int, images: list[np.ndarray], weights_dir: Path
                    ) -> Subject | None:
     from ..training.teacher import load_aliked, run_teacher
 
@@ -251,21 +299,22 @@ def aliked_subject(name: str, keypoints: int, image: np.ndarray, weights_dir: Pa
     if not path.is_file():
         return None
     model = load_aliked(path, name, keypoints)
+    image = cycling(images)
     return Subject(name.upper(), "ALIKED", "cpu", "kornia", path.name,
-                   lambda: (len(run_teacher(model, image)[0]), {}),
+                   lambda: (len(run_teacher(model, image())[0]), {}),
                    sum(p.numel() for p in model.parameters()), torch.device("cpu"))
 
 
-def baseline_subjects(names: list[str], keypoints: int, image: np.ndarray,
+def baseline_subjects(names: list[str], keypoints: int, images: list[np.ndarray],
                       notes: list[str]) -> list[Subject]:
     from ..evaluation.methods import SHARED_TEACHERS
 
     subjects = []
     for name in names:
         if name.upper() in ("ORB", "SIFT"):
-            subjects.append(opencv_subject(name.upper(), keypoints, image))
+            subjects.append(opencv_subject(name.upper(), keypoints, images))
         elif name.lower() in ALIKED_MODELS:
-            subject = aliked_subject(name.lower(), keypoints, image, SHARED_TEACHERS)
+            subject = aliked_subject(name.lower(), keypoints, images, SHARED_TEACHERS)
             if subject is None:
                 note = f"{name}: skipped, no weights at {SHARED_TEACHERS / (name.lower() + '.pth')}"
                 if note not in notes:
@@ -312,16 +361,17 @@ def collect_rows(args, notes: list[str], progress: Callable[[dict], None]) -> li
         [v.strip().upper() for v in args.variants.split(",") if v.strip()]
     budgets = parse_int_list(args.keypoints)
     baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
-    image = benchmark_image(args.image)
     rows = []
     for keypoints in budgets:
+        chosen = benchmark_images(args.image, keypoints)
+        notes.append(f"images at {keypoints} keypoints: {chosen.source}")
         for device, backend in parse_targets(args.devices):
             for variant in variants:
-                subject = clidd_subject(variant, device, backend, keypoints, image,
+                subject = clidd_subject(variant, device, backend, keypoints, chosen.images,
                                         args.random_weights)
                 rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
                 progress(rows[-1])
-        for subject in baseline_subjects(baselines, keypoints, image, notes):
+        for subject in baseline_subjects(baselines, keypoints, chosen.images, notes):
             rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
             progress(rows[-1])
     return rows
@@ -365,9 +415,16 @@ def flop_table(rows: list[dict]) -> str:
     return markdown_table(rows, FLOP_COLUMNS)
 
 
-def _row(rows: list[dict], method: str, keypoints: int, device: str = "cpu") -> dict | None:
-    return next((r for r in rows if r["method"] == method and int(r["keypoints"]) == keypoints
-                 and r["device"] == device), None)
+def _fastest(rows: list[dict], method: str, keypoints: int, device: str = "cpu",
+             backend: str | None = None) -> dict | None:
+    """The fastest row of ``method`` (over its backends, or on ``backend``)."""
+    return max((r for r in rows if r["method"] == method and int(r["keypoints"]) == keypoints
+                and r["device"] == device and backend in (None, r.get("backend"))),
+               key=lambda r: float(r["fps"]), default=None)
+
+
+def _target(row: dict) -> str:
+    return f" on {row['backend']}" if row.get("backend") else ""
 
 
 def accuracy_by_method(accuracy: list[dict]) -> dict[str, dict]:
@@ -377,20 +434,23 @@ def accuracy_by_method(accuracy: list[dict]) -> dict[str, dict]:
 
 
 def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
-    """The issue's bars at 1024 keypoints on the CPU, as 'met' / 'NOT met' lines with figures."""
+    """The issue's bars at 1024 keypoints on the CPU, as 'met' / 'NOT met' lines with figures;
+    each CLIDD variant at its fastest backend."""
     lines = []
-    a48, n32, orb = (_row(rows, m, 1024) for m in ("CLIDD-A48", "ALIKED-N32", "ORB"))
+    a48, n32, orb = (_fastest(rows, m, 1024) for m in ("CLIDD-A48", "ALIKED-N32", "ORB"))
     if a48 and n32:
         ratio = float(a48["fps"]) / float(n32["fps"])
         lines.append(f"A48 >= {BAR_ALIKED_RATIO:g}x the FPS of ALIKED-N32: "
                      f"{'met' if ratio >= BAR_ALIKED_RATIO else 'NOT met'} "
-                     f"({float(a48['fps']):.1f} vs {float(n32['fps']):.1f} FPS = {ratio:.1f}x)")
+                     f"({float(a48['fps']):.1f}{_target(a48)} vs {float(n32['fps']):.1f} FPS "
+                     f"= {ratio:.1f}x)")
     else:
         lines.append("A48 vs ALIKED-N32: not measured (row missing)")
     if a48 and orb:
         fast = float(a48["fps"]) >= float(orb["fps"])
         text = (f"A48 FPS >= ORB FPS at 1024 keypoints: {'met' if fast else 'NOT met'} "
-                f"({float(a48['fps']):.1f} vs {float(orb['fps']):.1f} FPS)")
+                f"({float(a48['fps']):.1f}{_target(a48)} vs {float(orb['fps']):.1f} FPS, ORB "
+                f"found {float(orb.get('keypoints_mean') or 0):.0f} keypoints per image)")
         scores = accuracy_by_method(accuracy)
         if "CLIDD-A48" in scores and "ORB" in scores:
             mine, theirs = (float(scores[m]["MHA@3"]) for m in ("CLIDD-A48", "ORB"))
@@ -402,6 +462,16 @@ def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
         lines.append(text)
     else:
         lines.append("A48 vs ORB: not measured (row missing)")
+    m64, m64_torch = _fastest(rows, "CLIDD-M64", 1024), _fastest(rows, "CLIDD-M64", 1024,
+                                                                 backend="torch")
+    if m64 and m64_torch and m64 is not m64_torch:
+        ratio = float(m64["fps"]) / float(m64_torch["fps"])
+        lines.append(f"M64 >= {BAR_ENGINE_SPEEDUP:g}x its torch FPS: "
+                     f"{'met' if ratio >= BAR_ENGINE_SPEEDUP else 'NOT met'} "
+                     f"({float(m64['fps']):.1f}{_target(m64)} vs {float(m64_torch['fps']):.1f} "
+                     f"on torch = {ratio:.2f}x)")
+    else:
+        lines.append("M64 engine vs torch: not measured (no faster backend row, or rows missing)")
     return lines
 
 
@@ -475,8 +545,9 @@ def execute(args: argparse.Namespace) -> dict:
     print("\n".join(header), flush=True)
 
     def progress(row):
-        print(f"{row['method']:<12} {row['device']}/{row['backend']:<7} kp {row['keypoints']:>5}"
-              f"  {row['fps']:8.1f} FPS  p50 {row['p50_ms']:8.1f} ms  n {row['runs']}",
+        print(f"{row['method']:<12} {row['device']}/{row['backend']:<11} kp {row['keypoints']:>5}"
+              f" found {row['keypoints_mean']:6.0f}  {row['fps']:8.1f} FPS  p50 "
+              f"{row['p50_ms']:8.1f} ms  n {row['runs']}",
               flush=True)
 
     rows = collect_rows(args, notes, progress)
