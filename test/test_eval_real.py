@@ -143,3 +143,19 @@ def test_shipped_a48_on_a_real_scene(shared_dir, tmp_path):
     row = json.loads((out / "results.json").read_text())[0]
     assert row["pairs"] == 17
     assert row["AUC@10"] > 78.0, row["AUC@10"]
+
+
+def test_max_image_size_runs_the_network_smaller_with_keypoints_in_image_pixels(tmp_path):
+    """--max-image-size caps the network input; keypoints come back in the image's pixels, so
+    the poses stay right (an unscaled keypoint set would give errors of tens of degrees)."""
+    _write_rendered_scene(tmp_path / "root" / "room")
+    rows = {}
+    for cap in (None, 160):
+        out = tmp_path / f"out{cap}"
+        cap_args = ["--max-image-size", str(cap)] if cap else []
+        assert eval_main(["pose", "--root", str(tmp_path / "root"), "--variant", "A48",
+                          "--max-keypoints", "512", *cap_args, "--out", str(out)]) == 0
+        rows[cap] = json.loads((out / "results.json").read_text())[0]
+    assert rows[None]["method"] == "CLIDD-A48" and rows[160]["method"] == "CLIDD-A48 max 160 px"
+    # measured AUC@10: 83.7 at 320x240, 58.6 with the network at 160x96 (fewer, coarser points)
+    assert rows[None]["AUC@10"] > 70.0 and 40.0 < rows[160]["AUC@10"] < rows[None]["AUC@10"]

@@ -60,6 +60,8 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
         label += f" ({Path(str(weights)).name})"
     if kwargs.get("subpixel"):
         label += " subpixel"
+    if kwargs.get("max_image_size"):
+        label += f" max {kwargs['max_image_size']} px"
     return Method(label, detect, weights_sha256=extractor.weights_sha256())
 
 

@@ -39,6 +39,9 @@ def _add_method_arguments(parser: argparse.ArgumentParser, keypoints: int) -> No
                         help="add a row per CLIDD variant with sub-pixel keypoint refinement")
     parser.add_argument("--max-keypoints", type=int, default=keypoints,
                         help="keypoints per image (default: %(default)s)")
+    parser.add_argument("--max-image-size", type=int, default=None,
+                        help="CLIDD rows: the extractor's max_image_size (network input "
+                             "resized down to this longer side; keypoints in image pixels)")
     parser.add_argument("--matcher", choices=MATCHERS, default="mnn",
                         help="matcher for float descriptors (ORB: always MNN on Hamming "
                              "distances; default: %(default)s)")
@@ -99,10 +102,12 @@ def methods_from_args(args) -> list:
     if len(weights) != len(variants):
         raise ValueError("give one --weights per --variant (or none)")
     methods = []
+    size = {"max_image_size": args.max_image_size} if args.max_image_size else {}
     for variant, path in zip(variants, weights):
-        methods.append(clidd_method(variant, path, args.max_keypoints))
+        methods.append(clidd_method(variant, path, args.max_keypoints, **size))
         if args.subpixel:
-            methods.append(clidd_method(variant, path, args.max_keypoints, subpixel=True))
+            methods.append(clidd_method(variant, path, args.max_keypoints, subpixel=True,
+                                        **size))
     for name in filter(None, (b.strip() for b in args.baselines.split(","))):
         if name.upper() in ("ORB", "SIFT"):
             methods.append(opencv_method(name.upper(), args.max_keypoints))
