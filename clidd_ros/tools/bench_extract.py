@@ -192,10 +192,11 @@ class BenchImages:
     source: str
 
 
-def benchmark_images(path: Path | None, keypoints: int) -> BenchImages:
-    """``path`` resized; else the validation photos on which ORB finds >= FAIR_SHARE of
-    ``keypoints`` (at most FAIR_IMAGES, in name order; the photos closest to it when none
-    does); else, without ../shared, a synthetic texture."""
+def benchmark_images(path: Path | None, keypoints: int,
+                     size: tuple[int, int] = SIZE) -> BenchImages:
+    """``path`` resized to ``size`` (H, W); else the validation photos, resized, on which ORB
+    finds >= FAIR_SHARE of ``keypoints`` (at most FAIR_IMAGES, in name order; the photos
+    closest to it when none does); else, without ../shared, a synthetic texture."""
     import cv2
 
     from ..evaluation.methods import opencv_method
@@ -203,7 +204,7 @@ def benchmark_images(path: Path | None, keypoints: int) -> BenchImages:
     from ..variant_select import timing_image
     from .report import SHARED_VAL_IMAGES
 
-    height, width = SIZE
+    height, width = size
 
     def resized(file: Path) -> np.ndarray:
         return cv2.resize(load_rgb(file), (width, height), interpolation=cv2.INTER_AREA)
@@ -211,7 +212,7 @@ def benchmark_images(path: Path | None, keypoints: int) -> BenchImages:
     if path is not None:
         return BenchImages([resized(Path(path))], f"{path} resized to {width}x{height}")
     if not SHARED_VAL_IMAGES.is_dir():
-        return BenchImages([timing_image(SIZE)], "a synthetic texture (no ../shared)")
+        return BenchImages([timing_image(size)], "a synthetic texture (no ../shared)")
     detect = opencv_method("ORB", keypoints).detect
     found = []
     for file in list_images(SHARED_VAL_IMAGES):
@@ -265,13 +266,14 @@ def shipped_available(variant: str) -> bool:
 
 
 def clidd_subject(variant: str, device: str, backend: str, keypoints: int,
-                  images: list[np.ndarray], random_weights: bool) -> Subject:
+                  images: list[np.ndarray], random_weights: bool,
+                  max_image_size: int | None = None) -> Subject:
     from ..extractor import Extractor
     from ..model import count_parameters
 
     weights = None if not random_weights and shipped_available(variant) else "random"
     extractor = Extractor(variant, weights=weights, device=device, backend=backend,
-                          max_keypoints=keypoints)
+                          max_keypoints=keypoints, max_image_size=max_image_size)
     image = cycling(images)
 
     def call():
