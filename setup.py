@@ -61,6 +61,8 @@ setup(
         "train": ["kornia>=0.7"],
         # CPU inference engines: Extractor(backend="onnxruntime" | "openvino"), clidd-export.
         "engines": ["onnx>=1.16", "onnxruntime>=1.18", "openvino>=2024.0"],
+        # `clidd-bag process --engine ray`: many bags on a machine or a Ray cluster.
+        "fleet": ["ray>=2.40"],
         "test": ["pytest>=7", "hypothesis>=6", "pytest-timeout>=2"],
     },
     zip_safe=False,

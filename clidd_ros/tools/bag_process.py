@@ -7,6 +7,10 @@ matcher nodes run, so offline and live results agree. With ``vo=True`` it also g
 (nav_msgs/Odometry from :class:`clidd_ros.vo.MatchesOdometry`, the vo node's own code, with the
 CameraInfo beside T). Every input message is copied unchanged, at its original log time; the
 new messages take the log time of their image.
+
+:class:`BagProcessor` is the bag loop itself, over one :class:`FrameRange` of a bag: the whole
+bag here, a chunk of it on a Ray worker (:mod:`clidd_ros.tools.bag_fleet`), whose messages a
+:class:`RecordedBag` keeps for the process that writes the output.
 """
 from __future__ import annotations
 
@@ -20,6 +24,7 @@ from tqdm import tqdm
 
 from ..bagio import BagReader, BagWriter
 from ..bagio.messages import TYPES
+from ..bagio.reader import jazzy_typestore
 from ..pipeline import (
     ExtractorSettings,
     FeaturePipeline,
@@ -61,13 +66,30 @@ class TopicOdometry:
 
 @dataclass
 class TopicStats:
-    frames: int = 0
-    keypoints: int = 0
-    match_messages: int = 0
-    matches: int = 0
+    """What one image topic gave: one entry per features / matches message, so that sums,
+    means and medians all come from the same record."""
+
+    keypoint_counts: list[int] = field(default_factory=list)  # per features message
+    match_counts: list[int] = field(default_factory=list)  # per matches message
     skipped: int = 0
     odometry: int = 0
     odometry_failures: int = 0
+
+    @property
+    def frames(self) -> int:
+        return len(self.keypoint_counts)
+
+    @property
+    def match_messages(self) -> int:
+        return len(self.match_counts)
+
+    def add(self, other: TopicStats) -> None:
+        """Fold in the stats of a later frame range of the same topic."""
+        self.keypoint_counts += other.keypoint_counts
+        self.match_counts += other.match_counts
+        self.skipped += other.skipped
+        self.odometry += other.odometry
+        self.odometry_failures += other.odometry_failures
 
 
 @dataclass
@@ -88,8 +110,8 @@ class ProcessSummary:
         lines = [f"wrote {self.output} ({state}): {frames} frames in {self.seconds:.1f} s "
                  f"({rate:.1f} frames/s)"]
         for topic, s in self.topics.items():
-            mean_kp = s.keypoints / s.frames if s.frames else 0.0
-            mean_m = s.matches / s.match_messages if s.match_messages else 0.0
+            mean_kp = sum(s.keypoint_counts) / s.frames if s.frames else 0.0
+            mean_m = sum(s.match_counts) / s.match_messages if s.match_messages else 0.0
             lines.append(f"  {topic}: {s.frames} features messages (mean {mean_kp:.0f} "
                          f"keypoints), {s.match_messages} matches messages (mean {mean_m:.0f} "
                          f"matches), {s.skipped} frames skipped")
@@ -97,6 +119,137 @@ class ProcessSummary:
                 lines.append(f"  {topic}: {s.odometry} odometry messages, "
                              f"{s.odometry_failures} VO failures (pose kept)")
         return lines
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """Image frames ``start`` up to ``stop`` (None: the end) of a bag, counted over the
+    processed image topics together, in message order.
+
+    A range owns its frames and every other message logged before its next frame: the first
+    range also what comes before frame 0, the last one what follows the last frame. So the
+    ranges 0-K, K-2K, ..., (n-1)K-None cover every message once, in order.
+    """
+
+    start: int = 0
+    stop: int | None = None
+
+    def owns(self, frame_index: int) -> bool:
+        return self.start <= frame_index and (self.stop is None or frame_index < self.stop)
+
+
+@dataclass
+class RangeOutput:
+    """What :meth:`BagProcessor.run` did: per image topic its stats and the positions (among
+    the messages written by this run, from 0) of its first and last features message."""
+
+    topics: dict[str, TopicStats]
+    ends: dict[str, tuple[int, int]] = field(default_factory=dict)
+    interrupted: bool = False
+
+
+@dataclass(frozen=True)
+class RecordedTopic:
+    index: int
+    topic: str
+    msgtype: str
+
+
+class RecordedBag:
+    """Stands in for a :class:`BagWriter`: keeps the topic declarations and serialized messages
+    in the order they came, for another process to write into the real bag (``replay``)."""
+
+    def __init__(self):
+        self.declarations: list[tuple[str, str, dict]] = []
+        self.messages: list[tuple[int, int, bytes]] = []  # (declaration index, log ns, CDR)
+        self._typestore = None
+
+    def add_topic(self, topic: str, msgtype: str, **options) -> RecordedTopic:
+        self.declarations.append((topic, msgtype, options))
+        return RecordedTopic(len(self.declarations) - 1, topic, msgtype)
+
+    def write(self, connection: RecordedTopic, timestamp_ns: int, data) -> None:
+        self.messages.append((connection.index, int(timestamp_ns), bytes(data)))
+
+    def write_message(self, connection: RecordedTopic, timestamp_ns: int, message) -> None:
+        if self._typestore is None:
+            self._typestore = jazzy_typestore()
+        self.write(connection, timestamp_ns,
+                   self._typestore.serialize_cdr(message, connection.msgtype))
+
+    def declare_into(self, bag: BagWriter) -> list:
+        """The same topics on ``bag``, in the same order: its connections by index."""
+        return [bag.add_topic(topic, msgtype, **options)
+                for topic, msgtype, options in self.declarations]
+
+    def __getstate__(self):  # the typestore is rebuilt where needed, not shipped between hosts
+        return {**self.__dict__, "_typestore": None}
+
+
+class BagProcessor:
+    """The per-frame objects of one process (the Extractor is loaded once, here) and the bag
+    loop that runs them over a frame range of an open bag into a writer.
+
+    ValueError / WeightsError / RuntimeError for bad settings, from the constructor.
+    """
+
+    def __init__(self, extractor: ExtractorSettings, matching: MatchSettings,
+                 descriptor_encoding: str = "float32", vo: VOSettings | None = None):
+        self.pipeline = FeaturePipeline(extractor, descriptor_encoding,
+                                        features_cls=TYPES[POINTCLOUD2])
+        self.matching = matching
+        FrameMatcher(matching)  # refuses bad settings now, before any bag is touched
+        self.vo = vo
+
+    def run(self, reader: BagReader, bag, image_topics: list[str],
+            frames: FrameRange = FrameRange(), on_frame: Callable[[], None] = lambda: None,
+            stop: Callable[[], bool] = lambda: False,
+            warn: Callable[[str], None] = print) -> RangeOutput:
+        """Copy the messages ``frames`` owns into ``bag`` (a BagWriter or RecordedBag) and add
+        features, matches (and odometry) for its frames. Frames are matched within the range
+        only: the first frame of a topic in a later range is matched by whoever joins the
+        ranges (see RangeOutput.ends). ``stop()`` is polled between messages."""
+        copies = {}
+        for conn in reader.connections:
+            msgdef, digest = reader.definition(conn)
+            copies[conn.id] = bag.add_topic(conn.topic, conn.msgtype, msgdef=msgdef,
+                                            rihs01=digest, qos=conn.ext.offered_qos_profiles)
+        outputs = {t: (bag.add_topic(features_topic(t), POINTCLOUD2),
+                       bag.add_topic(matches_topic(t), POINTCLOUD2)) for t in image_topics}
+        odometry = {} if self.vo is None else {
+            t: TopicOdometry(MatchesOdometry(self.vo), camera_info_topic(t),
+                             bag.add_topic(odom_topic(t), ODOMETRY))
+            for t in image_topics}
+        calibrations = {o.camera_info_topic: o for o in odometry.values()}
+        result = RangeOutput({t: TopicStats() for t in image_topics})
+        sink = _CountingSink(bag)
+        frame = _FrameContext(self.pipeline, FrameMatcher(self.matching,
+                                                          matches_cls=TYPES[POINTCLOUD2]),
+                              SequentialPairs(), sink, warn)
+        frame_index = 0  # image frames seen before the current message
+        for conn, timestamp, raw in reader.messages():
+            if frames.stop is not None and frame_index >= frames.stop:
+                break
+            is_frame = conn.topic in outputs
+            if not frames.owns(frame_index):
+                frame_index += is_frame
+                continue
+            if stop():
+                result.interrupted = True
+                break
+            sink.write(copies[conn.id], timestamp, raw)
+            if conn.topic in calibrations:
+                calibrations[conn.topic].camera_info = reader.deserialize(raw, conn.msgtype)
+            if not is_frame:
+                continue
+            frame_index += 1
+            matched = frame.process(reader.deserialize(raw, conn.msgtype), conn.topic,
+                                    timestamp, outputs[conn.topic], result)
+            if matched is not None and conn.topic in odometry:
+                _write_odometry(matched, odometry[conn.topic], sink, timestamp,
+                                result.topics[conn.topic])
+            on_frame()
+        return result
 
 
 def process_bag(input_path: str | Path, output_path: str | Path, topics: list[str] | None,
@@ -110,89 +263,86 @@ def process_bag(input_path: str | Path, output_path: str | Path, topics: list[st
     settings, before the output is created. ``stop()`` is polled between messages: when it
     turns true the output is closed with what was processed so far. ``vo`` adds ``T/odom``.
     """
-    features_cls = TYPES[POINTCLOUD2]
     with BagReader(input_path) as reader:
         image_topics = reader.select_image_topics(topics)
-        pipeline = FeaturePipeline(extractor, descriptor_encoding, features_cls=features_cls)
-        matcher = FrameMatcher(matching, matches_cls=features_cls)
-        pairs = SequentialPairs()
-        summary = ProcessSummary(Path(output_path), {t: TopicStats() for t in image_topics})
-        custom = {"processed_from": str(Path(input_path).resolve().name),
-                  "clidd_variant": extractor.variant,
-                  "clidd_weights": extractor.weights or "shipped"}
+        processor = BagProcessor(extractor, matching, descriptor_encoding, vo)
         total = sum(reader.topics()[t].count for t in image_topics)
         start = time.perf_counter()
-        with BagWriter(output_path, overwrite=overwrite, custom_data=custom) as bag:
-            copies = {}
-            for conn in reader.connections:
-                msgdef, digest = reader.definition(conn)
-                copies[conn.id] = bag.add_topic(conn.topic, conn.msgtype, msgdef=msgdef,
-                                                rihs01=digest,
-                                                qos=conn.ext.offered_qos_profiles)
-            outputs = {t: (bag.add_topic(features_topic(t), POINTCLOUD2),
-                           bag.add_topic(matches_topic(t), POINTCLOUD2)) for t in image_topics}
-            odometry = {} if vo is None else {
-                t: TopicOdometry(MatchesOdometry(vo), camera_info_topic(t),
-                                 bag.add_topic(odom_topic(t), ODOMETRY))
-                for t in image_topics}
-            calibrations = {o.camera_info_topic: o for o in odometry.values()}
-            with tqdm(total=total, unit="frame", disable=not progress, file=sys.stderr,
-                      desc="process") as bar:
-                for conn, timestamp, raw in reader.messages():
-                    if stop():
-                        summary.interrupted = True
-                        break
-                    bag.write(copies[conn.id], timestamp, raw)
-                    if conn.topic in calibrations:
-                        calibrations[conn.topic].camera_info = reader.deserialize(raw,
-                                                                                   conn.msgtype)
-                    if conn.topic not in outputs:
-                        continue
-                    matched = _process_frame(reader.deserialize(raw, conn.msgtype), conn.topic,
-                                             timestamp, pipeline, matcher, pairs, bag,
-                                             outputs[conn.topic], summary.topics[conn.topic],
-                                             bar)
-                    if matched is not None and conn.topic in odometry:
-                        _write_odometry(matched, odometry[conn.topic], bag, timestamp,
-                                        summary.topics[conn.topic])
-                    bar.update()
-        summary.seconds = time.perf_counter() - start
-    return summary
+        with BagWriter(output_path, overwrite=overwrite,
+                       custom_data=output_custom_data(input_path, extractor)) as bag, \
+                tqdm(total=total, unit="frame", disable=not progress, file=sys.stderr,
+                     desc="process") as bar:
+            done = processor.run(reader, bag, image_topics, on_frame=bar.update, stop=stop,
+                                 warn=lambda text: bar.write(text, file=sys.stderr))
+        return ProcessSummary(Path(output_path), done.topics, time.perf_counter() - start,
+                              done.interrupted)
 
 
-def _write_odometry(matches_msg, odometry: TopicOdometry, bag, timestamp, stats) -> None:
+def output_custom_data(input_path: str | Path, extractor: ExtractorSettings) -> dict[str, str]:
+    """The metadata.yaml custom_data of an output bag: where it came from, with what."""
+    return {"processed_from": str(Path(input_path).resolve().name),
+            "clidd_variant": extractor.variant,
+            "clidd_weights": extractor.weights or "shipped"}
+
+
+class _CountingSink:
+    """The output bag, counting the messages written (RangeOutput.ends positions)."""
+
+    def __init__(self, bag):
+        self.bag = bag
+        self.written = 0
+
+    def write(self, connection, timestamp, data) -> None:
+        self.bag.write(connection, timestamp, data)
+        self.written += 1
+
+    def write_message(self, connection, timestamp, message) -> None:
+        self.bag.write_message(connection, timestamp, message)
+        self.written += 1
+
+
+def _write_odometry(matches_msg, odometry: TopicOdometry, sink, timestamp, stats) -> None:
     record = odometry.tracker.process(matches_msg, odometry.camera_info)
     if not record.step.ok:
         stats.odometry_failures += 1
         return
-    bag.write_message(odometry.connection, timestamp,
-                      odometry_message(record, TYPES[ODOMETRY], "odom", record.frame_id))
+    sink.write_message(odometry.connection, timestamp,
+                       odometry_message(record, TYPES[ODOMETRY], "odom", record.frame_id))
     stats.odometry += 1
 
 
-def _process_frame(msg, topic, timestamp, pipeline, matcher, pairs, bag, outputs, stats, bar):
-    """Features (and matches against the previous frame) of one image; returns the matches
-    message written, or None."""
-    features_conn, matches_conn = outputs
-    try:
-        result = pipeline.process(msg)
-    except (MalformedInput, RuntimeError) as exc:
-        stats.skipped += 1
-        bar.write(f"warning: {topic}: skipped the frame at {timestamp} ns: {exc}",
-                  file=sys.stderr)
-        return None
-    bag.write_message(features_conn, timestamp, result.message)
-    stats.frames += 1
-    stats.keypoints += len(result.features)
-    pair = pairs.push(decode_features(result.message), source=topic)
-    if pair is None:
-        return None
-    matched = matcher.match(*pair)
-    if isinstance(matched, Incompatible):
-        if matched.warn:
-            bar.write(f"warning: {topic}: {matched.reason}", file=sys.stderr)
-        return None
-    bag.write_message(matches_conn, timestamp, matched.message)
-    stats.match_messages += 1
-    stats.matches += len(matched.idx0)
-    return matched.message
+@dataclass
+class _FrameContext:
+    pipeline: FeaturePipeline
+    matcher: FrameMatcher
+    pairs: SequentialPairs
+    sink: _CountingSink
+    warn: Callable[[str], None]
+
+    def process(self, msg, topic, timestamp, outputs, result: RangeOutput):
+        """Features (and matches against the previous frame) of one image; returns the
+        matches message written, or None."""
+        features_conn, matches_conn = outputs
+        stats = result.topics[topic]
+        try:
+            frame = self.pipeline.process(msg)
+        except (MalformedInput, RuntimeError) as exc:
+            stats.skipped += 1
+            self.warn(f"warning: {topic}: skipped the frame at {timestamp} ns: {exc}")
+            return None
+        position = self.sink.written
+        self.sink.write_message(features_conn, timestamp, frame.message)
+        first = result.ends[topic][0] if topic in result.ends else position
+        result.ends[topic] = (first, position)
+        stats.keypoint_counts.append(len(frame.features))
+        pair = self.pairs.push(decode_features(frame.message), source=topic)
+        if pair is None:
+            return None
+        matched = self.matcher.match(*pair)
+        if isinstance(matched, Incompatible):
+            if matched.warn:
+                self.warn(f"warning: {topic}: {matched.reason}")
+            return None
+        self.sink.write_message(matches_conn, timestamp, matched.message)
+        stats.match_counts.append(len(matched.idx0))
+        return matched.message

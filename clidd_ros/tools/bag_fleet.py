@@ -1,0 +1,804 @@
+"""`clidd-bag process IN... --out DIR`: many bags, one output bag each, in this process or on
+Ray workers (one machine or a cluster).
+
+The work per bag is :class:`~clidd_ros.tools.bag_process.BagProcessor`'s, the loop of the
+single-bag command, scheduled here:
+
+* **Inputs** (:func:`find_inputs`): bag folders, ``.mcap`` / ``.db3`` files, and folders searched
+  recursively for both; the output of each is ``DIR/<its name>``, ``DIR/<its path below the
+  searched folder>`` for what a search found (``fleet/day1/a.mcap`` -> ``DIR/day1/a``).
+* **Tasks**: a whole bag, or with ``chunk_frames`` K a range of K image frames of it
+  (:class:`~clidd_ros.tools.bag_process.FrameRange`). A whole-bag task writes its output bag
+  itself, where it runs (so a cluster needs inputs and outputs on shared storage); a chunk
+  returns its messages, and this process writes the chunks of a bag in order into its output
+  (:class:`ChunkedOutput`), matching the first frame of each chunk against the last one
+  before it: the output equals the unchunked one, message for message.
+* **Engines**: ``local`` runs every task here, one after the other; ``ray`` runs them on
+  ``workers`` Ray actors (:class:`FleetWorker`), each a process that loads the Extractor once
+  and runs many tasks, pinned to ``threads`` torch threads and asking Ray for that many CPUs
+  (one GPU each on CUDA). Ray restarts a killed actor and runs its task again
+  (``max_restarts``, ``max_task_retries``).
+* **Outputs** are written under a temporary name and renamed when complete
+  (:class:`~clidd_ros.bagio.BagWriter`); an interrupted or failed input leaves none. Their
+  metadata.yaml ``custom_data`` holds the sha256 of the input and of the settings, which
+  ``resume`` compares before trusting an output.
+* **Faults**: a bag that cannot be read fails its own input, with the reader's message; the
+  others go on. :class:`FleetSummary` lists every input: its state, frames, keypoints and
+  matches p50, seconds and worker, and is written to ``DIR/summary.json``.
+
+Torch CPU results can depend on the thread count (the order of float reductions): outputs of
+two runs are bit-identical when their processes ran the same number of torch threads (e.g.
+``threads=1`` for both engines). Nothing here imports rclpy; ray is imported only by the ray
+engine.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import socket
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+from tqdm import tqdm
+
+from ..bagio import BagError, BagReader, BagWriter
+from ..bagio.messages import TYPES
+from ..model.weights import sha256_of
+from ..pipeline import (
+    AUTO_VARIANT,
+    ExtractorSettings,
+    FrameMatcher,
+    Incompatible,
+    MatchSettings,
+    decode_features,
+)
+from ..runtime import SPIN_COUNT, tune_allocator
+from ..vo import VOSettings
+from .bag_process import (
+    POINTCLOUD2,
+    BagProcessor,
+    FrameRange,
+    RecordedBag,
+    TopicStats,
+    matches_topic,
+    output_custom_data,
+)
+from .report import markdown_table
+
+BAG_FILE_SUFFIXES = (".mcap", ".db3")
+INPUT_SHA256_KEY, SETTINGS_SHA256_KEY = "clidd_input_sha256", "clidd_settings_sha256"
+SUMMARY_FILE = "summary.json"
+WORKER_RESTARTS = 3  # Ray restarts a dead worker this often, and reruns its task as often
+PROGRESS_PERIOD_S = 0.25
+WARNINGS_SHOWN = 3  # per input; the rest are counted
+
+
+class FleetError(Exception):
+    """Bad inputs or settings for a fleet run, found before anything is processed."""
+
+
+class Interrupted(Exception):
+    """The run was stopped (SIGINT / SIGTERM): the output in progress is dropped."""
+
+
+# ---------------------------------------------------------------------------- inputs
+
+
+@dataclass(frozen=True)
+class Job:
+    input: Path
+    output: Path
+    name: str  # the output's path below DIR
+
+
+def find_inputs(paths: list[str | Path], out_dir: Path) -> tuple[list[Job], list[Path]]:
+    """Jobs for ``paths`` (see the module docstring), in a stable order, and the hidden
+    folders a search passed over (``.NAME.partial-*`` of killed runs). FleetError for a path
+    that is not there, a file that is not a bag, a folder without bags, or two inputs that
+    would write the same output."""
+    out_dir = Path(out_dir)
+    jobs, hidden = [], []
+    for given in map(Path, paths):
+        if not given.exists():
+            raise FleetError(f"{given}: no such bag or folder")
+        if given.is_file() and given.suffix not in BAG_FILE_SUFFIXES:
+            raise FleetError(f"{given}: not a bag (expected a rosbag2 folder with "
+                             "metadata.yaml, a .mcap or .db3 file, or a folder of them)")
+        if given.is_file() or _is_bag_folder(given):
+            jobs.append(_job(given, out_dir, Path(given.name)))
+            continue
+        found = _search(given, out_dir.resolve(), hidden)
+        if not found:
+            raise FleetError(f"{given}: no bags below this folder (looked for folders with "
+                             "metadata.yaml and for .mcap / .db3 files)")
+        jobs += [_job(bag, out_dir, bag.relative_to(given)) for bag in found]
+    by_output: dict[Path, Job] = {}
+    for job in jobs:
+        if job.output in by_output:
+            raise FleetError(f"{by_output[job.output].input} and {job.input} would both be "
+                             f"written to {job.output}; give them separate runs or --out")
+        by_output[job.output] = job
+    return jobs, hidden
+
+
+def _is_bag_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def _job(bag: Path, out_dir: Path, relative: Path) -> Job:
+    name = relative.with_suffix("") if relative.suffix in BAG_FILE_SUFFIXES else relative
+    return Job(bag, out_dir / name, str(name))
+
+
+def _search(folder: Path, out_dir: Path, hidden: list[Path]) -> list[Path]:
+    found = []
+    for root, dirs, files in os.walk(folder):
+        root_path = Path(root)
+        if _is_bag_folder(root_path):
+            found.append(root_path)
+            dirs.clear()
+            continue
+        for name in sorted(dirs):
+            if name.startswith("."):
+                hidden.append(root_path / name)
+        # DIR may lie below an input folder: its outputs are not inputs
+        dirs[:] = sorted(d for d in dirs if not d.startswith(".")
+                         and (root_path / d).resolve() != out_dir)
+        found += [root_path / f for f in sorted(files)
+                  if Path(f).suffix in BAG_FILE_SUFFIXES and not f.startswith(".")]
+    return sorted(found)
+
+
+# ---------------------------------------------------------------------------- settings
+
+
+@dataclass(frozen=True)
+class FleetSettings:
+    """What every worker runs with."""
+
+    extractor: ExtractorSettings
+    matching: MatchSettings
+    descriptor_encoding: str = "float32"
+    topics: tuple[str, ...] | None = None  # None: every image topic
+    vo: VOSettings | None = None
+    threads: int | None = None  # torch threads per process; None: torch's default
+
+    def digest(self) -> str:
+        """sha256 of what decides an output's content (weights by their file's hash).
+        Leaves out the engine, workers, chunking and threads (see the module docstring)."""
+        described = {"extractor": dataclasses.asdict(self.extractor),
+                     "matching": dataclasses.asdict(self.matching),
+                     "descriptor_encoding": self.descriptor_encoding,
+                     "topics": self.topics,
+                     "vo": None if self.vo is None else dataclasses.asdict(self.vo)}
+        weights = self.extractor.weights
+        if weights not in ("", "random") and Path(weights).is_file():
+            described["weights_sha256"] = sha256_of(Path(weights))
+        text = json.dumps(described, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+def input_digest(path: Path) -> str:
+    """sha256 over a bag's files (relative names and contents), or of a bag file."""
+    if path.is_file():
+        return sha256_of(path)
+    digest = hashlib.sha256()
+    for item in sorted(p for p in path.rglob("*") if p.is_file()):
+        digest.update(str(item.relative_to(path)).encode() + b"\0")
+        digest.update(sha256_of(item).encode())
+    return digest.hexdigest()
+
+
+def fleet_custom_data(job: Job, settings: FleetSettings, settings_digest: str) -> dict:
+    return {**output_custom_data(job.input, settings.extractor),
+            INPUT_SHA256_KEY: input_digest(job.input), SETTINGS_SHA256_KEY: settings_digest}
+
+
+def is_up_to_date(job: Job, settings_digest: str) -> bool:
+    """The output exists (so it was complete: see the module docstring) and was made from
+    this very input with these settings."""
+    metadata = job.output / "metadata.yaml"
+    if not metadata.is_file():
+        return False
+    try:
+        info = yaml.safe_load(metadata.read_text())["rosbag2_bagfile_information"]
+        custom = info.get("custom_data") or {}
+    except (OSError, yaml.YAMLError, KeyError, TypeError):
+        return False  # not one of our outputs: processed again
+    return (custom.get(SETTINGS_SHA256_KEY) == settings_digest
+            and custom.get(INPUT_SHA256_KEY) == input_digest(job.input))
+
+
+def remove_stale_partials(output: Path) -> int:
+    """Delete the temporary folders a killed attempt at ``output`` left (BagWriter's
+    ``.NAME.partial-*``); how many there were."""
+    stale = list(output.parent.glob(f".{output.name}.partial-*"))
+    for folder in stale:
+        shutil.rmtree(folder, ignore_errors=True)
+    return len(stale)
+
+
+# ---------------------------------------------------------------------------- tasks
+
+
+@dataclass(frozen=True)
+class Task:
+    job: Job
+    frames: FrameRange = FrameRange()
+    chunk: int = 0  # index among the chunks of the job
+    chunks: int = 1  # 1: the whole bag, the task writes the output itself
+
+    @property
+    def key(self) -> str:
+        return f"{self.job.name}#{self.chunk}"
+
+
+@dataclass
+class TaskResult:
+    worker: str
+    seconds: float = 0.0
+    topics: dict[str, TopicStats] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    error: str | None = None
+    stale_partials: int = 0
+    recorded: RecordedBag | None = None  # chunks only
+    ends: dict[str, tuple[int, int]] = field(default_factory=dict)  # chunks only
+
+
+class ProgressBoard:
+    """Frames done per task, for the one progress bar. Set, not added, so that a task run
+    again after its worker died counts from 0 again rather than twice."""
+
+    def __init__(self, on_change: Callable[[int], None] | None = None):
+        self._done: dict[str, int] = {}
+        self._on_change = on_change
+
+    def report(self, key: str, frames: int) -> None:
+        self._done[key] = frames
+        if self._on_change is not None:
+            self._on_change(self.total())
+
+    def total(self) -> int:
+        return sum(self._done.values())
+
+
+class FleetWorker:
+    """One process's worker: loads the Extractor once (:meth:`load`, or the first task) and
+    runs tasks. As a Ray actor every call runs on the actor's main thread, the model's load
+    included (README, "One thread for torch")."""
+
+    def __init__(self, settings: FleetSettings, name: str,
+                 stop: Callable[[], bool] = lambda: False):
+        tune_allocator()  # as in every clidd-bag process: feature maps reused from the heap
+        self.settings = settings
+        self.settings_digest = settings.digest()
+        self.name = f"{name}@{socket.gethostname()}"
+        self.stop = stop
+        self._processor: BagProcessor | None = None
+
+    def load(self) -> tuple[str | None, str, int]:
+        """(the settings error, or None), this worker's name and pid."""
+        try:
+            self._ready()
+        except (ValueError, RuntimeError) as exc:  # bad settings, WeightsError, no CUDA
+            return str(exc), self.name, os.getpid()
+        return None, self.name, os.getpid()
+
+    def _ready(self) -> BagProcessor:
+        if self._processor is None:
+            if self.settings.threads:
+                import torch
+
+                torch.set_num_threads(self.settings.threads)
+            s = self.settings
+            self._processor = BagProcessor(s.extractor, s.matching, s.descriptor_encoding, s.vo)
+        return self._processor
+
+    def run(self, task: Task, board) -> TaskResult:
+        """``board``: the ProgressBoard (a Ray actor's handle on Ray) for the frames done."""
+        start = time.perf_counter()
+        result = TaskResult(self.name)
+        try:
+            self._run(task, result, board)
+        except (BagError, ValueError, RuntimeError) as exc:
+            result.error = str(exc)
+        result.seconds = time.perf_counter() - start
+        return result
+
+    def _run(self, task: Task, result: TaskResult, board) -> None:
+        processor = self._ready()
+        frames_done = 0
+        last_report = time.monotonic()
+
+        def on_frame() -> None:
+            nonlocal frames_done, last_report
+            frames_done += 1
+            if time.monotonic() - last_report >= PROGRESS_PERIOD_S:
+                self._report(board, task.key, frames_done)
+                last_report = time.monotonic()
+
+        self._report(board, task.key, 0)
+        with BagReader(task.job.input) as reader:
+            topics = reader.select_image_topics(self.settings.topics)
+            if task.chunks > 1:
+                result.recorded = RecordedBag()
+                done = processor.run(reader, result.recorded, topics, task.frames, on_frame,
+                                     self.stop, result.warnings.append)
+                result.ends = done.ends
+            else:
+                result.stale_partials = remove_stale_partials(task.job.output)
+                custom = fleet_custom_data(task.job, self.settings, self.settings_digest)
+                with BagWriter(task.job.output, overwrite=True, custom_data=custom) as bag:
+                    done = processor.run(reader, bag, topics, task.frames, on_frame,
+                                         self.stop, result.warnings.append)
+                    if done.interrupted:
+                        raise Interrupted  # drops the half-written bag
+        if done.interrupted:
+            raise Interrupted
+        result.topics = done.topics
+        self._report(board, task.key, frames_done)
+
+    def _report(self, board: ProgressBoard, key: str, frames: int) -> None:
+        board.report(key, frames)
+
+
+class RayFleetWorker(FleetWorker):
+    """:class:`FleetWorker` as a Ray actor: progress goes to a ProgressBoard actor."""
+
+    def _report(self, board, key: str, frames: int) -> None:
+        board.report.remote(key, frames)
+
+
+# ---------------------------------------------------------------------------- chunked outputs
+
+
+class ChunkedOutput:
+    """Writes the chunks of one input, as they arrive in any order, into its output bag in
+    chunk order. Each chunk matched its frames among themselves; the first features message
+    of a topic in a chunk is matched here against that topic's last one before the chunk,
+    and the matches message goes right after it, where the unchunked loop writes it."""
+
+    def __init__(self, task: Task, settings: FleetSettings, settings_digest: str):
+        self.job, self.chunks = task.job, task.chunks
+        self.settings, self.settings_digest = settings, settings_digest
+        self.topics: dict[str, TopicStats] = {}
+        self.workers: list[str] = []
+        self.seconds = 0.0
+        self.stale_partials = 0
+        self._waiting: dict[int, TaskResult] = {}
+        self._next = 0
+        self._bag: BagWriter | None = None
+        self._connections: list = []
+        self._matcher = FrameMatcher(settings.matching, matches_cls=TYPES[POINTCLOUD2])
+        self._last_features: dict = {}  # topic -> FeaturesMessage before the next chunk
+
+    def add(self, chunk: int, result: TaskResult) -> bool:
+        """Take one chunk's result; True once the output is complete and in place."""
+        self._waiting[chunk] = result
+        self.workers.append(result.worker)
+        self.seconds += result.seconds
+        while self._next in self._waiting:
+            self._write(self._waiting.pop(self._next))
+            self._next += 1
+        if self._next < self.chunks:
+            return False
+        self._bag.commit()
+        return True
+
+    def abort(self) -> None:
+        if self._bag is not None:
+            self._bag.abort()
+
+    def _write(self, result: TaskResult) -> None:
+        recorded = result.recorded
+        if self._bag is None:
+            self.stale_partials = remove_stale_partials(self.job.output)
+            self._bag = BagWriter(self.job.output, overwrite=True, custom_data=fleet_custom_data(
+                self.job, self.settings, self.settings_digest))
+            self._connections = recorded.declare_into(self._bag)
+        first_frames = {first: topic for topic, (first, _) in result.ends.items()}
+        for position, (index, timestamp, data) in enumerate(recorded.messages):
+            self._bag.write(self._connections[index], timestamp, data)
+            if position in first_frames:
+                self._match_across(first_frames[position], data, timestamp, recorded, result)
+        for topic, (_, last) in result.ends.items():
+            self._last_features[topic] = self._decode(recorded.messages[last][2])
+        for topic, stats in result.topics.items():
+            self.topics.setdefault(topic, TopicStats()).add(stats)
+
+    def _match_across(self, topic, data, timestamp, recorded, result) -> None:
+        first = self._decode(data)
+        previous = self._last_features.get(topic)
+        if previous is None:
+            return
+        matched = self._matcher.match(previous, first)
+        if isinstance(matched, Incompatible):
+            if matched.warn:
+                result.warnings.append(f"warning: {topic}: {matched.reason}")
+            return
+        index = next(i for i, (name, _, _) in enumerate(recorded.declarations)
+                     if name == matches_topic(topic))
+        self._bag.write_message(self._connections[index], timestamp, matched.message)
+        result.topics[topic].match_counts.append(len(matched.idx0))
+
+    def _decode(self, data: bytes):
+        # a writable copy: the descriptors become torch tensors, which want writable memory
+        return decode_features(self._bag.typestore.deserialize_cdr(bytearray(data),
+                                                                   POINTCLOUD2))
+
+
+# ---------------------------------------------------------------------------- engines
+
+
+class LocalEngine:
+    """Every task in this process, one after the other."""
+
+    name = "local"
+
+    def __init__(self, settings: FleetSettings, on_progress: Callable[[int], None],
+                 stop: Callable[[], bool]):
+        self.worker = FleetWorker(settings, "local", stop)
+        self.board = ProgressBoard(on_progress)
+        self.workers = 1
+        self.threads = settings.threads
+
+    def start(self) -> None:
+        error, _, _ = self.worker.load()
+        if error:
+            raise FleetError(error)
+
+    def run(self, tasks: list[Task]) -> Iterator[tuple[Task, TaskResult]]:
+        for task in tasks:
+            yield task, self.worker.run(task, self.board)
+
+    def close(self) -> None:
+        """Nothing to release: the worker is this process."""
+
+
+def ray_available() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class RayEngine:
+    """Tasks on ``workers`` Ray actors, one task in flight per actor.
+
+    ``address`` (or RAY_ADDRESS) joins a running cluster; without either, and unless this
+    process is connected to Ray already (tests), a local instance is started sized to the
+    machine and shut down by :meth:`close`. ``workers`` defaults to the cluster's GPUs on
+    CUDA, else to its CPUs divided by ``settings.threads`` (default 1 thread each, or the
+    CPUs divided by ``workers`` when that is given).
+    """
+
+    name = "ray"
+
+    def __init__(self, settings: FleetSettings, workers: int | None, address: str | None,
+                 on_progress: Callable[[int], None], stop: Callable[[], bool]):
+        self.settings, self.requested_workers, self.address = settings, workers, address
+        self.on_progress, self.stop = on_progress, stop
+        self.actors: list = []
+        self.board = None
+        self.pids: list[int] = []  # of the workers as first started (tests kill one)
+        self.names: list[str] = []
+        self._started_ray = False
+
+    def start(self) -> None:
+        if not ray_available():
+            raise FleetError("--engine ray needs the ray package: pip install '.[fleet]' "
+                             "(or pip install 'ray>=2.40')")
+        if self.settings.extractor.weights == "random":
+            raise FleetError("--weights random draws new weights in every worker process, so "
+                             "outputs would differ between workers; save one draw "
+                             "(torch.save of a state dict) and pass its path")
+        import ray
+
+        address = self.address or os.environ.get("RAY_ADDRESS")
+        if not ray.is_initialized():
+            if address:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False,
+                         log_to_driver=False)
+                self._started_ray = True
+        resources = ray.cluster_resources()
+        cpus, gpus = float(resources.get("CPU", 1)), int(resources.get("GPU", 0))
+        device = self.settings.extractor.device
+        on_gpu = device.startswith("cuda") or (device == "auto" and gpus > 0)
+        if on_gpu and not gpus:
+            raise FleetError(f"device {device!r}: the Ray cluster has no GPU")
+        threads, workers = self.settings.threads, self.requested_workers
+        if workers is None:
+            threads = threads or 1
+            workers = gpus if on_gpu else max(1, int(cpus // threads))
+        threads = threads or max(1, int(cpus // workers))
+        self.workers, self.threads = workers, threads
+        if workers * threads > cpus and not on_gpu:
+            print(f"warning: {workers} workers x {threads} torch threads on {cpus:g} CPUs: "
+                  "the cores are oversubscribed", file=sys.stderr)
+        settings = dataclasses.replace(self.settings, threads=threads)
+        board = ray.remote(num_cpus=0)(ProgressBoard).remote()
+        actor_class = ray.remote(
+            num_cpus=min(threads, cpus / workers), num_gpus=1 if on_gpu else 0,
+            max_restarts=WORKER_RESTARTS, max_task_retries=WORKER_RESTARTS,
+            runtime_env={"env_vars": {"OMP_NUM_THREADS": str(threads),
+                                      "GOMP_SPINCOUNT": os.environ.get("GOMP_SPINCOUNT",
+                                                                       SPIN_COUNT)}},
+        )(RayFleetWorker)
+        self.board = board
+        self.actors = [actor_class.remote(settings, f"w{i}") for i in range(workers)]
+        loaded = ray.get([actor.load.remote() for actor in self.actors])
+        errors = [error for error, _, _ in loaded if error]
+        if errors:
+            raise FleetError(errors[0])
+        self.names = [name for _, name, _ in loaded]
+        self.pids = [pid for _, _, pid in loaded]
+
+    def run(self, tasks: list[Task]) -> Iterator[tuple[Task, TaskResult]]:
+        import ray
+
+        pending, idle, in_flight = deque(tasks), list(range(len(self.actors))), {}
+        while pending or in_flight:
+            while idle and pending:
+                worker, task = idle.pop(), pending.popleft()
+                in_flight[self.actors[worker].run.remote(task, self.board)] = (task, worker)
+            done, _ = ray.wait(list(in_flight), num_returns=1, timeout=PROGRESS_PERIOD_S)
+            if self.stop():
+                raise Interrupted
+            self.on_progress(ray.get(self.board.total.remote()))
+            for ref in done:
+                task, worker = in_flight.pop(ref)
+                idle.append(worker)
+                try:
+                    result = ray.get(ref)
+                except ray.exceptions.RayError as exc:  # an unexpected error in the task,
+                    # or the worker died more often than it may be restarted
+                    cause = getattr(exc, "cause", None) or exc
+                    text = (str(cause).strip() or "no details").splitlines()[0]
+                    result = TaskResult(self.names[worker], error=(
+                        f"worker {self.names[worker]} failed: {type(cause).__name__}: {text}"))
+                yield task, result
+
+    def close(self) -> None:
+        if self.board is None and not self._started_ray:
+            return  # start() stopped before it used Ray
+        import ray
+
+        for actor in [*self.actors, *([self.board] if self.board else [])]:
+            ray.kill(actor, no_restart=True)
+        self.actors, self.board = [], None
+        if self._started_ray:
+            ray.shutdown()
+
+
+# ---------------------------------------------------------------------------- the run
+
+
+@dataclass
+class InputRow:
+    """One input of the run, as the table and summary.json show it."""
+
+    name: str
+    input: str
+    output: str
+    state: str = "not processed"  # ok | frames skipped | failed | up to date | interrupted
+    frames: int = 0  # features messages written, all image topics
+    skipped_frames: int = 0
+    keypoints_p50: float | None = None
+    matches_p50: float | None = None
+    seconds: float = 0.0
+    worker: str = ""
+    error: str | None = None
+    stale_partials_removed: int = 0
+    topics: dict[str, dict] = field(default_factory=dict)
+
+    def finish(self, topics: dict[str, TopicStats], seconds: float, workers: list[str],
+               stale_partials: int) -> None:
+        self.frames = sum(s.frames for s in topics.values())
+        self.skipped_frames = sum(s.skipped for s in topics.values())
+        self.state = "frames skipped" if self.skipped_frames else "ok"
+        keypoints = [n for s in topics.values() for n in s.keypoint_counts]
+        matches = [n for s in topics.values() for n in s.match_counts]
+        self.keypoints_p50 = float(np.median(keypoints)) if keypoints else None
+        self.matches_p50 = float(np.median(matches)) if matches else None
+        self.seconds = seconds
+        self.worker = ",".join(dict.fromkeys(workers))
+        self.stale_partials_removed = stale_partials
+        self.topics = {t: {"frames": s.frames, "skipped": s.skipped,
+                           "matches_messages": s.match_messages, "odometry": s.odometry,
+                           "odometry_failures": s.odometry_failures}
+                       for t, s in topics.items()}
+
+    def fail(self, error: str, worker: str = "") -> None:
+        self.state, self.error, self.worker = "failed", error, worker
+
+
+@dataclass
+class FleetSummary:
+    out_dir: Path
+    engine: str
+    workers: int
+    threads: int | None
+    rows: list[InputRow]
+    seconds: float = 0.0
+    interrupted: bool = False
+    startup_seconds: float = 0.0  # engine start: Ray and every worker's model load
+
+    @property
+    def problems(self) -> list[InputRow]:
+        return [r for r in self.rows if r.state in ("failed", "frames skipped")]
+
+    @property
+    def frames(self) -> int:
+        return sum(r.frames for r in self.rows)
+
+    def table(self) -> str:
+        return markdown_table([dataclasses.asdict(r) for r in self.rows], [
+            ("input", "name", ""), ("state", "state", ""), ("frames", "frames", "d"),
+            ("keypoints p50", "keypoints_p50", ".0f"), ("matches p50", "matches_p50", ".0f"),
+            ("seconds", "seconds", ".1f"), ("worker", "worker", "")])
+
+    def lines(self) -> list[str]:
+        rate = self.frames / self.seconds if self.seconds > 0 else 0.0
+        threads = self.threads or "default"
+        lines = [self.table(), "",
+                 f"{len(self.rows)} inputs, {self.frames} frames in {self.seconds:.1f} s "
+                 f"({rate:.1f} frames/s; engine {self.engine}, workers {self.workers} x "
+                 f"torch threads {threads}, start-up {self.startup_seconds:.1f} s); "
+                 f"summary in {self.out_dir / SUMMARY_FILE}"]
+        for row in self.problems:
+            reason = row.error or f"{row.skipped_frames} frames skipped (warnings above)"
+            lines.append(f"{row.state}: {row.input}: {reason}")
+        return lines
+
+    def write_json(self) -> Path:
+        path = self.out_dir / SUMMARY_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({
+            "engine": self.engine, "workers": self.workers, "threads": self.threads,
+            "seconds": self.seconds, "startup_seconds": self.startup_seconds,
+            "frames": self.frames, "interrupted": self.interrupted,
+            "failed": [r.input for r in self.rows if r.state == "failed"],
+            "frames_skipped": [r.input for r in self.rows if r.state == "frames skipped"],
+            "inputs": [dataclasses.asdict(r) for r in self.rows]}, indent=2) + "\n")
+        return path
+
+
+def plan_tasks(job: Job, settings: FleetSettings,
+               chunk_frames: int | None) -> tuple[list[Task], int]:
+    """The tasks of one input and its image frame count (from the bag's metadata)."""
+    with BagReader(job.input) as reader:
+        topics = reader.select_image_topics(settings.topics)
+        frames = sum(reader.topics()[t].count for t in topics)
+    if not chunk_frames or frames <= chunk_frames:
+        return [Task(job)], frames
+    count = -(-frames // chunk_frames)
+    return [Task(job, FrameRange(k * chunk_frames, None if k == count - 1
+                                 else (k + 1) * chunk_frames), k, count)
+            for k in range(count)], frames
+
+
+def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings | None,
+                  chunk_frames: int | None, workers: int | None, overwrite: bool,
+                  resume: bool) -> None:
+    """FleetError for options that cannot work together, before anything runs."""
+    if chunk_frames is not None and chunk_frames < 1:
+        raise FleetError(f"--chunk-frames must be >= 1, got {chunk_frames}")
+    if workers is not None and workers < 1:
+        raise FleetError(f"--workers must be >= 1, got {workers}")
+    if chunk_frames and vo is not None:
+        raise FleetError("--vo cannot be chunked: each pose chains every frame before it; "
+                         "drop --chunk-frames")
+    if chunk_frames and extractor.variant == AUTO_VARIANT:
+        raise FleetError(f"--variant {AUTO_VARIANT} times the variants in each process, so "
+                         "chunks could get different ones; choose a variant for --chunk-frames")
+    existing = [job.output for job in jobs if job.output.exists()]
+    if existing and not (overwrite or resume):
+        shown = ", ".join(map(str, existing[:3])) + (" ..." if len(existing) > 3 else "")
+        raise FleetError(f"{len(existing)} outputs exist already ({shown}); pass --resume to "
+                         "skip the up-to-date ones or --overwrite to replace them")
+
+
+def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: str = "local",
+              workers: int | None = None, ray_address: str | None = None,
+              chunk_frames: int | None = None, resume: bool = False, progress: bool = True,
+              stop: Callable[[], bool] = lambda: False,
+              engine_ready: Callable[[object], None] = lambda engine: None) -> FleetSummary:
+    """Process ``jobs`` (see the module docstring; :func:`check_options` first), replacing
+    outputs that exist unless ``resume`` finds them up to date. FleetError for bad settings,
+    before any output is written. ``engine_ready(engine)`` is called once the workers are up."""
+    start = time.perf_counter()
+    settings_digest = settings.digest()
+    rows = {job: InputRow(job.name, str(job.input), str(job.output)) for job in jobs}
+    tasks, job_frames = [], {}
+    for job in jobs:
+        if resume and is_up_to_date(job, settings_digest):
+            rows[job].state = "up to date"
+            continue
+        try:
+            planned, job_frames[job] = plan_tasks(job, settings, chunk_frames)
+        except BagError as exc:  # fails this input only
+            rows[job].fail(str(exc))
+            continue
+        tasks += planned
+    # longest inputs first: they decide when the last worker finishes
+    tasks.sort(key=lambda t: (-job_frames[t.job], t.chunk))
+    show = _ProgressBar(sum(job_frames.values()), progress)
+    runner = (RayEngine(settings, workers, ray_address, show, stop) if engine == "ray"
+              else LocalEngine(settings, show, stop))
+    summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()))
+    chunked: dict[Job, ChunkedOutput] = {}
+    try:
+        runner.start()
+        summary.workers, summary.threads = runner.workers, runner.threads
+        summary.startup_seconds = time.perf_counter() - start
+        if runner.threads and any(t.chunks > 1 for t in tasks):
+            import torch
+
+            # ChunkedOutput matches here: as many threads as the workers, the same floats
+            torch.set_num_threads(runner.threads)
+        engine_ready(runner)
+        for task, result in runner.run(tasks):
+            _take(task, result, rows[task.job], chunked, settings, settings_digest, show.bar)
+    except Interrupted:
+        summary.interrupted = True
+        for row in rows.values():
+            if row.state == "not processed":
+                row.state = "interrupted"
+    finally:
+        for output in chunked.values():
+            output.abort()
+        runner.close()
+        show.bar.close()
+    summary.seconds = time.perf_counter() - start
+    summary.write_json()
+    return summary
+
+
+class _ProgressBar:
+    """The one bar over the frames of every input, set to the frames done so far."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = tqdm(total=total, unit="frame", disable=not enabled, file=sys.stderr,
+                        desc="process")
+
+    def __call__(self, done: int) -> None:
+        self.bar.n = done
+        self.bar.refresh()
+
+
+def _take(task: Task, result: TaskResult, row: InputRow, chunked: dict[Job, ChunkedOutput],
+          settings: FleetSettings, settings_digest: str, bar) -> None:
+    """Fold one finished task into its input's row (and its chunked output)."""
+    shown = result.warnings[:WARNINGS_SHOWN]
+    for text in shown:
+        bar.write(f"{task.job.name}: {text}", file=sys.stderr)
+    if len(result.warnings) > len(shown):
+        bar.write(f"{task.job.name}: {len(result.warnings) - len(shown)} more warnings",
+                  file=sys.stderr)
+    if row.state == "failed":
+        return  # an earlier chunk failed: its output is gone already
+    if result.error is not None:
+        row.fail(result.error, result.worker)
+        output = chunked.pop(task.job, None)
+        if output is not None:
+            output.abort()
+        return
+    if task.chunks == 1:
+        row.finish(result.topics, result.seconds, [result.worker], result.stale_partials)
+        return
+    output = chunked.setdefault(task.job, ChunkedOutput(task, settings, settings_digest))
+    if output.add(task.chunk, result):
+        chunked.pop(task.job)
+        row.finish(output.topics, output.seconds, output.workers, output.stale_partials)

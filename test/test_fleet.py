@@ -1,0 +1,287 @@
+"""`clidd-bag process IN... --out DIR` (issue 17) on a real local Ray instance (2 CPUs): a folder
+of generated bags with a truncated one and one of an unsupported image encoding, the failure
+list and exit status, --resume, chunked bags, a worker killed mid-run, and --engine ray equal
+to --engine local message by message.
+
+Both engines run 1 torch thread per process: torch CPU results can depend on the thread count.
+The weights are one seeded random draw saved to a file, the same in every worker process.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from bag_helpers import TYPESTORE
+from rosbags.highlevel import AnyReader
+
+from clidd_ros.bagio import BagWriter
+from clidd_ros.bagio import messages as m
+from clidd_ros.model import build_model
+from clidd_ros.model.config import get_config
+from clidd_ros.pipeline import ExtractorSettings, MatchSettings
+from clidd_ros.tools import fixtures
+from clidd_ros.tools.bag_cli import main
+from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, run_fleet
+
+ray = pytest.importorskip("ray")
+
+SIZE = ("--width", "96", "--height", "72")
+GOOD = ("a", "b", "day2/c")  # output names of the inputs that must come through
+TRUNCATED, BAD_ENCODING = "broken/truncated", "odd/encoding"
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    path = tmp_path_factory.mktemp("weights") / "A48_seeded.pt"
+    torch.manual_seed(0)
+    torch.save(build_model(get_config("A48")).state_dict(), path)
+    return path
+
+
+def fast(weights) -> list[str]:
+    return ["--weights", str(weights), "--device", "cpu", "--max-keypoints", "128",
+            "--method", "mnn", "--threshold", "0", "--threads", "1", "--no-progress"]
+
+
+def generate(path: Path, frames: int, *size: str) -> Path:
+    assert main(["generate", "textured_room", str(path), "--frames", str(frames),
+                 *(size or SIZE)]) == 0
+    return path
+
+
+def write_unsupported_encoding(path: Path, frames: int = 3) -> Path:
+    image_cls = m.TYPES[fixtures.IMAGE_TYPE]
+    with BagWriter(path) as bag:
+        conn = bag.add_topic(fixtures.MONO_TOPIC, fixtures.IMAGE_TYPE)
+        for k in range(frames):
+            t_ns = fixtures.START_NS + k * 100_000_000
+            bag.write_message(conn, t_ns, image_cls(
+                header=m.header(t_ns, fixtures.FRAME_ID), height=72, width=96, encoding="nv21",
+                is_bigendian=0, step=96, data=np.zeros(96 * 108, np.uint8)))
+    return path
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    """fleet/: a/ and b/ (bag folders), day2/c.mcap (a bare MCAP file), broken/truncated/
+    (its MCAP cut in half), odd/encoding/ (images in 'nv21')."""
+    root = tmp_path_factory.mktemp("fleet")
+    generate(root / "a", 5)
+    generate(root / "b", 7)
+    c = generate(root / "day2" / "c", 4)
+    next(c.glob("*.mcap")).rename(root / "day2" / "c.mcap")
+    shutil.rmtree(c)
+    truncated = generate(root / TRUNCATED, 6)
+    mcap = next(truncated.glob("*.mcap"))
+    with open(mcap, "r+b") as stream:
+        stream.truncate(mcap.stat().st_size // 2)
+    write_unsupported_encoding(root / BAD_ENCODING)
+    return root
+
+
+def messages(bag: Path) -> list[tuple[str, str, int, bytes]]:
+    """Every message of a bag in its order: (topic, type, log time, serialized bytes)."""
+    with AnyReader([bag], default_typestore=TYPESTORE) as reader:
+        return [(c.topic, c.msgtype, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+def summary_of(out: Path) -> dict:
+    data = json.loads((out / "summary.json").read_text())
+    return {row["name"]: row for row in data["inputs"]} | {"_run": data}
+
+
+def process(args, capsys) -> tuple[int, str]:
+    code = main(["process", *map(str, args)])
+    captured = capsys.readouterr()
+    return code, captured.out + captured.err
+
+
+@pytest.fixture(scope="module")
+def processed(inputs, weights, ray_instance, tmp_path_factory):
+    """The folder through both engines: {engine: (exit status, DIR)}."""
+    out = tmp_path_factory.mktemp("processed")
+    done = {}
+    for engine in ("local", "ray"):
+        target = out / engine
+        extra = ["--workers", "2"] if engine == "ray" else []
+        code = main(["process", str(inputs), "--out", str(target), "--engine", engine, *extra,
+                     *fast(weights)])
+        done[engine] = (code, target)
+    return done
+
+
+@pytest.mark.parametrize("engine", ["local", "ray"])
+def test_a_folder_of_bags_with_faults(processed, inputs, engine):
+    code, out = processed[engine]
+    assert code == 1  # an input failed; the others were done
+    rows = summary_of(out)
+    run = rows.pop("_run")
+    assert sorted(rows) == sorted([*GOOD, TRUNCATED, BAD_ENCODING])
+    assert run["engine"] == engine and run["failed"] == [str(inputs / TRUNCATED)]
+    assert run["frames_skipped"] == [str(inputs / BAD_ENCODING)]
+    assert rows[TRUNCATED]["state"] == "failed"
+    assert "truncated" in rows[TRUNCATED]["error"] or "corrupt" in rows[TRUNCATED]["error"]
+    assert str(inputs / TRUNCATED) in rows[TRUNCATED]["error"]
+    assert not (out / TRUNCATED).exists()
+    assert rows[BAD_ENCODING]["state"] == "frames skipped"
+    assert rows[BAD_ENCODING]["skipped_frames"] == 3 and rows[BAD_ENCODING]["frames"] == 0
+    for name, frames in zip(GOOD, (5, 7, 4)):
+        row = rows[name]
+        assert row["state"] == "ok" and row["frames"] == 2 * frames  # mono + compressed
+        assert row["keypoints_p50"] > 0 and row["matches_p50"] > 0 and row["worker"]
+        counts = {}
+        for topic, _, _, _ in messages(out / name):
+            counts[topic] = counts.get(topic, 0) + 1
+        assert counts[f"{fixtures.MONO_TOPIC}/features"] == frames
+        assert counts[f"{fixtures.MONO_TOPIC}/matches"] == frames - 1
+    assert not [p for p in out.rglob(".*partial-*")]
+
+
+def test_ray_outputs_equal_local_message_by_message(processed):
+    (_, local), (_, on_ray) = processed["local"], processed["ray"]
+    workers = {summary_of(on_ray)[name]["worker"] for name in GOOD}
+    assert all(w.startswith(("w0@", "w1@")) for w in workers)
+    for name in [*GOOD, BAD_ENCODING]:
+        assert messages(on_ray / name) == messages(local / name), name
+
+
+def test_summary_table_lists_every_input_and_the_failures(inputs, weights, tmp_path, capsys):
+    code, text = process([inputs / "a", inputs / TRUNCATED, "--out", tmp_path / "out",
+                          "--engine", "local", *fast(weights)], capsys)
+    assert code == 1
+    assert "| input | state | frames | keypoints p50 | matches p50 | seconds | worker |" in text
+    assert f"failed: {inputs / TRUNCATED}: " in text
+    assert "| a | ok | 10 |" in text
+
+
+def test_resume_skips_complete_outputs_of_unchanged_inputs(inputs, weights, tmp_path, capsys,
+                                                           ray_instance):
+    folder = tmp_path / "in"
+    shutil.copytree(inputs, folder)
+    out = tmp_path / "out"
+    args = [folder, "--out", out, "--engine", "ray", "--workers", "2", *fast(weights)]
+    assert process(args, capsys)[0] == 1
+    before = {name: messages(out / name) for name in GOOD}
+    code, text = process(args, capsys)
+    assert code == 2 and "exist already" in text and "--resume" in text
+    shutil.rmtree(folder / "b")
+    generate(folder / "b", 6)  # a changed input
+    os.utime(out / "a" / "metadata.yaml")  # touched, not changed: still trusted
+    code, _ = process([*args, "--resume"], capsys)
+    assert code == 1  # the truncated bag fails again
+    rows = summary_of(out)
+    assert rows["a"]["state"] == rows["day2/c"]["state"] == "up to date"
+    assert rows["b"]["state"] == "ok" and rows["b"]["frames"] == 12
+    assert messages(out / "a") == before["a"]
+    code, _ = process([*args, "--resume", "--max-keypoints", "64"], capsys)  # new settings
+    assert all(summary_of(out)[name]["state"] == "ok" for name in GOOD)
+
+
+def test_chunked_bags_equal_unchunked(inputs, weights, tmp_path, capsys, ray_instance):
+    long_bag = generate(tmp_path / "long", 16)
+    whole = tmp_path / "whole"
+    assert process([long_bag, "--out", whole, "--engine", "local", *fast(weights)],
+                   capsys)[0] == 0
+    expected = messages(whole / "long")
+    for engine, workers in (("ray", ["--workers", "2"]), ("local", [])):
+        out = tmp_path / f"chunked_{engine}"
+        # 32 image frames (mono + compressed per stamp) in ranges of 5: boundaries fall
+        # between the two topics of one stamp as well as between stamps
+        code, _ = process([long_bag, "--out", out, "--engine", engine, *workers,
+                           "--chunk-frames", "5", *fast(weights)], capsys)
+        assert code == 0
+        got = messages(out / "long")
+        assert len(got) == len(expected) and got == expected, engine
+        row = summary_of(out)["long"]
+        assert row["frames"] == 32 and row["state"] == "ok"
+        if engine == "ray":
+            assert len(row["worker"].split(",")) == 2  # both workers took chunks
+
+
+def test_a_killed_worker_is_restarted_and_the_run_completes(weights, tmp_path, ray_instance):
+    folder = tmp_path / "in"
+    for name in ("p", "q"):
+        generate(folder / name, 30, "--width", "192", "--height", "144")
+    jobs, _ = find_inputs([folder], tmp_path / "out")
+    settings = FleetSettings(
+        ExtractorSettings(weights=str(weights), device="cpu", max_keypoints=128),
+        MatchSettings(method="mnn", threshold=0.0), threads=1)
+    reference = run_fleet(jobs, tmp_path / "out", settings, "local", progress=False)
+    assert [r.state for r in reference.rows] == ["ok", "ok"]
+    expected = {job.name: messages(job.output) for job in jobs}
+    shutil.rmtree(tmp_path / "out")
+
+    engines = []
+    run = {}
+    thread = threading.Thread(target=lambda: run.update(summary=run_fleet(
+        jobs, tmp_path / "out", settings, "ray", workers=2, progress=False,
+        engine_ready=engines.append)))
+    thread.start()
+    deadline = time.monotonic() + 120
+    while not engines and time.monotonic() < deadline:
+        time.sleep(0.05)
+    engine = engines[0]
+    # both bags begun (one per worker, so worker 0 is mid-task), some frames done
+    while (len(list((tmp_path / "out").glob(".*.partial-*"))) < 2
+           or ray.get(engine.board.total.remote()) < 5) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.kill(engine.pids[0], signal.SIGKILL)
+    thread.join(timeout=180)
+    assert not thread.is_alive()
+    summary = run["summary"]
+    assert [r.state for r in summary.rows] == ["ok", "ok"], [r.error for r in summary.rows]
+    # the killed attempt left its partial folder; the retry removed it before writing
+    assert sum(r.stale_partials_removed for r in summary.rows) == 1
+    for job in jobs:
+        assert messages(job.output) == expected[job.name]
+    assert not list((tmp_path / "out").glob(".*partial-*"))
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["nowhere", "--out", "o"], "no such bag or folder"),
+    (["notes.txt", "--out", "o"], "not a bag"),
+    (["empty_folder", "--out", "o"], "no bags below this folder"),
+    (["{a}", "--out", "o", "--workers", "0", "--engine", "ray"], "--workers must be >= 1"),
+    (["{a}", "--out", "o", "--workers", "2", "--engine", "local"], "--workers needs --engine"),
+    (["{a}", "--out", "o", "--chunk-frames", "4", "--vo"], "--vo cannot be chunked"),
+    (["{a}", "--out", "o", "--chunk-frames", "0"], "--chunk-frames must be >= 1"),
+    (["{a}", "{a}", "--out", "o"], "would both be written to"),
+    (["{a}", "o", "x"], "give INPUT_BAG OUTPUT_BAG, or the inputs and --out DIR"),
+    (["{a}", "o", "--resume"], "--resume"),
+    (["{a}", "--out", "o", "--engine", "ray", "--weights", "random"], "--weights random"),
+])
+def test_bad_arguments_exit_2(inputs, tmp_path, capsys, args, needle, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "notes.txt").write_text("not a bag")
+    (tmp_path / "empty_folder").mkdir()
+    args = [str(inputs / "a") if a == "{a}" else a for a in args]
+    code, text = process(args + ["--device", "cpu", "--no-progress"], capsys)
+    assert code == 2 and needle in text and "Traceback" not in text
+    assert not (tmp_path / "o").exists()
+
+
+def test_without_ray_the_local_engine_runs_and_ray_is_refused(inputs, weights, tmp_path,
+                                                             capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if ray were not installed
+    code, text = process([inputs / "a", inputs / "b", "--out", tmp_path / "out",
+                          *fast(weights)], capsys)
+    assert code == 0 and summary_of(tmp_path / "out")["_run"]["engine"] == "local"
+    code, text = process([inputs / "a", "--out", tmp_path / "out2", "--engine", "ray",
+                          *fast(weights)], capsys)
+    assert code == 2 and "pip install '.[fleet]'" in text
