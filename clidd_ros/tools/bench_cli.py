@@ -12,6 +12,7 @@ import sys
 
 SUBCOMMANDS = {
     "extract": "per-variant extraction latency split by stage, FLOPs, and baselines",
+    "sizes": "FPS against camera resolution and max_image_size, CLIDD beside ORB",
     "kernel": "fused vs unfused description kernel over keypoint counts",
     "match": "dual-softmax (chunked) vs MNN time and memory",
     "accuracy": "MHA / matching precision on synthetic homographies or HPatches",
