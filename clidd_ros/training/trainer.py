@@ -230,7 +230,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
             iteration += 1
-            last = {k: float(v) for k, v in losses.items()}
+            last = {k: float(v.detach()) for k, v in losses.items()}
             writer.writerow({"iteration": iteration, "elapsed_s": round(elapsed, 1), "lr": lr,
                              **{k: round(v, 5) for k, v in last.items()}})
             bar.update(1)
