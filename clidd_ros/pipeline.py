@@ -10,6 +10,7 @@ never imports rclpy:
 * :class:`FeaturePipeline` - image message -> extractor input -> Features -> features
   PointCloud2, with an extractor that can be replaced atomically while frames flow, and
   ``variant: auto`` resolved at the first image's size;
+  ``process_set`` extracts the images of one camera-rig set in one batch (:mod:`clidd_ros.rig`);
 * :class:`MatchSettings`, :class:`FrameMatcher` - features message pairs -> matches message,
   refusing incompatible descriptors with one warning per change;
 * :class:`SequentialPairs` and :class:`ApproximateSync` - which features messages to pair;
@@ -41,6 +42,7 @@ from .extractor import Extractor, Features, network_size
 from .kernels import BACKENDS
 from .matching import METHODS, match
 from .model.config import VARIANTS
+from .rig import BatchInput, batch_input, extract_batch
 from .variant_select import PAPER_ORDER, Decision, select_variant
 
 AUTO_VARIANT = "auto"  # the variant chosen by clidd_ros.variant_select on the first image
@@ -255,12 +257,67 @@ class FeaturePipeline:
             features = extractor(image)
         except ValueError as exc:  # the extractor's checks: size, dtype, layout
             raise MalformedInput(str(exc)) from exc
-        packed = (features.keypoints, features.scores, features.descriptors, image_msg.header,
-                  extractor.variant)
-        message = (features_to_cdr(*packed, encoding=self.descriptor_encoding)
-                   if self._serialized else features_to_pointcloud2(
-                       *packed, encoding=self.descriptor_encoding, msg_cls=self._features_cls))
-        return FrameResult(image_msg.header, image, features, message, extractor.variant, made)
+        return FrameResult(image_msg.header, image, features,
+                           self._pack(features, image_msg.header, extractor.variant),
+                           extractor.variant, made)
+
+    def _pack(self, features: Features, header, variant: str):
+        packed = (features.keypoints, features.scores, features.descriptors, header, variant)
+        if self._serialized:
+            return features_to_cdr(*packed, encoding=self.descriptor_encoding)
+        return features_to_pointcloud2(*packed, encoding=self.descriptor_encoding,
+                                       msg_cls=self._features_cls)
+
+    def process_set(self, image_msgs) -> SetResult:
+        """Extract features from the images of one rig set in one batched forward pass per
+        image size (:func:`clidd_ros.rig.extract_batch`); each result equals what
+        :meth:`process` gives for that image alone (to float tolerance).
+
+        Per image: a FrameResult, or the MalformedInput that image raised (the others are
+        still extracted). ``variant: auto`` chooses at the first good image's size, and the
+        decision comes with that image's result. Any other exception is a failure of the
+        whole set.
+        """
+        state = self._state
+        settings, extractor, decision = state
+        outcomes: list[FrameResult | MalformedInput | None] = [None] * len(image_msgs)
+        images: dict[int, np.ndarray] = {}
+        for index, msg in enumerate(image_msgs):
+            try:
+                images[index] = image_msg_to_extractor_input(msg)
+            except AdapterError as exc:
+                outcomes[index] = MalformedInput(str(exc))
+        made = None
+        if settings.variant == AUTO_VARIANT and decision is None:
+            for image in images.values():  # the first image the network can take
+                try:
+                    network_size(*image.shape[:2], settings.max_image_size or None)
+                except ValueError:
+                    continue
+                extractor, made = self._resolve_auto(state, image.shape[:2])
+                break
+        inputs: dict[int, BatchInput] = {}
+        for index, image in images.items():
+            try:
+                inputs[index] = batch_input(extractor, image)
+            except ValueError as exc:  # the extractor's checks: size, dtype, layout
+                outcomes[index] = MalformedInput(str(exc))
+        batch = extract_batch(extractor, list(inputs.values()))
+        for k, (index, features) in enumerate(zip(inputs, batch.features, strict=True)):
+            header = image_msgs[index].header
+            outcomes[index] = FrameResult(header, images[index], features,
+                                          self._pack(features, header, extractor.variant),
+                                          extractor.variant, made if k == 0 else None)
+        return SetResult(outcomes, batch.batch_sizes, batch.total_ms)
+
+
+@dataclass
+class SetResult:
+    """One processed rig set (FeaturePipeline.process_set)."""
+
+    outcomes: list  # per image in input order: FrameResult, or the MalformedInput it raised
+    batch_sizes: list[int]  # images per forward pass (one pass per image size)
+    total_ms: float  # the whole set's extraction time (0 when no image was good)
 
 
 @dataclass(frozen=True)

@@ -43,6 +43,18 @@
     # Always publish `features/debug_image`; when false it is published only while someone
     # subscribes to it.
     publish_debug_image: false
+    # Camera rig: the camera names; each subscribes `<name>/image` (or `<name>/image/compressed`)
+    # and publishes `<name>/features`, and the frames of one instant go through the network as one
+    # batch. [""] = one camera on `image` / `features`. Read-only: set it at start-up (--ros-args
+    # -p / --params-file).
+    cameras: [""]
+    # Camera rig: largest stamp difference (s) of the frames of one set. Read-only: set it at
+    # start-up (--ros-args -p / --params-file).
+    sync_slop: 0.01
+    # Camera rig: seconds a set waits for its missing cameras before it is processed without them
+    # (its frames counted as unsynced). Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    sync_timeout: 0.05
     # Subscription history depth (keep last N). The default 1 with best_effort is ROS's
     # sensor-data QoS. Read-only: set it at start-up (--ros-args -p / --params-file).
     qos_depth: 1

@@ -4,8 +4,9 @@
 /**:
   ros__parameters:
     # sequential: each frame against the previous one on `features`; pair: `features0` against
-    # `features1`, approximately time-synchronised. One of: sequential, pair. Read-only: set it at
-    # start-up (--ros-args -p / --params-file).
+    # `features1`, approximately time-synchronised; rig: the sets of `<cam>/features` of the
+    # cameras, matched as pairs and sequential say. One of: sequential, pair, rig. Read-only: set
+    # it at start-up (--ros-args -p / --params-file).
     mode: "sequential"
     # Matching rule: dual_softmax (the paper's) or mnn (mutual nearest neighbours). One of:
     # dual_softmax, mnn.
@@ -16,14 +17,28 @@
     threshold: 0.01
     # mnn only: Lowe ratio test on descriptor distances; 0 disables.
     ratio: 0.0
-    # mode pair: largest stamp difference (s) of two frames paired.
+    # mode pair: largest stamp difference (s) of two frames paired; mode rig: of the frames of one
+    # set.
     slop: 0.05
-    # mode pair: frames kept per side while waiting for a partner. Read-only: set it at start-up
-    # (--ros-args -p / --params-file).
+    # mode pair: frames kept per side while waiting for a partner; mode rig: sets kept open.
+    # Read-only: set it at start-up (--ros-args -p / --params-file).
     sync_queue_size: 10
     # Publish `matches/debug_image` (side-by-side lines); subscribes to the image topic(s) only
-    # when true. Read-only: set it at start-up (--ros-args -p / --params-file).
+    # when true (not in mode rig). Read-only: set it at start-up (--ros-args -p / --params-file).
     publish_debug_image: false
+    # mode rig: the cameras; each subscribes `<name>/features`. Read-only: set it at start-up
+    # (--ros-args -p / --params-file).
+    cameras: ["cam0", "cam1"]
+    # mode rig: camera pairs (CAMERA:CAMERA) matched within each set, published on
+    # `<a>/<b>/matches`; [""] = none. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    pairs: ["cam0:cam1"]
+    # mode rig: also match each camera's frame with its previous one, published on
+    # `<cam>/matches`. Read-only: set it at start-up (--ros-args -p / --params-file).
+    sequential: false
+    # mode rig: seconds a set waits for its missing cameras before it is matched without them (its
+    # frames counted as unsynced). Read-only: set it at start-up (--ros-args -p / --params-file).
+    sync_timeout: 0.05
     # Subscription history depth (keep last N). The default 1 with best_effort is ROS's
     # sensor-data QoS. Read-only: set it at start-up (--ros-args -p / --params-file).
     qos_depth: 1

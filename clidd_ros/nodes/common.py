@@ -111,6 +111,8 @@ def _yaml_scalar(value) -> str:
         return repr(value)
     if isinstance(value, str):
         return f'"{value}"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_yaml_scalar(item) for item in value) + "]"
     return str(value)
 
 
@@ -249,9 +251,12 @@ class NewestWorker:
     """
 
     def __init__(self, process: Callable[[Any, float], None], on_drop: Callable[[], None],
-                 on_error: Callable[[BaseException], None], name: str = "clidd-worker"):
+                 on_error: Callable[[BaseException], None], name: str = "clidd-worker",
+                 drop_with_item: bool = False):
+        """``drop_with_item``: ``on_drop(item)`` is called with the item dropped (a rig set,
+        whose drop is counted per camera) instead of ``on_drop()``."""
         self._process = process
-        self._on_drop = on_drop
+        self._on_drop = on_drop if drop_with_item else (lambda item: on_drop())
         self._on_error = on_error
         self._slot: tuple[Any, float] | None = None
         self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
@@ -263,12 +268,14 @@ class NewestWorker:
 
     def put(self, item) -> None:
         with self._cond:
-            dropped = self._slot is not None or self._stop or self._paused
-            if not (self._stop or self._paused):
+            if self._stop or self._paused:
+                dropped = (item,)
+            else:
+                dropped = (self._slot[0],) if self._slot is not None else ()
                 self._slot = (item, time.perf_counter())
                 self._cond.notify()
         if dropped:
-            self._on_drop()
+            self._on_drop(dropped[0])
         # Release the GIL now, so the worker starts at once: otherwise the caller (an
         # executor thread) keeps it while it rebuilds its wait set, ~0.4 ms per frame.
         time.sleep(0)
@@ -295,7 +302,7 @@ class NewestWorker:
             self._paused = True
             pending, self._slot = self._slot, None
         if pending is not None:
-            self._on_drop()
+            self._on_drop(pending[0])
         try:
             self.call(lambda: None, timeout)
         except (TimeoutError, RuntimeError):  # a stuck item, or already stopped
@@ -339,7 +346,7 @@ class NewestWorker:
             pending, self._slot = self._slot, None
             self._cond.notify()
         if pending is not None:  # counted here, before the join, so a slow item cannot hide it
-            self._on_drop()
+            self._on_drop(pending[0])
         self._thread.join(timeout)
 
 
@@ -347,39 +354,50 @@ class Diagnostics:
     """Publishes one DiagnosticStatus on /diagnostics every ``period`` seconds.
 
     ``collect()`` returns (level, message, ordered key/values); the rate of ``rate_key``
-    (a cumulative counter among the values) is added as ``rate_hz``.
+    (a cumulative counter among the values) is added as ``rate_hz``. ``parts()`` (a rig's
+    cameras) returns more statuses for the same array, {suffix: (level, message, values)},
+    named ``<node>: <task> <suffix>``, each with its own ``rate_hz``.
     """
 
     def __init__(self, node, task: str, hardware_id: Callable[[], str],
                  collect: Callable[[], tuple[int, str, dict[str, Any]]], period: float,
-                 rate_key: str):
+                 rate_key: str,
+                 parts: Callable[[], dict[str, tuple[int, str, dict[str, Any]]]] | None = None):
         from diagnostic_msgs.msg import DiagnosticArray
 
         self._node = node
         self._name = f"{node.get_fully_qualified_name().lstrip('/')}: {task}"
         self._hardware_id = hardware_id
         self._collect = collect
+        self._parts = parts
         self._rate_key = rate_key
-        self._last: tuple[float, int] | None = None
+        self._last: dict[str, tuple[float, int]] = {}
         self._publisher = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._timer = node.create_timer(period, self.publish)
 
-    def publish(self) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    def _status(self, name: str, level: int, message: str, values: dict[str, Any]):
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-        level, message, values = self._collect()
         now = time.monotonic()
         count = int(values.get(self._rate_key, 0))
         rate = 0.0
-        if self._last is not None and now > self._last[0]:
-            rate = (count - self._last[1]) / (now - self._last[0])
-        self._last = (now, count)
+        last = self._last.get(name)
+        if last is not None and now > last[0]:
+            rate = (count - last[1]) / (now - last[0])
+        self._last[name] = (now, count)
         values = {"rate_hz": round(rate, 2), **values}
-        status = DiagnosticStatus(
-            level=bytes([level]), name=self._name, message=message,
+        return DiagnosticStatus(
+            level=bytes([level]), name=name, message=message,
             hardware_id=self._hardware_id(),
             values=[KeyValue(key=key, value=_format(value)) for key, value in values.items()])
-        array = DiagnosticArray(status=[status])
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        statuses = [self._status(self._name, *self._collect())]
+        for suffix, report in (self._parts() if self._parts is not None else {}).items():
+            statuses.append(self._status(f"{self._name} {suffix}", *report))
+        array = DiagnosticArray(status=statuses)
         array.header.stamp = self._node.get_clock().now().to_msg()
         self._publisher.publish(array)
 
@@ -430,6 +448,64 @@ class Health:
         message = "since last report: " + ", ".join(grew) if grew else "ok"
         return (1 if grew else 0), message, {"latency_p50_ms": p50, "latency_p99_ms": p99,
                                              **counts}
+
+
+class RigInput:
+    """The input side of a camera-rig node body, shared by the extractor and the matcher:
+    per-camera subscription callbacks (``_rig_callback(camera)``) file each message into the
+    body's :class:`clidd_ros.rig.RigSync` and hand the sets that leave it to the worker; a
+    timer calls ``_expire_sets``; ``_dropped_set`` is the worker's drop callback.
+
+    The body provides ``health`` (the sets' counters: ``sets``, ``dropped``), ``_cameras``
+    (camera -> Health with ``received``, ``lost_in_transport``, ``unsynced``), ``_gaps_of``
+    (camera -> SequenceGaps), ``_sync``, ``_sync_lock`` and ``worker``.
+    """
+
+    def _rig_callback(self, camera: str):
+        from ..pipeline import stamp_seconds
+
+        def callback(msg, info) -> None:
+            counters = self._cameras[camera].counters
+            counters.add("received")
+            lost = self._gaps_of[camera].lost(info)
+            if lost:
+                counters.add("lost_in_transport", lost)
+            with self._sync_lock:
+                left = self._sync.add(camera, stamp_seconds(msg.header), msg, time.monotonic())
+            self._put_sets(left)
+        return callback
+
+    def _expire_sets(self) -> None:
+        with self._sync_lock:
+            left = self._sync.expire(time.monotonic())
+        self._put_sets(left)
+
+    def _put_sets(self, frame_sets) -> None:
+        for frame_set in frame_sets:
+            self.health.counters.add("sets")
+            if not frame_set.complete:
+                for camera in frame_set.frames:
+                    self._cameras[camera].counters.add("unsynced")
+            self.worker.put(frame_set)
+
+    def _dropped_set(self, frame_set) -> None:
+        self.health.dropped()
+        for camera in frame_set.frames:
+            self._cameras[camera].dropped()
+
+    def _drain_sets(self) -> None:
+        """At stop: the sets still waiting for cameras will never be processed (drops)."""
+        with self._sync_lock:
+            waiting = self._sync.drain()
+        for frame_set in waiting:
+            self._dropped_set(frame_set)
+
+    def _rig_counted(self, parts: dict[str, Counters]) -> dict[str, int]:
+        """The exit line: the sets' counters, then ``<part>.<counter>`` of each part."""
+        counts = self.health.counters.snapshot()
+        for name, counters in parts.items():
+            counts.update({f"{name}.{key}": value for key, value in counters.snapshot().items()})
+        return counts
 
 
 class StartupError(RuntimeError):
@@ -538,6 +614,10 @@ class NodeBody:
     def close(self) -> None:
         """run_node's and the tests' shutdown protocol: deactivate and clean up what is up."""
         self.teardown_body()
+
+    def counted(self) -> dict[str, int]:
+        """The counters of the exit line (a rig node adds its cameras' own)."""
+        return self.health.counters.snapshot()
 
 
 @functools.cache
@@ -674,7 +754,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
             if node.health is None:  # a managed node never configured
                 print(f"{prog}: stopped; never configured", file=sys.stderr)
             else:
-                counts = node.health.counters.snapshot()
+                counts = node.counted()
                 print(f"{prog}: stopped; counted " + ", ".join(
                     f"{name} {value}" for name, value in counts.items()), file=sys.stderr)
             node.destroy_node()

@@ -11,6 +11,15 @@ that touches torch: models are built, warmed up and swapped there too (``worker.
 candidates at that image's size (``FeaturePipeline``, up to ~10 s, before that frame),
 swaps the chosen one in, logs the table and reports the choice in ``variant_selected`` and
 /diagnostics. Without ``target_fps`` or ``latency_budget_ms`` it is a start-up error.
+
+A camera rig (``cameras: [cam0, cam1, ...]``): each camera subscribes ``<cam>/image`` (or
+``<cam>/image/compressed``) and publishes ``<cam>/features``. :class:`clidd_ros.rig.RigSync`
+groups the frames whose stamps agree within ``sync_slop`` into sets, and the worker extracts
+a set in one batch (``FeaturePipeline.process_set``); a set whose missing cameras cannot come
+any more, or do not come within ``sync_timeout``, is processed without them and its frames
+counted as ``unsynced``. Newest-only holds for sets: one overwritten before it was processed
+is a drop of each of its cameras. Counters and latency per camera (/diagnostics ``extractor
+<cam>``, and on the exit line as ``<cam>.received`` ...) besides the batch's.
 """
 from __future__ import annotations
 
@@ -27,6 +36,7 @@ from ..pipeline import (
     MalformedInput,
     draw_keypoints,
 )
+from ..rig import DEFAULT_CAMERAS, RigError, RigSync, parse_cameras
 from .common import (
     DIAGNOSTICS_PARAMS,
     MANAGED_PARAMS,
@@ -37,6 +47,7 @@ from .common import (
     NewestWorker,
     NodeBody,
     Param,
+    RigInput,
     SequenceGaps,
     StartupError,
     build_node,
@@ -56,7 +67,10 @@ TOPICS = (
     "pub  features                sensor_msgs/PointCloud2      (msg_adapters layout)",
     "pub  features/debug_image    sensor_msgs/Image bgr8       (when enabled or subscribed)",
     "pub  /diagnostics            diagnostic_msgs/DiagnosticArray",
+    "with cameras [cam0, ...]: sub <cam>/image (or <cam>/image/compressed), pub <cam>/features "
+    "and <cam>/features/debug_image, per camera",
 )
+CAMERA_COUNTERS = ("received", "processed", "lost_in_transport", "malformed", "unsynced")
 
 
 PARAMS = (
@@ -93,6 +107,15 @@ PARAMS = (
           "(round(127 v), 4x smaller).", choices=DESCRIPTOR_ENCODINGS),
     Param("publish_debug_image", False, "Always publish `features/debug_image`; when false it "
           "is published only while someone subscribes to it."),
+    Param("cameras", list(DEFAULT_CAMERAS), "Camera rig: the camera names; each subscribes "
+          "`<name>/image` (or `<name>/image/compressed`) and publishes `<name>/features`, and "
+          "the frames of one instant go through the network as one batch. [\"\"] = one camera "
+          "on `image` / `features`.", read_only=True),
+    Param("sync_slop", 0.01, "Camera rig: largest stamp difference (s) of the frames of one "
+          "set.", float_range=(0.0, 10.0), read_only=True),
+    Param("sync_timeout", 0.05, "Camera rig: seconds a set waits for its missing cameras "
+          "before it is processed without them (its frames counted as unsynced).",
+          float_range=(0.001, 60.0), read_only=True),
     *QOS_PARAMS,
     *DIAGNOSTICS_PARAMS,
     *MANAGED_PARAMS,
@@ -109,7 +132,7 @@ def _node_class():
 
     from msg_adapters import numpy_to_image
 
-    class ExtractorNode(NodeBody):
+    class ExtractorNode(RigInput, NodeBody):
         """The extractor node (see the module docstring)."""
 
         NODE_NAME = NODE_NAME
@@ -124,12 +147,26 @@ def _node_class():
         # -- phases (NodeBody: configure, activate, deactivate, cleanup) --------------------
         def _load(self, values) -> None:
             settings = ExtractorSettings.from_mapping(values)
-            self.health = Health(self.get_logger(), ("received", "processed",
-                                                     "lost_in_transport", "malformed"),
-                                 warn_on=("malformed",))
+            try:
+                cameras = parse_cameras(values["cameras"])
+            except RigError as exc:
+                raise StartupError(str(exc)) from exc
+            self._rig = None if cameras == DEFAULT_CAMERAS else cameras
+            if self._rig is None:
+                self.health = Health(self.get_logger(), ("received", "processed",
+                                                         "lost_in_transport", "malformed"),
+                                     warn_on=("malformed",))
+            else:  # the batch's counters (sets); each camera's own
+                self.health = Health(self.get_logger(), ("sets", "batches"), warn_on=())
+                self._cameras = {camera: Health(self.get_logger(), CAMERA_COUNTERS,
+                                                warn_on=("malformed", "unsynced"))
+                                 for camera in cameras}
+                self._batch_sizes, self._batch_ms = LatencyWindow(), LatencyWindow()
             # Every model is built, warmed up and run on the worker thread (see NewestWorker).
-            worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
-                                  name="clidd-extractor")
+            worker = NewestWorker(
+                self._process if self._rig is None else self._process_set,
+                self.health.dropped if self._rig is None else self._dropped_set,
+                self.health.failed, name="clidd-extractor", drop_with_item=bool(self._rig))
             try:
                 # Serialized here: publishing bytes skips rclpy's conversion of the message.
                 self.pipeline = worker.call(lambda: FeaturePipeline(
@@ -146,26 +183,47 @@ def _node_class():
             self._report_selected()  # clears a start-up override: only the node sets it
 
         def _start(self, values) -> None:
-            self._gaps = SequenceGaps()  # a new subscription: sequence numbers start afresh
-            self._features_pub = self.create_publisher(
-                PointCloud2, "features", 10,
-                event_callbacks=logged_matches(self, "features", publisher=True))
-            self._debug_pub = self.create_publisher(Image, "features/debug_image", 1)
             compressed = values["transport"] == "compressed"
-            image_topic = "image/compressed" if compressed else "image"
-            self._subscription = self.create_subscription(
-                CompressedImage if compressed else Image,
-                image_topic, self._on_image,
-                qos_profile(values["qos_depth"], values["qos_reliability"]),
-                callback_group=MutuallyExclusiveCallbackGroup(),
-                event_callbacks=logged_matches(self, image_topic, publisher=False))
+            qos = qos_profile(values["qos_depth"], values["qos_reliability"])
+            group = MutuallyExclusiveCallbackGroup()  # the rig's sets: one callback at a time
+            cameras = self._rig or DEFAULT_CAMERAS
+            # new subscriptions: sequence numbers start afresh (set before they exist)
+            self._gaps_of = {camera: SequenceGaps() for camera in cameras}
+            self._gaps = self._gaps_of.get("")
+            if self._rig is not None:
+                self._sync_lock = threading.Lock()
+                self._sync = RigSync(self._rig, values["sync_slop"], values["sync_timeout"])
+            self._features_pubs, self._debug_pubs = {}, {}
+            for camera in cameras:
+                features_topic, image_topic = _topic(camera, "features"), _topic(
+                    camera, "image/compressed" if compressed else "image")
+                self._features_pubs[camera] = self.create_publisher(
+                    PointCloud2, features_topic, 10,
+                    event_callbacks=logged_matches(self, features_topic, publisher=True))
+                self._debug_pubs[camera] = self.create_publisher(
+                    Image, _topic(camera, "features/debug_image"), 1)
+                self.create_subscription(
+                    CompressedImage if compressed else Image, image_topic,
+                    self._on_image if self._rig is None else self._rig_callback(camera), qos,
+                    callback_group=group,
+                    event_callbacks=logged_matches(self, image_topic, publisher=False))
+            self._features_pub = self._features_pubs.get("")
+            self._debug_pub = self._debug_pubs.get("")
+            parts = None
+            if self._rig is not None:
+                self.create_timer(values["sync_timeout"] / 2, self._expire_sets,
+                                  callback_group=group)
+                parts = self._camera_diagnostics
             self.diagnostics = Diagnostics(
                 self, "extractor", lambda: str(self.pipeline.extractor.device),
-                self._diagnostic_values, values["diagnostics_period"], rate_key="processed")
+                self._diagnostic_values, values["diagnostics_period"],
+                rate_key="processed" if self._rig is None else "sets", parts=parts)
             self.worker.resume()
 
         def _stop(self) -> None:
             self.worker.pause()  # the frame in progress is published, the waiting one dropped
+            if self._rig is not None:
+                self._drain_sets()
 
         def _unload(self) -> None:
             self.worker.stop()
@@ -195,9 +253,49 @@ def _node_class():
             self._extract_ms.add(extract_ms)
             self._own_ms.add(latency_ms - extract_ms)
             self.health.counters.add("processed")
-            if self._publish_debug or self._debug_pub.get_subscription_count() > 0:
+            self._publish_debug_image(self._debug_pub, result)
+
+        # -- rig sets ---------------------------------------------------------------------
+
+        def _process_set(self, frame_set, received: float) -> None:
+            frames = list(frame_set.frames.values())
+            try:
+                result = self.pipeline.process_set([frame.item for frame in frames])
+            except Exception as exc:  # the whole set failed (each camera's frame with it)
+                for frame in frames:
+                    self._cameras[frame.camera].counters.add("failed")
+                self.health.failed(exc)
+                return
+            for frame, outcome in zip(frames, result.outcomes, strict=True):
+                health = self._cameras[frame.camera]
+                if isinstance(outcome, MalformedInput):
+                    health.counters.add("malformed")
+                    health.warn(f"{frame.camera}: skipped a malformed image: {outcome}")
+                    continue
+                if outcome.decision is not None:
+                    self._log_decision(outcome.decision)
+                self._features_pubs[frame.camera].publish(outcome.message)
+                health.latency.add((time.monotonic() - frame.arrived) * 1e3)
+                health.counters.add("processed")
+                self._publish_debug_image(self._debug_pubs[frame.camera], outcome)
+            if result.batch_sizes:
+                self._batch_ms.add(result.total_ms)
+                for size in result.batch_sizes:
+                    self._batch_sizes.add(size)
+                self.health.counters.add("batches", len(result.batch_sizes))
+            self.health.latency.add((time.monotonic() - frame_set.opened) * 1e3)
+
+        def _publish_debug_image(self, publisher, result) -> None:
+            if self._publish_debug or publisher.get_subscription_count() > 0:
                 canvas = draw_keypoints(result.image, result.features.keypoints)
-                self._debug_pub.publish(numpy_to_image(canvas, "bgr8", result.header))
+                publisher.publish(numpy_to_image(canvas, "bgr8", result.header))
+
+        def counted(self) -> dict[str, int]:
+            return self._rig_counted({camera: health.counters for camera, health in
+                                      (self._cameras.items() if self._rig else ())})
+
+        def _camera_diagnostics(self):
+            return {camera: health.report() for camera, health in self._cameras.items()}
 
         # -- parameters -------------------------------------------------------------------
         def _on_set_parameters(self, changes) -> SetParametersResult:
@@ -267,11 +365,18 @@ def _node_class():
         def _diagnostic_values(self):
             level, message, values = self.health.report()
             extractor, decision = self.pipeline.extractor, self.pipeline.decision
-            extract_p50, extract_p99 = self._extract_ms.percentiles(50, 99)
-            own_p50, own_p99 = self._own_ms.percentiles(50, 99)
+            if self._rig is None:
+                extract_p50, extract_p99 = self._extract_ms.percentiles(50, 99)
+                own_p50, own_p99 = self._own_ms.percentiles(50, 99)
+                values.update(extract_p50_ms=extract_p50, extract_p99_ms=extract_p99,
+                              own_overhead_p50_ms=own_p50, own_overhead_p99_ms=own_p99)
+            else:  # latency_*: a set's first frame arrived -> its last features published
+                batch_p50, batch_p99 = self._batch_ms.percentiles(50, 99)
+                values.update(cameras=" ".join(self._rig),
+                              batch_size_p50=self._batch_sizes.percentiles(50)[0],
+                              batch_latency_p50_ms=batch_p50, batch_latency_p99_ms=batch_p99)
             values = {
-                **values, "extract_p50_ms": extract_p50, "extract_p99_ms": extract_p99,
-                "own_overhead_p50_ms": own_p50, "own_overhead_p99_ms": own_p99,
+                **values,
                 "variant": extractor.variant,
                 "descriptor_dim": extractor.descriptor_dim, "weights": extractor.weights_source,
                 "device": str(extractor.device), "backend": extractor.backend,
@@ -290,6 +395,11 @@ def _node_class():
             return level, message, values
 
     return ExtractorNode
+
+
+def _topic(camera: str, name: str) -> str:
+    """A camera's own topic: ``<camera>/<name>``; the default camera ("") has ``name``."""
+    return f"{camera}/{name}" if camera else name
 
 
 def make_node(context=None, select=None, **kwargs):

@@ -6,6 +6,14 @@ approximate time (``slop``). Matching runs on a :class:`~clidd_ros.nodes.common.
 so a slow match drops stale work (counted) instead of queueing it. Features messages lost
 inside DDS are counted per input topic from publication sequence gaps (in sequential mode each
 one widens the frame gap of a match). Thin glue over :class:`clidd_ros.pipeline.FrameMatcher`.
+
+``mode: rig`` is pair mode for a camera rig in one node: each of ``cameras`` subscribes
+``<cam>/features``; :class:`clidd_ros.rig.RigSync` groups the frames of one instant (stamps
+within ``slop``) into a set, and each set matches the listed ``pairs`` (``a:b`` on
+``<a>/<b>/matches``) and, with ``sequential: true``, each camera's frame with its previous one
+(on ``<cam>/matches``). Counters per camera and per output (``a:b``, ``<cam>:sequential``;
+/diagnostics ``matcher <name>``, exit line ``<name>.<counter>``); a set overwritten before it
+is matched is a drop of each of its cameras.
 """
 from __future__ import annotations
 
@@ -25,15 +33,19 @@ from ..pipeline import (
     draw_matches,
     stamp_seconds,
 )
+from ..rig import RigError, RigSync, parse_cameras, parse_pairs
 from .common import (
     DIAGNOSTICS_PARAMS,
     MANAGED_PARAMS,
     QOS_PARAMS,
+    Counters,
     Diagnostics,
     Health,
+    LatencyWindow,
     NewestWorker,
     NodeBody,
     Param,
+    RigInput,
     SequenceGaps,
     StartupError,
     build_node,
@@ -51,7 +63,10 @@ TOPICS = (
     "sub  features                sensor_msgs/PointCloud2  (mode sequential)",
     "sub  features0, features1    sensor_msgs/PointCloud2  (mode pair)",
     "sub  image | image0, image1  sensor_msgs/Image        (only with publish_debug_image)",
+    "sub  <cam>/features          sensor_msgs/PointCloud2  (mode rig, per camera)",
     "pub  matches                 sensor_msgs/PointCloud2  (msg_adapters layout)",
+    "pub  <a>/<b>/matches         sensor_msgs/PointCloud2  (mode rig, per pair a:b)",
+    "pub  <cam>/matches           sensor_msgs/PointCloud2  (mode rig with sequential)",
     "pub  matches/debug_image     sensor_msgs/Image bgr8   (only with publish_debug_image)",
     "pub  /diagnostics            diagnostic_msgs/DiagnosticArray",
 )
@@ -59,8 +74,9 @@ DEBUG_IMAGES_KEPT = 8
 
 PARAMS = (
     Param("mode", "sequential", "sequential: each frame against the previous one on "
-          "`features`; pair: `features0` against `features1`, approximately time-synchronised.",
-          choices=("sequential", "pair"), read_only=True),
+          "`features`; pair: `features0` against `features1`, approximately time-synchronised; "
+          "rig: the sets of `<cam>/features` of the cameras, matched as pairs and sequential "
+          "say.", choices=("sequential", "pair", "rig"), read_only=True),
     Param("method", "dual_softmax", "Matching rule: dual_softmax (the paper's) or mnn "
           "(mutual nearest neighbours).", choices=METHODS),
     Param("temperature", 20.0, "Dual-softmax temperature t (scores are softmax(t S) twice).",
@@ -69,12 +85,21 @@ PARAMS = (
           "similarity (0 disables).", float_range=(0.0, 1.0)),
     Param("ratio", 0.0, "mnn only: Lowe ratio test on descriptor distances; 0 disables.",
           float_range=(0.0, 1.0)),
-    Param("slop", 0.05, "mode pair: largest stamp difference (s) of two frames paired.",
-          float_range=(0.0, 10.0)),
-    Param("sync_queue_size", 10, "mode pair: frames kept per side while waiting for a partner.",
-          int_range=(1, 1000), read_only=True),
+    Param("slop", 0.05, "mode pair: largest stamp difference (s) of two frames paired; mode "
+          "rig: of the frames of one set.", float_range=(0.0, 10.0)),
+    Param("sync_queue_size", 10, "mode pair: frames kept per side while waiting for a partner; "
+          "mode rig: sets kept open.", int_range=(1, 1000), read_only=True),
     Param("publish_debug_image", False, "Publish `matches/debug_image` (side-by-side lines); "
-          "subscribes to the image topic(s) only when true.", read_only=True),
+          "subscribes to the image topic(s) only when true (not in mode rig).", read_only=True),
+    Param("cameras", ["cam0", "cam1"], "mode rig: the cameras; each subscribes "
+          "`<name>/features`.", read_only=True),
+    Param("pairs", ["cam0:cam1"], "mode rig: camera pairs (CAMERA:CAMERA) matched within each "
+          "set, published on `<a>/<b>/matches`; [\"\"] = none.", read_only=True),
+    Param("sequential", False, "mode rig: also match each camera's frame with its previous one, "
+          "published on `<cam>/matches`.", read_only=True),
+    Param("sync_timeout", 0.05, "mode rig: seconds a set waits for its missing cameras before "
+          "it is matched without them (its frames counted as unsynced).",
+          float_range=(0.001, 60.0), read_only=True),
     *QOS_PARAMS,
     *DIAGNOSTICS_PARAMS,
     *MANAGED_PARAMS,
@@ -95,7 +120,7 @@ def _node_class():
         numpy_to_image,
     )
 
-    class MatcherNode(NodeBody):
+    class MatcherNode(RigInput, NodeBody):
         """The matcher node (see the module docstring)."""
 
         NODE_NAME = NODE_NAME
@@ -112,6 +137,10 @@ def _node_class():
                 matcher = FrameMatcher(MatchSettings().updated(values))
             except ValueError as exc:
                 raise StartupError(str(exc)) from exc
+            self._rig = values["mode"] == "rig"
+            if self._rig:
+                self._load_rig(values, matcher)
+                return
             self._pair_mode = values["mode"] == "pair"
             self._sides = ("0", "1") if self._pair_mode else ("",)
             self._lost_keys = [f"lost_in_transport_features{side}" for side in self._sides]
@@ -125,6 +154,9 @@ def _node_class():
                                        name="clidd-matcher")
 
         def _start(self, values) -> None:
+            if self._rig:
+                self._start_rig(values)
+                return
             sides = self._sides
             self._gaps = [SequenceGaps() for _ in sides]  # new subscriptions: new numbers
             self._pairs = SequentialPairs()  # no pair across an inactive stretch
@@ -155,6 +187,9 @@ def _node_class():
 
         def _stop(self) -> None:
             self.worker.pause()  # the pair in progress is published, the waiting one dropped
+            if self._rig:
+                self._drain_sets()
+                return
             with self._sync_lock:  # what waits for a partner now will never get one
                 waiting = self._sync.drain()
             if waiting:
@@ -231,6 +266,118 @@ def _node_class():
                         return None
             return None
 
+        # -- mode rig ---------------------------------------------------------------------
+        def _load_rig(self, values, matcher) -> None:
+            try:
+                cameras = parse_cameras(values["cameras"])
+                if cameras == ("",):
+                    raise RigError('mode rig needs camera names (cameras: [""] is the '
+                                   "extractor's single camera)")
+                pairs = parse_pairs(values["pairs"], cameras)
+            except RigError as exc:
+                raise StartupError(str(exc)) from exc
+            if not pairs and not values["sequential"]:
+                raise StartupError("mode rig with no pairs and sequential false has nothing "
+                                   "to match")
+            if values["publish_debug_image"]:
+                raise StartupError("publish_debug_image is not available in mode rig")
+            self._rig_cameras, self._rig_pairs = cameras, pairs
+            self._sequential = values["sequential"]
+            self._outputs = {
+                **({f"{camera}:sequential": _topic(camera) for camera in cameras}
+                   if self._sequential else {}),
+                **{f"{a}:{b}": _topic(a, b) for a, b in pairs}}
+            self.health = Health(self.get_logger(), ("sets", "matched", "incompatible"),
+                                 warn_on=("incompatible",))
+            self._cameras = {camera: Health(self.get_logger(), (
+                "received", "processed", "lost_in_transport", "malformed", "unsynced"),
+                warn_on=("malformed", "unsynced")) for camera in cameras}
+            self._output_counts = {name: Counters("matched", "incompatible", "unpaired")
+                                   for name in self._outputs}
+            self._output_ms = {name: LatencyWindow() for name in self._outputs}
+            self._sync = RigSync(cameras, values["slop"], values["sync_timeout"],
+                                 values["sync_queue_size"])
+            self.matcher = matcher
+            self.worker = NewestWorker(self._process_set, self._dropped_set, self.health.failed,
+                                       name="clidd-matcher", drop_with_item=True)
+
+        def _start_rig(self, values) -> None:
+            self._gaps_of = {camera: SequenceGaps() for camera in self._rig_cameras}
+            self._pairs = SequentialPairs()  # no pair across an inactive stretch
+            self._publishers_of = {name: self.create_publisher(
+                PointCloud2, topic, 10,
+                event_callbacks=logged_matches(self, topic, publisher=True))
+                for name, topic in self._outputs.items()}
+            qos = qos_profile(values["qos_depth"], values["qos_reliability"])
+            group = MutuallyExclusiveCallbackGroup()
+            for camera in self._rig_cameras:
+                topic = f"{camera}/features"
+                self.create_subscription(
+                    PointCloud2, topic, self._rig_callback(camera), qos, callback_group=group,
+                    event_callbacks=logged_matches(self, topic, publisher=False))
+            self.create_timer(values["sync_timeout"] / 2, self._expire_sets, callback_group=group)
+            self.diagnostics = Diagnostics(
+                self, "matcher", lambda: self.matcher.settings.method,
+                self._diagnostic_values, values["diagnostics_period"], rate_key="matched",
+                parts=self._part_diagnostics)
+            self.worker.resume()
+
+
+        def _process_set(self, frame_set, received: float) -> None:
+            frames = {}
+            for camera, frame in frame_set.frames.items():
+                health = self._cameras[camera]
+                try:
+                    frames[camera] = decode_features(frame.item)
+                    check_finite(frames[camera])
+                except (MalformedInput, AdapterError) as exc:
+                    frames.pop(camera, None)
+                    health.counters.add("malformed")
+                    health.warn(f"{camera}: skipped a malformed features message: {exc}")
+                    continue
+                health.counters.add("processed")
+            jobs = []
+            if self._sequential:
+                jobs += [(f"{camera}:sequential", self._pairs.push(frames[camera], camera))
+                         for camera in self._rig_cameras if camera in frames]
+            jobs += [(f"{a}:{b}", (frames[a], frames[b]) if a in frames and b in frames
+                      else None) for a, b in self._rig_pairs]
+            for name, pair in jobs:
+                self._match_output(name, pair, frame_set.opened)
+
+        def _match_output(self, name: str, pair, opened: float) -> None:
+            counts = self._output_counts[name]
+            if pair is None:  # a camera missing from the set, or a camera's first frame
+                counts.add("unpaired")
+                return
+            result = self.matcher.match(*pair)
+            if isinstance(result, Incompatible):
+                counts.add("incompatible")
+                self.health.counters.add("incompatible")
+                if result.warn:
+                    self.get_logger().warning(f"{name}: {result.reason}")
+                return
+            self._publishers_of[name].publish(result.message)
+            latency_ms = (time.monotonic() - opened) * 1e3
+            self._output_ms[name].add(latency_ms)
+            self.health.latency.add(latency_ms)
+            counts.add("matched")
+            self.health.counters.add("matched")
+
+        def counted(self) -> dict[str, int]:
+            if not self._rig:
+                return self.health.counters.snapshot()
+            return self._rig_counted({**{camera: health.counters for camera, health
+                                         in self._cameras.items()}, **self._output_counts})
+
+        def _part_diagnostics(self):
+            parts = {camera: health.report() for camera, health in self._cameras.items()}
+            for name, counters in self._output_counts.items():
+                p50, p99 = self._output_ms[name].percentiles(50, 99)
+                parts[name] = (0, "ok", {"latency_p50_ms": p50, "latency_p99_ms": p99,
+                                         **counters.snapshot()})
+            return parts
+
         # -- parameters -------------------------------------------------------------------
         def _on_set_parameters(self, changes) -> SetParametersResult:
             reason = check_params(PARAMS, changes)
@@ -251,13 +398,19 @@ def _node_class():
         def _diagnostic_values(self):
             level, message, values = self.health.report()
             settings = self.matcher.settings
+            mode = "rig" if self._rig else "pair" if self._pair_mode else "sequential"
             return level, message, {
-                **values, "mode": "pair" if self._pair_mode else "sequential",
+                **values, "mode": mode,
                 "method": settings.method, "temperature": settings.temperature,
                 "threshold": settings.threshold, "ratio": settings.ratio,
             }
 
     return MatcherNode
+
+
+def _topic(*cameras: str) -> str:
+    """Where mode rig publishes: ``<cam>/matches`` (sequential), ``<a>/<b>/matches`` (pair)."""
+    return "/".join((*cameras, "matches"))
 
 
 def make_node(context=None, **kwargs):

@@ -5,6 +5,8 @@
   homography.
 * textured room: a camera moving inside a box room (floor, ceiling, four walls) holding two
   free-standing panels, so the scene has depth and essential-matrix VO is well posed.
+* rigs in the room: a stereo pair, and two stereo pairs back to back (``rig_extrinsics``),
+  carried along the room walk.
 
 World frame: z up. Textures are procedural (seeded), so both scenes are reproducible.
 """
@@ -70,15 +72,52 @@ def room_scene(seed: int = 11) -> Scene:
     return Scene(planes)
 
 
+def room_pose(s: float) -> Pose:
+    """The room walk at progress ``s`` in [0, 1] (room_trajectory samples it evenly)."""
+    position = np.array([-2.5 + 1.3 * s, -0.3 + 0.6 * s, 1.4 + 0.15 * np.sin(np.pi * s)])
+    target = np.array([3.5, -0.8 + 1.6 * s, 1.2])
+    return look_at(position, target)
+
+
 def room_trajectory(frames: int) -> list[Pose]:
     """A walk of about 1.3 m forward and 0.6 m sideways with a slow pan, at eye height."""
-    poses = []
-    for k in range(frames):
-        s = k / max(frames - 1, 1)
-        position = np.array([-2.5 + 1.3 * s, -0.3 + 0.6 * s, 1.4 + 0.15 * np.sin(np.pi * s)])
-        target = np.array([3.5, -0.8 + 1.6 * s, 1.2])
-        poses.append(look_at(position, target))
-    return poses
+    return [room_pose(k / max(frames - 1, 1)) for k in range(frames)]
+
+
+STEREO_BASELINE_M = 0.12
+RIG_DEPTH_M = 0.2  # rig4: from the front pair's optical centres back to the rear pair's
+
+
+def rig_extrinsics(name: str) -> dict[str, Pose]:
+    """Camera name -> rig-from-camera pose (the rig frame is cam0's optical frame).
+
+    * ``stereo``: cam0 (left) and cam1 (right), rectified: the same orientation, cam1
+      STEREO_BASELINE_M along cam0's x axis (to the right).
+    * ``rig4``: that front pair, and a rear pair looking backwards (turned 180 deg about the
+      vertical), RIG_DEPTH_M behind it: cam2 left and cam3 right as they look, also
+      rectified with the same baseline.
+    """
+    front = {"cam0": Pose(np.eye(3), np.zeros(3)),
+             "cam1": Pose(np.eye(3), np.array([STEREO_BASELINE_M, 0.0, 0.0]))}
+    if name == "stereo":
+        return front
+    if name == "rig4":
+        back = rotation_about((0, 1, 0), np.pi)  # optical y points down: a level turn
+        return {**front,
+                "cam2": Pose(back, np.array([STEREO_BASELINE_M, 0.0, -RIG_DEPTH_M])),
+                "cam3": Pose(back, np.array([0.0, 0.0, -RIG_DEPTH_M]))}
+    raise ValueError(f"unknown rig {name!r}; choose stereo or rig4")
+
+
+def stereo_pairs(name: str) -> list[tuple[str, str]]:
+    """The rectified (left, right) pairs of rig ``name``."""
+    return [("cam0", "cam1")] + ([("cam2", "cam3")] if name == "rig4" else [])
+
+
+def camera_in_world(rig_pose: Pose, extrinsic: Pose) -> Pose:
+    """World-from-camera of a rig camera: world-from-rig composed with rig-from-camera."""
+    return Pose(rig_pose.rotation @ extrinsic.rotation,
+                rig_pose.position + rig_pose.rotation @ extrinsic.position)
 
 
 def default_camera(width: int = 320, height: int = 240) -> Camera:

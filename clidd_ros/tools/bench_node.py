@@ -12,9 +12,16 @@
    a time (median end-to-end minus the median Extractor time the node reports in
    /diagnostics), then images at ``--rate`` Hz for ``--seconds``: frames processed per second
    and drops (from /diagnostics).
+
+With ``--cameras N`` (2 or 4) it measures a camera rig instead, in one run: one extractor
+process with ``cameras: [cam0 ... camN-1]`` (the frames of one instant in one batch), then N
+single-camera extractor processes (the same cameras, remapped), each fed N cameras at
+``--camera-rate`` Hz (15) per camera for ``--seconds``: features per second, and latency
+(image published -> its features received) p50 / p99 over all cameras.
 """
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import tempfile
@@ -47,6 +54,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--frames", type=int, default=200, help="frames for the overhead run")
     parser.add_argument("--rate", type=float, default=30.0, help="input rate of the rate run")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the rate run")
+    parser.add_argument("--cameras", type=int, default=0, choices=(0, 2, 4),
+                        help="compare one rig extractor batching this many cameras with as "
+                        "many single-camera extractor processes (0: the single-camera phases)")
+    parser.add_argument("--camera-rate", type=float, default=15.0,
+                        help="--cameras: input rate per camera (Hz)")
 
 
 def _weights(args) -> str:
@@ -298,8 +310,139 @@ def rate_run(args, weights: str) -> dict[str, float]:
         log.close()
 
 
+class _RigProbe:
+    """Publishers of ``camK/image`` and arrival times of ``camK/features`` by (camera, index)."""
+
+    def __init__(self, context, cameras: int):
+        from rclpy.node import Node
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import Image, PointCloud2
+
+        self.node = Node("clidd_bench_rig_probe", context=context,
+                         start_parameter_services=False)
+        self.arrivals: dict[tuple[int, int], float] = {}
+        self.publishers = [self.node.create_publisher(Image, f"cam{k}/image",
+                                                      qos_profile_sensor_data)
+                           for k in range(cameras)]
+        for k in range(cameras):
+            self.node.create_subscription(
+                PointCloud2, f"cam{k}/features",
+                lambda msg, k=k: self.arrivals.setdefault((k, msg.header.stamp.nanosec),
+                                                          time.perf_counter()), 100)
+
+    def publish_set(self, image, index: int) -> float:
+        """The same image on every camera with one stamp; the send time."""
+        from msg_adapters import numpy_to_image
+
+        msg = numpy_to_image(image, "mono8")
+        msg.header.stamp.sec, msg.header.stamp.nanosec = 2, index
+        sent = time.perf_counter()
+        for publisher in self.publishers:
+            publisher.publish(msg)
+        return sent
+
+    def answered(self, index: int) -> bool:
+        """Every camera's features of set ``index`` arrived."""
+        return all((k, index) in self.arrivals for k in range(len(self.publishers)))
+
+
+def _rig_commands(args, weights: str, rig: bool) -> list[list[str]]:
+    """One extractor batching the cameras, or one extractor process per camera."""
+    names = [f"cam{k}" for k in range(args.cameras)]
+    if rig:
+        return [extractor_command(args, weights) + ["-p", f"cameras:=[{','.join(names)}]"]]
+    return [extractor_command(args, weights) + [
+        "-r", f"__node:=clidd_extractor_{name}", "-r", f"image:={name}/image",
+        "-r", f"features:={name}/features"] for name in names]
+
+
+def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
+    """N cameras at --camera-rate for --seconds into the processes of ``_rig_commands``."""
+    import rclpy
+
+    logs = [tempfile.TemporaryFile() for _ in range(1 if rig else args.cameras)]
+    nodes = [subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)
+             for command, log in zip(_rig_commands(args, weights, rig), logs, strict=True)]
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        probe = _RigProbe(context, args.cameras)
+        executor = _spin(context, probe.node)
+        image = _image(args)
+        index, deadline = 0, time.monotonic() + STARTUP_TIMEOUT_S
+        while not all(any(c == k for c, _ in list(probe.arrivals))  # every camera answered
+                      for k in range(args.cameras)):
+            failed = [node.returncode for node in nodes if node.poll() is not None]
+            if failed or time.monotonic() > deadline:
+                logs[0].seek(0)
+                raise RuntimeError(f"extractor process(es) exited {failed} or answered no set "
+                                   f"in {STARTUP_TIMEOUT_S:.0f} s: "
+                                   + logs[0].read().decode(errors="replace")[-2000:])
+            index += 1
+            probe.publish_set(image, index)
+            _wait(lambda i=index: probe.answered(i), 1.0)
+        warm_up = range(index + 1, index + 11)  # sets one at a time
+        for index in warm_up:
+            probe.publish_set(image, index)
+            _wait(lambda i=index: probe.answered(i), 2.0)
+        first = warm_up[-1] + 1
+        frames = int(args.seconds * args.camera_rate)
+        sent = {}
+        start = time.perf_counter()
+        for k in range(frames):
+            delay = start + k / args.camera_rate - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            sent[first + k] = probe.publish_set(image, first + k)
+        duration = max(time.perf_counter() - start, frames / args.camera_rate)
+        time.sleep(2.0)  # the last sets
+        executor.shutdown()
+        latencies = [(probe.arrivals[c, i] - t) * 1e3 for i, t in sent.items()
+                     for c in range(args.cameras) if (c, i) in probe.arrivals]
+        received = len(latencies)
+        return {"sent": frames * args.cameras, "processed": received,
+                "fps_in": frames * args.cameras / duration, "fps_out": received / duration,
+                "latency_p50": float(np.median(latencies)) if latencies else float("nan"),
+                "latency_p99": (float(np.percentile(latencies, 99)) if latencies
+                                else float("nan"))}
+    finally:
+        rclpy.shutdown(context=context)
+        for node in nodes:
+            node.send_signal(2)
+        for node, log in zip(nodes, logs, strict=True):
+            node.wait(20)
+            log.close()
+
+
+def run_rig(args, machine: list[str], weights: str) -> int:
+    size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
+            f"{args.device}, {args.cameras} cameras at {args.camera_rate:g} Hz each")
+    lines = []
+    for rig in (True, False):
+        r = rig_rate_run(args, weights, rig)
+        what = ("one rig extractor (one batch per set)" if rig else
+                f"{args.cameras} single-camera extractor processes")
+        lines.append(f"{what} ({size}, {args.seconds:g} s): {r['fps_out']:.1f} features/s of "
+                     f"{r['fps_in']:.1f} images/s in, {r['sent'] - r['processed']} of "
+                     f"{r['sent']} not processed, latency p50 {r['latency_p50']:.1f} ms, p99 "
+                     f"{r['latency_p99']:.1f} ms")
+        print(lines[-1], flush=True)
+    if hasattr(os, "getloadavg"):
+        lines.append("load average (1/5/15 min) at the end: "
+                     + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"rig{args.cameras}.md").write_text("\n".join([
+            f"# clidd-bench node --cameras {args.cameras}", "", *[f"- {line}" for line in machine],
+            "", *[f"- {line}" for line in lines]]) + "\n")
+    return 0
+
+
 def run(args) -> int:
     machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
+    if args.cameras:
+        return run_rig(args, machine, _weights(args))
     weights = _weights(args)
     size = f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, {args.device}"
     result = overhead(args, weights)
