@@ -176,8 +176,8 @@ def test_cameras_of_different_sizes_go_in_one_batch_per_size(rig_images, shipped
 
 
 def test_process_set_counts_a_bad_image_alone_and_packs_each_header(rig_images):
-    pipeline = FeaturePipeline(ExtractorSettings(weights="random", device="cpu",
-                                                 max_keypoints=64))
+    # shipped weights: random ones give near-flat scores, whose ties batching can reorder
+    pipeline = FeaturePipeline(ExtractorSettings(device="cpu", max_keypoints=64))
     msgs = []
     for k, image in enumerate(rig_images[:3]):
         header = TYPES["std_msgs/msg/Header"](
