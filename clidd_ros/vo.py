@@ -26,9 +26,9 @@ Rows and columns are (x, y, z, rotation about x, y, z), the rotation a small ang
 axes, as in nav_msgs/Odometry.
 
 The same :class:`MatchesOdometry` drives the ``vo`` node and ``clidd-bag process --vo``
-(:func:`odometry_records`); :func:`odometry_message`, :func:`pose_stamped_message` and
-:func:`transform_message` build the output messages of either flavour (rclpy or rosbags
-classes, given by the caller).
+(:func:`odometry_records`), and :mod:`clidd_ros.stereo_vo` builds the metric stereo path on
+it; :func:`odometry_message`, :func:`pose_stamped_message` and :func:`transform_message` build
+the output messages of either flavour (rclpy or rosbags classes, given by the caller).
 """
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from msg_adapters import AdapterError, check_finite, pointcloud2_to_matches
+from msg_adapters import AdapterError, MatchesMessage, check_finite, pointcloud2_to_matches
 from msg_adapters.message_classes import nested_class
 
 from .render.geometry import rotation_to_quaternion
@@ -205,6 +205,12 @@ class VOSettings:
     confidence: float = 0.999
     max_iterations: int = 1000
     scale: float = 1.0  # length of each step's translation (monocular: unknown; 1 = unit)
+    # Stereo mode only (clidd_ros.stereo_vo): fewer usable stereo points at frame 0: failure;
+    # stereo matches whose rows differ more are outliers (a rectified pair has none); points
+    # with less disparity are too far for a metric depth.
+    min_stereo_points: int = 15
+    max_row_difference_px: float = 1.5
+    min_disparity_px: float = 1.0
 
     def problem(self) -> str | None:
         if self.min_matches < 5:
@@ -219,6 +225,12 @@ class VOSettings:
             return f"max_iterations must be >= 1, got {self.max_iterations}"
         if not (self.scale >= 0 and math.isfinite(self.scale)):
             return f"scale must be finite and >= 0, got {self.scale}"
+        if self.min_stereo_points < 4:
+            return f"min_stereo_points must be >= 4 (PnP's minimum), got {self.min_stereo_points}"
+        if not self.max_row_difference_px > 0:
+            return f"max_row_difference_px must be > 0, got {self.max_row_difference_px}"
+        if not self.min_disparity_px > 0:
+            return f"min_disparity_px must be > 0, got {self.min_disparity_px}"
         return None
 
     def updated(self, values: Mapping[str, Any]) -> VOSettings:
@@ -237,7 +249,8 @@ class StepResult:
     reason: str = ""  # a FAILURE_REASONS entry when the step failed
     # 6x6 of the motion in camera 0: (translation, rotation as exp(phi) R); None on failure
     covariance: np.ndarray | None = None
-    detail: str = ""  # what was wrong with a malformed message
+    detail: str = ""  # what was wrong (a malformed message, a calibration, the stereo pair)
+    stereo_points: int = 0  # stereo mode: matches with a triangulated point at frame 0
 
     @property
     def ok(self) -> bool:
@@ -524,6 +537,23 @@ class GroundTruthScale:
         return None if p0 is None or p1 is None else float(np.linalg.norm(p1 - p0))
 
 
+def calibration_key(msg) -> tuple:
+    """What identifies a CameraInfo's calibration (K, D, model, P), to parse each one once."""
+    try:
+        return (tuple(np.asarray(msg.k, float).ravel()), tuple(np.asarray(msg.d, float)),
+                str(msg.distortion_model), tuple(np.asarray(msg.p, float).ravel()))
+    except (AttributeError, TypeError, ValueError) as exc:
+        return ("unreadable", str(exc))
+
+
+def decode_matches(msg) -> MatchesMessage:
+    """A matches PointCloud2, unpacked; AdapterError naming the field when it does not decode
+    or holds non-finite values."""
+    matches = pointcloud2_to_matches(msg)
+    check_finite(matches)
+    return matches
+
+
 def _header_stamp(msg) -> tuple[Stamp | None, str]:
     try:
         return (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec)), \
@@ -562,11 +592,7 @@ class MatchesOdometry:
 
     def set_camera_info(self, msg) -> None:
         """Parse ``msg`` once per distinct calibration; keep the error text if unusable."""
-        try:
-            key = (tuple(np.asarray(msg.k, float).ravel()), tuple(np.asarray(msg.d, float)),
-                   str(msg.distortion_model), tuple(np.asarray(msg.p, float).ravel()))
-        except (AttributeError, TypeError, ValueError) as exc:
-            key = ("unreadable", str(exc))
+        key = calibration_key(msg)
         if key == self._camera_key:
             return
         self._camera_key = key
@@ -581,23 +607,24 @@ class MatchesOdometry:
             self.set_camera_info(camera_info)
         stamp, frame_id = _header_stamp(matches_msg)
         try:
-            matches = pointcloud2_to_matches(matches_msg)
-            check_finite(matches)
+            matches = decode_matches(matches_msg)
         except AdapterError as exc:
             return self._record(stamp, None, frame_id, self.vo.fail(MALFORMED, detail=str(exc)))
         gap = self._last_stamp is not None and matches.stamp0 != self._last_stamp
         self._last_stamp = matches.stamp1
         self.gaps += int(gap)
+        return self._record(stamp, matches.stamp0, frame_id, self._step(matches), gap)
+
+    def _step(self, matches: MatchesMessage) -> StepResult:
+        """The motion of one decoded matches message, chained (or a counted failure)."""
         count = len(matches.keypoints0)
         if self._camera is None:
-            reason = BAD_CAMERA_INFO if self._camera_error else NO_CAMERA_INFO
-            return self._record(stamp, matches.stamp0, frame_id, self.vo.fail(reason, count),
-                                gap)
+            return self.vo.fail(BAD_CAMERA_INFO if self._camera_error else NO_CAMERA_INFO,
+                                count)
         scale = None
         if self.ground_truth is not None:
             scale = self.ground_truth.between(matches.stamp0, matches.stamp1)
-        step = self.vo.step(matches.keypoints0, matches.keypoints1, self._camera, scale)
-        return self._record(stamp, matches.stamp0, frame_id, step, gap)
+        return self.vo.step(matches.keypoints0, matches.keypoints1, self._camera, scale)
 
     def _record(self, stamp, stamp0, frame_id, step, gap=False) -> OdometryRecord:
         return OdometryRecord(stamp, stamp0, frame_id, odom_from_camera(self.vo.pose),

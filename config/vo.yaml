@@ -29,8 +29,28 @@
     # Length of each step's translation (monocular VO cannot observe it; 1 = unit-norm steps).
     scale: 1.0
     # Evaluation only: a PoseStamped topic whose positions at the frames' stamps give each step's
-    # length (else `scale` is used). Read-only: set it at start-up (--ros-args -p / --params-file).
+    # length (else `scale` is used). Monocular only. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
     ground_truth_topic: ""
+    # Metric odometry from a rectified stereo pair: subscribe `<left>/matches` (the left camera's
+    # sequential matches), `<left>/<right>/matches` (left:right), `<left>/camera_info` and
+    # `<right>/camera_info` (the baseline in the right one's P) instead of `matches` and
+    # `camera_info`; `scale` and `rectified` do not apply. Read-only: set it at start-up
+    # (--ros-args -p / --params-file).
+    stereo: false
+    # stereo: the left camera's name (as the matcher's `cameras`). Read-only: set it at start-up
+    # (--ros-args -p / --params-file).
+    left: "cam0"
+    # stereo: the right camera's name. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    right: "cam1"
+    # stereo: fewer usable stereo matches at frame 0 than this: the step fails (pose kept).
+    min_stereo_points: 15
+    # stereo: stereo matches whose rows differ more are outliers; a median above it means the pair
+    # is not rectified (the step fails).
+    max_row_difference_px: 1.5
+    # stereo: stereo matches with less disparity are too far for a metric depth and are not used.
+    min_disparity_px: 1.0
     # Subscription history depth of `matches` (keep last N). Read-only: set it at start-up
     # (--ros-args -p / --params-file).
     qos_depth: 10

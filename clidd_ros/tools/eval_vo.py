@@ -1,4 +1,5 @@
-"""`clidd-eval vo`: the monocular VO front end (clidd_ros.vo) fed by each feature method.
+"""`clidd-eval vo`: the monocular VO front end (clidd_ros.vo) fed by each feature method, and
+with ``--stereo`` the stereo VO (clidd_ros.stereo_vo) on a rendered stereo bag.
 
 Every method (CLIDD variants, ORB) detects on every frame, matches consecutive frames by
 mutual nearest neighbours (the evaluation protocol of clidd_ros.evaluation.methods), and its
@@ -10,9 +11,13 @@ and CameraInfo into :func:`clidd_ros.vo.odometry_records`.
   inliers; a trajectory plot (PNG, top view, step lengths from the ground truth).
 * Image sequences without ground truth (../shared/data/sequences/*: images + intrinsics.yaml):
   inliers, inlier ratio, failures.
+* ``--stereo``: rig bags (bags/stereo_room) through the nodes' own objects (batched rig
+  extraction, dual-softmax matching, StereoMatchesOdometry): the same errors plus each step's
+  length error in % of the true length, with the monocular VO on the same matches beside it.
 
   clidd-eval vo [--bag bags/textured_room] [--sequences DIR] [--methods A48,M64,U128,ORB]
                 [--weights random] [--max-keypoints 1024] [--out DIR]
+  clidd-eval vo --stereo [--bag bags/stereo_room] [--left cam0 --right cam1] [--methods A48]
 
 Exit status: 0 done; 2 bad arguments or unreadable input.
 """
@@ -36,20 +41,26 @@ from ..bagio import messages as m
 from ..model.config import VARIANTS
 from ..model.weights import WeightsError, load_manifest, shipped_path
 from ..render import quaternion_to_rotation
+from ..stereo_vo import StereoMatchesOdometry, step_length_error_percent
 from ..vo import (
     BODY_FROM_OPTICAL,
     GroundTruthScale,
+    MatchesOdometry,
+    OdometryRecord,
     VOSettings,
     direction_error_deg,
     make_pose,
     odometry_records,
     rotation_error_deg,
+    rotation_vector,
 )
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "textured_room"
 DEFAULT_SEQUENCES = REPO.parent / "shared" / "data" / "sequences"
 DEFAULT_METHODS = ("A48", "M64", "U128", "ORB")
+DEFAULT_STEREO_BAG = REPO / "bags" / "stereo_room"
+DEFAULT_STEREO_METHODS = ("A48",)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 POINTCLOUD2 = m.TYPES["sensor_msgs/msg/PointCloud2"]
 POINT_FIELD = m.TYPES["sensor_msgs/msg/PointField"]
@@ -79,6 +90,15 @@ class Row:
     rotation_p90: float = math.nan
     direction_median: float = math.nan
     direction_p90: float = math.nan
+    metric: bool = False  # the steps have their own length (stereo), scored below
+    # Step length error in % of the true length (metric rows): |.| median, p90, and the
+    # signed median.
+    scale_median: float = math.nan
+    scale_p90: float = math.nan
+    scale_bias: float = math.nan
+    # Median normalised squared errors per degree of freedom (normalised_errors).
+    translation_nees: float = math.nan
+    rotation_nees: float = math.nan
     trajectory: list[list[float]] = field(default_factory=list, repr=False)  # world x, y, z
 
 
@@ -145,6 +165,54 @@ def read_sequence(folder: Path) -> Frames:
     return Frames(folder.name, images, headers, m.camera_info(intrinsics, headers[0]))
 
 
+@dataclass
+class StereoFrames:
+    """A rectified stereo pair's frames: Image messages of both cameras (one per instant, in
+    order), their CameraInfos, and the left camera's world-from-camera ground truth."""
+
+    name: str
+    left: list
+    right: list
+    left_info: object
+    right_info: object
+    truth: list[np.ndarray]
+
+
+def read_stereo_bag(path: Path, left: str = "cam0", right: str = "cam1") -> StereoFrames:
+    """``/<left>/image``, ``/<right>/image``, both ``camera_info`` and ``/<left>/pose`` of a
+    rig bag (bags/README.md, "Camera rigs")."""
+    wanted = {f"/{camera}/{what}" for camera in (left, right) for what in ("image",
+                                                                          "camera_info")}
+    wanted.add(f"/{left}/pose")
+    with BagReader(path) as reader:
+        missing = sorted(wanted - set(reader.topics()))
+        if missing:
+            raise BagError(f"{path}: no {', '.join(missing)} (a stereo bag has /<camera>/image, "
+                           "/<camera>/camera_info and the left camera's /<camera>/pose)")
+        images: dict[str, list] = {left: [], right: []}
+        infos: dict[str, object] = {}
+        poses = {}
+        for conn, _, raw in reader.messages(reader.connections_for(sorted(wanted))):
+            msg = reader.deserialize(raw, conn.msgtype)
+            camera, what = conn.topic.strip("/").split("/")
+            if what == "image":
+                images[camera].append(msg)
+            elif what == "camera_info":
+                infos.setdefault(camera, msg)
+            else:
+                q, p = msg.pose.orientation, msg.pose.position
+                poses[m.header_ns(msg.header)] = make_pose(
+                    quaternion_to_rotation([q.x, q.y, q.z, q.w]), [p.x, p.y, p.z])
+    if len(images[left]) != len(images[right]):
+        raise BagError(f"{path}: {len(images[left])} {left} images but {len(images[right])} "
+                       f"{right} images; a stereo pair has one of each per instant")
+    truth = [poses.get(m.header_ns(msg.header)) for msg in images[left]]
+    if any(pose is None for pose in truth):
+        raise BagError(f"{path}: /{left}/pose has no pose at some {left} image stamps")
+    return StereoFrames(Path(path).name, images[left], images[right], infos[left],
+                        infos[right], truth)
+
+
 # ----------------------------------------------------------------------------- evaluation
 
 def evaluate(method, frames: Frames, settings: VOSettings) -> Row:
@@ -165,34 +233,114 @@ def evaluate(method, frames: Frames, settings: VOSettings) -> Row:
             scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
     records = list(odometry_records(((msg, frames.camera_info) for msg in messages),
                                     settings, ground_truth=scale))
+    return score(frames.name, method.name, records, truth)
+
+
+def score(source: str, method: str, records: Sequence[OdometryRecord],
+          truth: Sequence[np.ndarray] | None, metric: bool = False) -> Row:
+    """A row of one method's records (one per consecutive frame pair) against the
+    world-from-camera ``truth`` per frame (None: inliers and failures only). ``metric``: the
+    steps have their own length (stereo), so their length error is scored too."""
     ok = [r for r in records if r.step.ok]
     failures: dict[str, int] = {}
     for record in records:
         if not record.step.ok:
             failures[record.step.reason] = failures.get(record.step.reason, 0) + 1
-    row = Row(frames.name, method.name, len(records), len(records) - len(ok), failures,
+    row = Row(source, method, len(records), len(records) - len(ok), failures,
               float(np.mean([r.step.inliers for r in ok])) if ok else 0.0,
-              float(np.mean([r.step.inlier_ratio for r in ok])) if ok else 0.0)
+              float(np.mean([r.step.inlier_ratio for r in ok])) if ok else 0.0, metric=metric)
     if truth is None:
         return row
-    rotation_errors, direction_errors = [], []
+    rotation_errors, direction_errors, length_errors, normalised = [], [], [], []
     for k, record in enumerate(records):
         if record.step.ok:
             relative = np.linalg.inv(truth[k]) @ truth[k + 1]
-            rotation_errors.append(rotation_error_deg(record.step.motion[:3, :3],
-                                                      relative[:3, :3]))
-            direction_errors.append(direction_error_deg(record.step.motion[:3, 3],
-                                                        relative[:3, 3]))
+            motion = record.step.motion
+            rotation_errors.append(rotation_error_deg(motion[:3, :3], relative[:3, :3]))
+            direction_errors.append(direction_error_deg(motion[:3, 3], relative[:3, 3]))
+            length_errors.append(step_length_error_percent(motion, relative))
+            normalised.append(normalised_errors(motion, relative, record.step.covariance))
     row.rotation_median, row.rotation_p90 = _stats(rotation_errors)
     row.direction_median, row.direction_p90 = _stats(direction_errors)
+    if metric and length_errors:
+        row.scale_median, row.scale_p90 = _stats(np.abs(length_errors).tolist())
+        row.scale_bias = float(np.median(length_errors))
+    if normalised:
+        row.translation_nees, row.rotation_nees = np.median(normalised, axis=0).tolist()
     optical_from_odom = make_pose(BODY_FROM_OPTICAL.T, np.zeros(3))
     row.trajectory = [truth[0][:3, 3].tolist()] + [
         (truth[0] @ optical_from_odom @ r.pose)[:3, 3].tolist() for r in records]
     return row
 
 
-def plot_trajectories(frames: Frames, rows: Sequence[Row], path: Path) -> None:
-    """Top view (world x, y) of the ground truth and each method's trajectory."""
+def evaluate_stereo(variant: str, frames: StereoFrames, settings: VOSettings,
+                    weights: str | None = None, max_keypoints: int = 1024) -> tuple[Row, Row]:
+    """(stereo row, monocular row) of one CLIDD variant over a stereo bag, through the nodes'
+    objects: the rig extractor's batched pass per instant (FeaturePipeline.process_set,
+    sub-pixel keypoints), the matcher's dual-softmax for the left camera's sequential pairs
+    and for left:right, then the stereo VO, and beside it the monocular VO on the same
+    sequential matches (step lengths from the ground truth, as ``evaluate``)."""
+    from ..pipeline import (  # torch: imported only when a network runs
+        ExtractorSettings,
+        FeaturePipeline,
+        FrameMatcher,
+        Incompatible,
+        MalformedInput,
+        MatchSettings,
+        decode_features,
+    )
+
+    def matched(frame0, frame1):
+        result = matcher.match(frame0, frame1)
+        if isinstance(result, Incompatible):  # one extractor made both: a defect, not input
+            raise RuntimeError(result.reason)
+        return result.message
+
+    pipeline = FeaturePipeline(ExtractorSettings(variant=variant, weights=weights or "",
+                                                 max_keypoints=max_keypoints, subpixel=True),
+                               features_cls=POINTCLOUD2)
+    matcher = FrameMatcher(MatchSettings(), matches_cls=POINTCLOUD2)
+    stereo = StereoMatchesOdometry(settings)
+    stereo.set_camera_info(frames.left_info)
+    stereo.set_right_camera_info(frames.right_info)
+    lengths = GroundTruthScale(len(frames.truth))
+    for msg, pose in zip(frames.left, frames.truth, strict=True):
+        lengths.add((msg.header.stamp.sec, msg.header.stamp.nanosec), pose[:3, 3])
+    # The monocular VO on the rectified images: P, like the stereo VO.
+    mono = MatchesOdometry(settings, rectified=True, ground_truth=lengths)
+    mono.set_camera_info(frames.left_info)
+    stereo_records, mono_records, previous = [], [], None
+    for k, pair in enumerate(zip(frames.left, frames.right, strict=True)):
+        outcomes = pipeline.process_set(list(pair)).outcomes
+        bad = [str(outcome) for outcome in outcomes if isinstance(outcome, MalformedInput)]
+        if bad:
+            raise BagError(f"{frames.name}: frame {k} cannot be extracted: {'; '.join(bad)}")
+        left, right = (decode_features(outcome.message) for outcome in outcomes)
+        if previous is not None:  # frame k-1's stereo matches are in: the step k-1 -> k
+            sequential = matched(previous, left)
+            stereo_records.append(stereo.process(sequential))
+            mono_records.append(mono.process(sequential))
+        stereo.add_stereo(matched(left, right))
+        previous = left
+    name = f"CLIDD-{variant} subpixel"
+    return (score(frames.name, f"{name} stereo", stereo_records, frames.truth, metric=True),
+            score(frames.name, f"{name} mono", mono_records, frames.truth))
+
+
+def normalised_errors(motion: np.ndarray, truth: np.ndarray, covariance: np.ndarray
+                      ) -> tuple[float, float]:
+    """(translation, rotation) error of a step squared in its covariance's metric, per degree
+    of freedom: about 0.8 at the median when the covariance is exact, less when conservative."""
+    translation = motion[:3, 3] - truth[:3, 3]
+    rotation = rotation_vector(motion[:3, :3] @ truth[:3, :3].T)
+    return (float(translation @ np.linalg.solve(covariance[:3, :3], translation)) / 3,
+            float(rotation @ np.linalg.solve(covariance[3:, 3:], rotation)) / 3)
+
+
+def plot_trajectories(frames, rows: Sequence[Row], path: Path,
+                      title: str = "monocular VO, step lengths from ground truth") -> None:
+    """Top view (world x, y) of the ground truth (``frames.truth``) and each method's
+    trajectory."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,7 +355,7 @@ def plot_trajectories(frames: Frames, rows: Sequence[Row], path: Path) -> None:
                   label=f"{row.method} (rot {row.rotation_median:.2f}°, "
                         f"dir {row.direction_median:.1f}°)")
     axes.set(xlabel="world x (m)", ylabel="world y (m)", aspect="equal",
-             title=f"{frames.name}: monocular VO, step lengths from ground truth")
+             title=f"{frames.name}: {title}")
     axes.grid(True, alpha=0.3)
     axes.legend(fontsize=8)
     figure.tight_layout()
@@ -252,13 +400,18 @@ def _fmt(value: float, digits: int) -> str:
 
 
 def format_table(rows: Sequence[Row]) -> list[str]:
-    lines = [f"{'source':<16}{'method':<24}{'pairs':>6}{'fail':>5}{'inl':>7}{'ratio':>7}"
-             f"{'rot med':>9}{'rot p90':>9}{'dir med':>9}{'dir p90':>9}"]
+    """Errors in degrees; with metric rows also the step-length error (%, |.| median, p90)."""
+    scaled = any(r.metric for r in rows)
+    lines = [f"{'source':<16}{'method':<28}{'pairs':>6}{'fail':>5}{'inl':>7}{'ratio':>7}"
+             f"{'rot med':>9}{'rot p90':>9}{'dir med':>9}{'dir p90':>9}"
+             + (f"{'len% med':>10}{'len% p90':>10}" if scaled else "")]
     for r in rows:
-        lines.append(f"{r.source:<16}{r.method:<24}{r.pairs:>6}{r.failures:>5}"
+        lines.append(f"{r.source:<16}{r.method:<28}{r.pairs:>6}{r.failures:>5}"
                      f"{r.inliers:>7.0f}{r.inlier_ratio:>7.2f}"
                      f"{_fmt(r.rotation_median, 3):>9}{_fmt(r.rotation_p90, 3):>9}"
-                     f"{_fmt(r.direction_median, 2):>9}{_fmt(r.direction_p90, 2):>9}")
+                     f"{_fmt(r.direction_median, 2):>9}{_fmt(r.direction_p90, 2):>9}"
+                     + (f"{_fmt(r.scale_median, 2):>10}{_fmt(r.scale_p90, 2):>10}"
+                        if scaled else ""))
     return lines
 
 
@@ -274,9 +427,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="folder of image sequences, each with intrinsics.yaml (default "
                              "../shared/data/sequences; skipped when absent)")
     parser.add_argument("--no-sequences", action="store_true", help="bags only")
-    parser.add_argument("--methods", default=",".join(DEFAULT_METHODS),
+    parser.add_argument("--methods", default=None,
                         help="comma-separated rows: CLIDD variants and/or ORB, SIFT "
-                             f"(default {','.join(DEFAULT_METHODS)})")
+                             f"(default {','.join(DEFAULT_METHODS)}; with --stereo CLIDD "
+                             f"variants only, default {','.join(DEFAULT_STEREO_METHODS)})")
+    parser.add_argument("--stereo", action="store_true",
+                        help="stereo VO on rig bags (default "
+                             f"{DEFAULT_STEREO_BAG.relative_to(REPO)}): the nodes' extraction "
+                             "and matching, metric steps, step-length error; the monocular "
+                             "VO on the same matches beside it")
+    parser.add_argument("--left", default="cam0", help="--stereo: the left camera's name")
+    parser.add_argument("--right", default="cam1", help="--stereo: the right camera's name")
     parser.add_argument("--weights", default=None,
                         help="weights for every CLIDD row: a file or 'random' (default: shipped)")
     parser.add_argument("--max-keypoints", type=int, default=1024)
@@ -288,14 +449,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _names(args) -> list[str]:
+    listed = args.methods or ",".join(DEFAULT_STEREO_METHODS if args.stereo
+                                      else DEFAULT_METHODS)
+    return [name.strip() for name in listed.split(",") if name.strip()]
+
+
 def run(args) -> tuple[list[Row], list[str]]:
     """Evaluate every method on every source; returns (rows, notes)."""
     settings = VOSettings(threshold_px=args.threshold_px)
     reason = settings.problem()
     if reason:
         raise ValueError(reason)
-    names = [n.strip() for n in args.methods.split(",") if n.strip()]
-    methods, notes = build_methods(names, args.weights, args.max_keypoints)
+    if args.stereo:
+        return run_stereo(args, settings)
+    methods, notes = build_methods(_names(args), args.weights, args.max_keypoints)
     sources = [read_bag(bag, args.image_topic) for bag in (args.bag or [DEFAULT_BAG])]
     if not args.no_sequences:
         if args.sequences.is_dir():
@@ -316,9 +484,46 @@ def run(args) -> tuple[list[Row], list[str]]:
             plot = args.out / f"{source.name}_trajectory.png"
             plot_trajectories(source, source_rows, plot)
             notes.append(f"trajectory plot: {plot}")
-    (args.out / "results.json").write_text(json.dumps(
-        [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rows], indent=2))
+    _write_results(args.out, rows)
     return rows, notes
+
+
+def run_stereo(args, settings: VOSettings) -> tuple[list[Row], list[str]]:
+    """--stereo: each CLIDD variant over each stereo bag (evaluate_stereo)."""
+    variants, notes = [], []
+    for name in _names(args):
+        if name not in VARIANTS:
+            raise ValueError(f"--stereo evaluates the nodes' CLIDD pipeline: {name!r} is not "
+                             f"a CLIDD variant ({', '.join(VARIANTS)})")
+        if args.weights is None and not shipped_weights_available(name):
+            notes.append(f"CLIDD-{name}: no shipped weights in clidd_ros/weights "
+                         "(manifest.json); row skipped (pass --weights to use others)")
+            continue
+        variants.append(name)
+    sources = [read_stereo_bag(bag, args.left, args.right)
+               for bag in (args.bag or [DEFAULT_STEREO_BAG])]
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for source in sources:
+        if args.max_frames:
+            source.left, source.right, source.truth = (
+                source.left[:args.max_frames], source.right[:args.max_frames],
+                source.truth[:args.max_frames])
+        source_rows = [row for variant in variants for row in evaluate_stereo(
+            variant, source, settings, args.weights, args.max_keypoints)]
+        rows += source_rows
+        if source_rows:
+            plot = args.out / f"{source.name}_stereo_trajectory.png"
+            plot_trajectories(source, source_rows, plot,
+                              "stereo VO (metric), mono VO (true lengths)")
+            notes.append(f"trajectory plot: {plot}")
+    _write_results(args.out, rows)
+    return rows, notes
+
+
+def _write_results(out: Path, rows: Sequence[Row]) -> None:
+    (out / "results.json").write_text(json.dumps(
+        [{k: v for k, v in asdict(r).items() if k != "trajectory"} for r in rows], indent=2))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -328,9 +533,16 @@ def main(argv: list[str] | None = None) -> int:
     except (BagError, WeightsError, ValueError, OSError) as exc:
         print(f"clidd-eval vo: {exc}", file=sys.stderr)
         return 2
-    print(f"monocular VO front end: MNN matches, USAC_MAGSAC essential matrix "
-          f"({args.threshold_px} px), recoverPose, Sampson refinement; {args.max_keypoints} "
-          "keypoints; errors in degrees")
+    if args.stereo:
+        print(f"stereo VO: rig extraction ({args.max_keypoints} keypoints, sub-pixel), "
+              "dual-softmax matches (left sequential, left:right), PnP on the triangulated "
+              f"stereo points (USAC threshold {args.threshold_px} px); the monocular VO on the "
+              "same sequential matches beside it; errors in degrees, step length in % of the "
+              "true one")
+    else:
+        print(f"monocular VO front end: MNN matches, USAC_MAGSAC essential matrix "
+              f"({args.threshold_px} px), recoverPose, Sampson refinement; "
+              f"{args.max_keypoints} keypoints; errors in degrees")
     print("\n".join(format_table(rows)))
     for note in notes:
         print(f"note: {note}")
