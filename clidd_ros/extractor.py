@@ -6,11 +6,17 @@ multiples of 32 (and the longer side at most ``max_image_size``); keypoints are 
 
 Backends: ``torch`` (the reference), ``triton`` (fused description kernel, CUDA) and the CPU
 engines ``onnxruntime`` and ``openvino`` (:mod:`clidd_ros.engines`), which run the same
-network exported to ONNX, fixed-size graphs per network size, cached on disk. With an
-engine, keypoint selection (NMS, top-k, sub-pixel) is still the torch code on the engine's
-logits, and the dense part is one graph: ``timings_ms["backbone"]`` then holds backbone and
-detection head together and ``timings_ms["detect"]`` is 0; a gray image goes into the
-engine's gray graph as one channel.
+network exported to ONNX, fixed-size graphs per network size, cached on disk. An engine's
+dense graph converts a uint8 frame that is already at the network size (multiples of 32, no
+``max_image_size`` cap below it) and, with ONNX Runtime, also selects the keypoints by the
+torch rules (NMS, border, top-k; the threshold and the sub-pixel refinement stay torch code):
+each was faster there (docs/bench/engine_graph.md). The stages of ``timings_ms`` then merge:
+``backbone`` is the whole graph (that conversion, backbone, detection head and, with ONNX
+Runtime, NMS + top-k), ``detect`` is 0, ``preprocess`` only checks such a frame (other images:
+conversion and resize, as with torch), and ``postprocess`` is NMS + border + threshold + top-k
+with OpenVINO as with torch, but only the threshold and the pixel coordinates with ONNX Runtime
+(both: the sub-pixel refinement when asked). A gray image goes into the engine's gray graph as
+one channel.
 """
 from __future__ import annotations
 
@@ -25,7 +31,7 @@ import torch.nn.functional as F
 from .engines import ENGINES
 from .kernels import resolve_backend
 from .model import build_model, fuse_bn, get_config
-from .model.postprocess import select_keypoints
+from .model.postprocess import keypoints_from_top_k, select_keypoints
 from .model.weights import (
     WeightsError,
     load_into,
@@ -68,6 +74,22 @@ def resolve_device(device: str | torch.device) -> torch.device:
 def image_to_tensor(image: np.ndarray, gray_channels: int = 3) -> torch.Tensor:
     """Validate an HxW (uint8/uint16/float32) or HxWx3 uint8 RGB image -> (1, 3, H, W) in [0, 1]
     (a gray image in all three channels; ``gray_channels=1``: (1, 1, H, W) for a gray one)."""
+    scale = check_image(image)
+    # One pass that reads the channels planar and writes a new float32 array (the input may be
+    # a read-only view of a message buffer): the same values as converting, dividing and
+    # transposing one after the other, 0.6 instead of 1.3 ms for 640x480 RGB (1 thread).
+    planar = image[None, None] if image.ndim == 2 else image.transpose(2, 0, 1)[None]
+    tensor = torch.from_numpy(np.divide(planar, np.float32(scale), dtype=np.float32))
+    if scale == 1.0:
+        tensor = torch.nan_to_num_(tensor).clamp_(0.0, 1.0)
+    if image.ndim == 2 and gray_channels != 1:
+        tensor = tensor.expand(1, gray_channels, *image.shape).contiguous()
+    return tensor
+
+
+def check_image(image: np.ndarray) -> float:
+    """Raise ValueError unless ``image`` is one the Extractor takes; returns the value that
+    maps it to [0, 1] (255 for uint8, 65535 for uint16, 1 for float32)."""
     if not isinstance(image, np.ndarray):
         raise ValueError(f"image must be a numpy array, got {type(image).__name__}")
     if image.ndim == 2:
@@ -84,15 +106,7 @@ def image_to_tensor(image: np.ndarray, gray_channels: int = 3) -> torch.Tensor:
     height, width = image.shape[:2]
     if height < MIN_SIDE or width < MIN_SIDE:
         raise ValueError(f"image is {width}x{height} px; both sides must be at least {MIN_SIDE}")
-    # A float32 copy: the input may be a read-only view of a message buffer.
-    tensor = torch.from_numpy(np.array(image, dtype=np.float32))
-    if scale != 1.0:
-        tensor /= scale
-    else:
-        tensor = torch.nan_to_num_(tensor).clamp_(0.0, 1.0)
-    tensor = tensor[None, None].expand(1, gray_channels, height, width) if image.ndim == 2 else \
-        tensor.permute(2, 0, 1)[None]
-    return tensor.contiguous()
+    return scale
 
 
 def network_size(height: int, width: int, max_image_size: int | None) -> tuple[int, int]:
@@ -199,9 +213,8 @@ class Extractor:
         if height % 32 or width % 32 or height < MIN_SIDE or width < MIN_SIDE:
             raise ValueError(f"H and W must be multiples of 32 (>= 32), got {height}x{width}")
         images = images.to(self.device, torch.float32)
-        logits, levels = self._dense(images)
-        selected = select_keypoints(logits, self.max_keypoints, self.nms_radius,
-                                    self.score_threshold, subpixel=self.subpixel)
+        logits, levels, top = self._dense(images)
+        selected = self._select(logits, top)
         counts = [len(k) for k, _ in selected]
         n_max = max(counts) if counts else 0
         padded = images.new_zeros(len(selected), n_max, 2)
@@ -225,19 +238,24 @@ class Extractor:
     @torch.inference_mode()
     def _extract(self, image: np.ndarray, start: float) -> Features:
         timings = {}
-        # An engine has a graph for gray images (dense_gray): no three-channel copy for it.
-        tensor = image_to_tensor(image, gray_channels=3 if self._engine is None else 1)
-        height, width = tensor.shape[-2:]
+        check_image(image)
+        height, width = image.shape[:2]
         net_h, net_w = network_size(height, width, self.max_image_size)
-        tensor = tensor.to(self.device)
-        if (net_h, net_w) != (height, width):
-            tensor = F.interpolate(tensor, size=(net_h, net_w), mode="bilinear",
-                                   align_corners=False, antialias=True)
+        if (self._engine is not None and image.dtype == np.uint8
+                and (net_h, net_w) == (height, width)):
+            network_input = image  # the engine's dense_rgb8 / dense_gray8 graph converts it
+        else:
+            # An engine has a graph for gray images (dense_gray): no three-channel copy for it.
+            network_input = image_to_tensor(image, gray_channels=3 if self._engine is None
+                                            else 1).to(self.device)
+            if (net_h, net_w) != (height, width):
+                network_input = F.interpolate(network_input, size=(net_h, net_w),
+                                              mode="bilinear", align_corners=False,
+                                              antialias=True)
         timings["preprocess"] = _lap(start, self.device)
-        logits, levels = self._dense(tensor, timings)
+        logits, levels, top = self._dense(network_input, timings)
         t = time.perf_counter()
-        (keypoints, scores), = select_keypoints(logits, self.max_keypoints, self.nms_radius,
-                                                self.score_threshold, subpixel=self.subpixel)
+        (keypoints, scores), = self._select(logits, top)
         timings["postprocess"] = _lap(t, self.device)
         t = time.perf_counter()
         descriptors = self._describe(levels, keypoints[None], (net_h, net_w))[0]
@@ -253,16 +271,19 @@ class Extractor:
             timings_ms=timings,
         )
 
-    def _dense(self, images: torch.Tensor, timings: dict[str, float] | None = None
-               ) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """Logits and the three levels; with ``timings``, the backbone and detect stages."""
+    def _dense(self, images: torch.Tensor | np.ndarray,
+               timings: dict[str, float] | None = None
+               ) -> tuple[torch.Tensor, list[torch.Tensor], tuple | None]:
+        """Logits, the three levels and an engine graph's keypoint selection (top scores and
+        indices; None without); with ``timings``, the backbone and detect stages. A numpy
+        image: uint8 RGB or gray at the network size, for an engine."""
         start = time.perf_counter()
         if self._engine is not None:
-            logits, levels = self._engine.dense(images)
+            dense = self._engine.dense(images, self.max_keypoints, self.nms_radius)
             if timings is not None:
                 timings["backbone"] = _lap(start, self.device)
                 timings["detect"] = 0.0  # inside the engine's dense graph
-            return logits, levels
+            return dense
         levels = self.model.backbone(images)
         if timings is not None:
             timings["backbone"] = _lap(start, self.device)
@@ -270,12 +291,22 @@ class Extractor:
         logits = self.model.detect(levels)
         if timings is not None:
             timings["detect"] = _lap(start, self.device)
-        return logits, levels
+        return logits, levels, None
+
+    def _select(self, logits: torch.Tensor, top: tuple | None
+                ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per image (keypoints, scores): by select_keypoints, or finished from the graph's."""
+        if top is None:
+            return select_keypoints(logits, self.max_keypoints, self.nms_radius,
+                                    self.score_threshold, subpixel=self.subpixel)
+        return keypoints_from_top_k(logits, *top, self.nms_radius, self.score_threshold,
+                                    self.subpixel)
 
     def _describe(self, levels: list[torch.Tensor], keypoints: torch.Tensor,
                   net_size: tuple[int, int]) -> torch.Tensor:
         if self._engine is not None:
-            return self._engine.describe(levels, keypoints, net_size)
+            return self._engine.describe(levels, keypoints, net_size, self.max_keypoints,
+                                         self.nms_radius)
         return self.model.describe(levels, keypoints, net_size, backend=self.backend)
 
 
@@ -285,5 +316,5 @@ def _lap(start: float, device: torch.device) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-__all__ = ["Extractor", "Features", "WeightsError", "image_to_tensor", "network_size",
-           "resolve_device"]
+__all__ = ["Extractor", "Features", "WeightsError", "check_image", "image_to_tensor",
+           "network_size", "resolve_device"]

@@ -1,6 +1,7 @@
 """CPU engine backends (ONNX Runtime, OpenVINO) behind Extractor: equal to torch, cached."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -14,7 +15,8 @@ import clidd_ros.engines as engines
 import clidd_ros.engines.cache as cache_module
 from clidd_ros.engines import EngineUnavailable, installed_engines
 from clidd_ros.engines.cache import CACHE_ENV, cache_dir
-from clidd_ros.engines.export import parameters_sha256
+from clidd_ros.engines.export import Selection, parameters_sha256
+from clidd_ros.engines.runners import RUNNERS
 from clidd_ros.extractor import Extractor, image_to_tensor
 from clidd_ros.kernels import BACKENDS, resolve_backend
 from clidd_ros.model.config import VARIANTS
@@ -152,10 +154,76 @@ def test_batch_and_empty_results(engine):
         torch.testing.assert_close(descriptors, single[2], rtol=0, atol=TOL)
     assert batch[0][2].shape == (len(batch[0][0]), 64)
     # ONNX Runtime's description graph was slower than the torch head: it uses the latter.
-    assert extractor._engine._runner(SIZE).describes == (engine == "openvino")
+    assert RUNNERS[engine].describes == (engine == "openvino")
     none = Extractor("N64", weights="random", backend=engine, score_threshold=1e9)(
         procedural_texture(*SIZE, seed=4))
     assert len(none) == 0 and none.descriptors.shape == (0, 64)
+
+
+@needs_engines
+@pytest.mark.parametrize("engine", INSTALLED)
+def test_the_selection_in_the_graph_follows_the_extractor(engine):
+    """An engine whose dense graphs select the keypoints (ONNX Runtime) selects them for the
+    extractor's max_keypoints and NMS radius, also when changed after construction; with a
+    threshold; OpenVINO leaves the selection to torch."""
+    image = procedural_texture(*SIZE, seed=12)
+    torch.manual_seed(12)
+    reference = Extractor("T64", weights="random", device="cpu", backend="torch")
+    torch.manual_seed(12)
+    extractor = Extractor("T64", weights="random", backend=engine)
+    in_graph = RUNNERS[engine].selects_keypoints
+    assert in_graph == (engine == "onnxruntime")
+    logits = torch_logits(reference, image)
+    top_percent = float(np.quantile(logits, 0.99))  # fewer pass than the 300 asked for
+    for radius, count, threshold in ((1, 100, None), (3, 700, None), (0, 300, top_percent)):
+        for extractor_ in (reference, extractor):
+            extractor_.nms_radius, extractor_.max_keypoints = radius, count
+            extractor_.score_threshold = threshold
+        selection = extractor._engine.selection(SIZE, count, radius)
+        assert selection == (Selection(count, radius) if in_graph else None)
+        *_, top = extractor._dense(image_to_tensor(image))
+        assert (top is None) == (not in_graph)
+        assert_same_features(reference(image), extractor(image), logits)
+
+
+@needs_engines
+@pytest.mark.parametrize("engine", INSTALLED)
+def test_uint8_frames_at_the_network_size_go_into_the_uint8_graphs(engine):
+    """A uint8 frame at the network size is converted inside the graph (dense_rgb8 /
+    dense_gray8); other images are converted (and resized) first, into dense / dense_gray."""
+    extractor = Extractor("N64", weights="random", backend=engine)
+    rgb = procedural_texture(*SIZE, seed=3)
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    for image, part in ((rgb, "dense_rgb8"), (gray, "dense_gray8"),
+                        (gray.astype(np.uint16) * 257, "dense_gray"),
+                        (cv2.resize(rgb, (SIZE[1] + 10, SIZE[0] + 5)), "dense")):
+        extractor(image)
+        runner = extractor._engine._runner(SIZE, extractor._engine.selection(SIZE, 1024, 2))
+        assert set(runner._graphs) - {"describe"} == {part}
+        runner._graphs.clear()  # reopened on the next use
+
+
+def test_one_pass_conversion_equals_converting_step_by_step():
+    """image_to_tensor's one pass gives the values of a float32 copy, a division and a
+    transposed copy (the conversion before), bit for bit, for every accepted image type."""
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (40, 48, 3), dtype=np.uint8)
+    rgb.flags.writeable = False  # a read-only message buffer
+    want = torch.from_numpy(np.array(rgb, dtype=np.float32)) / 255.0
+    assert torch.equal(image_to_tensor(rgb), want.permute(2, 0, 1)[None])
+    wild = rng.normal(0.5, 1.0, (40, 48)).astype(np.float32)
+    wild[3, 4] = np.nan
+    for gray, scale in ((rgb[..., 0].copy(), 255.0), (rgb[..., 1].astype(np.uint16) * 257,
+                                                       65535.0), (wild, 1.0)):
+        want = torch.from_numpy(np.array(gray, dtype=np.float32)) / scale
+        if scale == 1.0:
+            want = torch.nan_to_num(want).clamp(0.0, 1.0)
+        for channels in (1, 3):
+            got = image_to_tensor(gray, gray_channels=channels)
+            assert got.is_contiguous() and got.dtype == torch.float32
+            assert torch.equal(got, want.expand(1, channels, *gray.shape)), (gray.dtype, channels)
+    with pytest.raises(ValueError, match="RGB image must be uint8"):
+        image_to_tensor(rgb.astype(np.float32))
 
 
 @needs_engines
@@ -167,9 +235,15 @@ def test_graphs_are_cached_per_weights_and_size(engine_cache):
     assert first._engine.exported == [SIZE]
     folders = {p.name for p in engine_cache.iterdir() if not p.name.startswith(".")}
     assert any(name.startswith(f"S64_{SIZE[0]}x{SIZE[1]}_") for name in folders)
-    restarted = Extractor("S64", backend=INSTALLED[-1])  # a restart: nothing exported again
+    restarted = Extractor("S64", backend=engine)  # a restart: nothing exported again
     restarted(image)
     assert restarted._engine.exported == []
+    for other in INSTALLED[1:]:  # the same graphs, unless only one engine's select keypoints
+        other_engine = Extractor("S64", backend=other)
+        other_engine(image)
+        differs = (other_engine._engine.selection(SIZE, 1024, 2)
+                   != first._engine.selection(SIZE, 1024, 2))
+        assert other_engine._engine.exported == ([SIZE] if differs else [])
     restarted(procedural_texture(96, 128, seed=6))  # a new network size: a new pair
     assert restarted._engine.exported == [(96, 128)]
     other_weights = Extractor("S64", weights="random", backend=engine)
@@ -182,6 +256,14 @@ def test_graphs_are_cached_per_weights_and_size(engine_cache):
     again = Extractor("S64", backend=engine)
     again(procedural_texture(96, 128, seed=6))
     assert again._engine.exported == [(96, 128)]
+    # A sidecar that does not say what the dense graphs include (format 1) is not used.
+    sidecar_path = next(folder.glob("*.json"))
+    sidecar = json.loads(sidecar_path.read_text())
+    del sidecar["dense_graph_includes"]
+    sidecar_path.write_text(json.dumps(sidecar))
+    again = Extractor("S64", backend=engine)
+    again(procedural_texture(96, 128, seed=6))
+    assert again._engine.exported == [(96, 128)]
     assert not [p for p in engine_cache.iterdir() if p.name.startswith(".")]  # no staging left
 
 
@@ -190,16 +272,18 @@ def test_concurrent_export_keeps_the_first_one(tmp_path, monkeypatch):
     model = Extractor("A48", weights="random", device="cpu", backend="torch").model
     real_export = cache_module.export_onnx
     winner = {}
+    selection = Selection(100, 2)
 
     def export_while_another_process_wins(model, net_size, folder, prefix, **kwargs):
         if not winner:  # the other process: exports into the final folder meanwhile
             winner["started"] = True
-            winner["paths"], _ = cache_module.cached_graphs(model, net_size, root=tmp_path)
+            winner["paths"], _ = cache_module.cached_graphs(model, net_size, selection,
+                                                            root=tmp_path)
             winner["mtime"] = winner["paths"]["dense"].stat().st_mtime_ns
         return real_export(model, net_size, folder, prefix, **kwargs)
 
     monkeypatch.setattr(cache_module, "export_onnx", export_while_another_process_wins)
-    paths, exported = cache_module.cached_graphs(model, (64, 64), root=tmp_path)
+    paths, exported = cache_module.cached_graphs(model, (64, 64), selection, root=tmp_path)
     assert exported and paths == winner["paths"]
     assert paths["dense"].stat().st_mtime_ns == winner["mtime"]
     assert [p.name for p in tmp_path.iterdir()] == [paths["dense"].parent.name]

@@ -1,11 +1,13 @@
 """CPU inference engines behind ``Extractor(backend=...)``: ONNX Runtime and OpenVINO.
 
 The torch network stays the reference (and the training path); an engine backend runs the
-same deployment-form network, exported to ONNX by :mod:`clidd_ros.engines.export`, as two
-graphs: the dense part (image -> detection logits and the three feature levels) and the
-description head (levels + keypoints -> unit-norm descriptors). NMS, top-k and the optional
-sub-pixel refinement stay in torch on the engine's logits, so keypoints follow the torch
-rules exactly. Graphs are exported once per (variant, weights, network size) into the user's
+same deployment-form network, exported to ONNX by :mod:`clidd_ros.engines.export`: the dense
+part (image -> detection logits and the three feature levels; a uint8 frame converted inside;
+with ONNX Runtime also the keypoint selection, NMS + border + top-k) and the description head
+(levels + keypoints -> unit-norm descriptors). What the graph does not select, and the
+threshold and the optional sub-pixel refinement, stays torch code on the engine's logits, and
+the graph's selection follows the same rules, so keypoints follow the torch rules exactly.
+Graphs are exported once per (variant, weights, network size, selection) into the user's
 cache folder (:mod:`clidd_ros.engines.cache`).
 
 This module only names the engines and says whether they are installed: it imports neither

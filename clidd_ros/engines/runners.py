@@ -2,14 +2,20 @@
 
 Both run on the CPU in float32 (OpenVINO's precision hint is set to f32: on CPUs with bf16
 support its default would round the network to bf16) with ``threads`` intra-op threads and
-one stream / sequential execution, i.e. latency mode for one frame at a time. The RGB and the
-gray dense graph are each opened on first use.
+one stream / sequential execution, i.e. latency mode for one frame at a time. Each dense graph
+(RGB, gray, uint8 RGB, uint8 gray) is opened on first use.
 
 ``describes``: whether the engine also runs the description graph. ONNX Runtime's was slower
 than the torch head on the same levels for every variant in `clidd-bench extract` here (480x640,
 1024 keypoints, 1 thread, loaded 2-core CPU: A48 1.5 vs 1.0 ms, S64 12.1 vs 5.1, M64 11.7 vs
 7.3, L64 16.8 vs 11.0, G128 77.7 vs 77.3), so with it the head stays torch; OpenVINO's was
 faster for the large variants (G128 56.1 vs 77.3 ms, U128 73.9 vs 101.7) and is kept.
+
+``selects_keypoints``: whether the engine's dense graphs also select the keypoints (NMS,
+border, top-k: export.Selection). Faster in ONNX Runtime than torch's selection on its logits,
+slower in OpenVINO (docs/bench/engine_graph.md: A48 and M64 at 640x480, 1024 keypoints,
+1 thread, three runs: 0.8-2.2 ms per frame saved in ONNX Runtime, 0.1-1.1 ms lost in
+OpenVINO), so OpenVINO's graphs end at the logits.
 """
 from __future__ import annotations
 
@@ -24,6 +30,7 @@ class _Runner:
     """Opens a graph with ``_open(path)`` (-> a callable feeds -> outputs) when first used."""
 
     describes = True
+    selects_keypoints = False
 
     def __init__(self, paths: dict[str, Path], threads: int):
         self._paths = paths
@@ -37,8 +44,13 @@ class _Runner:
         return graph
 
     def dense(self, image: np.ndarray) -> list[np.ndarray]:
-        """(B, 3 or 1, H, W) float32 -> [logits, level1, level2, level3]."""
-        part = "dense_gray" if image.shape[1] == 1 else "dense"
+        """(1, 3 or 1, H, W) float32, (1, H, W, 3) uint8 RGB or (1, H, W) uint8 gray ->
+        [logits, level1, level2, level3] (+ [top_scores, top_indices] if the graphs were
+        exported with a selection)."""
+        if image.dtype == np.uint8:
+            part = "dense_rgb8" if image.ndim == 4 else "dense_gray8"
+        else:
+            part = "dense_gray" if image.shape[1] == 1 else "dense"
         return self._graph(part)({DENSE_INPUTS[0]: image})
 
     def describe(self, levels: list[np.ndarray], keypoints: np.ndarray) -> np.ndarray:
@@ -48,6 +60,7 @@ class _Runner:
 class OnnxRuntimeRunner(_Runner):
     engine = "onnxruntime"
     describes = False
+    selects_keypoints = True
 
     def _open(self, path: Path):
         import onnxruntime as ort

@@ -1,4 +1,7 @@
-"""Dense logit map -> sparse keypoints: NMS, border, threshold, top-k, optional sub-pixel."""
+"""Dense logit map -> sparse keypoints: NMS, border, threshold, top-k, optional sub-pixel.
+
+An engine backend does NMS, border and top-k in its dense graph (clidd_ros.engines.export);
+:func:`keypoints_from_top_k` finishes its result by the same rules."""
 from __future__ import annotations
 
 import torch
@@ -70,9 +73,40 @@ def select_keypoints(
         candidates = keep[b].flatten().nonzero().squeeze(1)
         candidate_scores = logits[b].flatten()[candidates]
         scores, order = candidate_scores.topk(min(max_keypoints, len(candidates)))
-        index = candidates[order]
-        keypoints = torch.stack([index % width, index // width], dim=1).to(logits.dtype)
-        if subpixel and len(keypoints):
-            keypoints = soft_argmax_refine(logits[b, 0], keypoints, nms_radius)
-        results.append((keypoints, scores))
+        results.append((_keypoints_at(candidates[order], logits[b, 0], nms_radius, subpixel),
+                        scores))
     return results
+
+
+def keypoints_from_top_k(
+    logits: torch.Tensor,
+    top_scores: torch.Tensor,
+    top_indices: torch.Tensor,
+    nms_radius: int = 2,
+    score_threshold: float | None = None,
+    subpixel: bool = False,
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """:func:`select_keypoints`'s result from a top-k done elsewhere by the same rules (NMS,
+    border, the max_keypoints highest logits: an engine's dense graph): (B, K) scores, best
+    first, -inf past the pixels that survived, and their flat indices y * W + x into the
+    (B, 1, H, W) ``logits``; the threshold and the sub-pixel refinement are applied here."""
+    if top_scores.shape != top_indices.shape or top_scores.shape[0] != logits.shape[0]:
+        raise ValueError(f"top-k scores {tuple(top_scores.shape)} and indices "
+                         f"{tuple(top_indices.shape)} do not fit logits {tuple(logits.shape)}")
+    floor = float("-inf") if score_threshold is None else score_threshold
+    results = []
+    for b, (scores, indices) in enumerate(zip(top_scores, top_indices, strict=True)):
+        kept = scores > floor
+        results.append((_keypoints_at(indices[kept], logits[b, 0], nms_radius, subpixel),
+                        scores[kept]))
+    return results
+
+
+def _keypoints_at(index: torch.Tensor, logits: torch.Tensor, nms_radius: int,
+                  subpixel: bool) -> torch.Tensor:
+    """(N, 2) x, y of flat pixel indices into the (H, W) ``logits``, refined when asked."""
+    width = logits.shape[-1]
+    keypoints = torch.stack([index % width, index // width], dim=1).to(logits.dtype)
+    if subpixel and len(keypoints):
+        keypoints = soft_argmax_refine(logits, keypoints, nms_radius)
+    return keypoints

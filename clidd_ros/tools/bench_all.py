@@ -67,7 +67,8 @@ def render(doc: Path, out: Path, command: str, machine: list[str], seconds: floa
         "",
         "Latency of the whole call (numpy image in, keypoints and descriptors out) after one "
         "warm-up; FPS = 1000 / mean latency; stage columns are medians (ms) of the "
-        "extractor's own split (post = NMS + top-k). CLIDD speed rows use "
+        "extractor's own split (post = NMS + top-k; engine rows merge stages, see the "
+        "README's Deployment section). CLIDD speed rows use "
         f"{' / '.join(weights)} weights (speed does not depend on their values). "
         "The paper's FPS is a Jetson Orin NX with TensorRT, for scale only.",
         "",

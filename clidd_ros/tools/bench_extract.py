@@ -11,7 +11,9 @@ row prints the keypoints found. Each row: one untimed warm-up, then up to ``--re
 (at least 3, stopping early when a row has used ``--row-seconds``); latency of the whole call
 image -> numpy keypoints + descriptors, FPS = 1000 / mean latency, p50 / p99 (with n calls p99 is
 close to the maximum unless n >= 100), and for CLIDD the median of each stage of
-``Features.timings_ms`` (preprocess, backbone, detect, postprocess = NMS + top-k, describe).
+``Features.timings_ms`` (preprocess, backbone, detect, postprocess = NMS + top-k, describe;
+an engine backend merges stages: backbone = its whole dense graph, detect = 0, and with
+onnxruntime postprocess is only the threshold, NMS + top-k being inside the graph).
 
 Baselines in the same run and budget: ORB and SIFT (OpenCV ``nfeatures``, CPU only) and
 ALIKED-T16/N16/N32 (kornia with the teacher weights in ../shared/weights/teacher; skipped

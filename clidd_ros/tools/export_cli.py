@@ -1,8 +1,12 @@
 """`clidd-export onnx`: the deployment-form network as ONNX files for any runtime.
 
-Writes ``PREFIX.dense.onnx`` (image -> logits + three feature levels), ``PREFIX.describe.onnx``
-(levels + keypoints -> unit-norm descriptors) and ``PREFIX.json`` (what the inputs and outputs
-mean, the weights' sha256) into ``--out``; see :mod:`clidd_ros.engines.export` for the format.
+Writes ``PREFIX.dense.onnx`` (float RGB image -> logits + three feature levels + the top
+``--keypoints`` after NMS of ``--nms-radius`` and the border), ``PREFIX.dense_gray.onnx`` (the
+same for a gray image), ``PREFIX.dense_rgb8.onnx`` and ``PREFIX.dense_gray8.onnx`` (the same
+for uint8 RGB and gray images),
+``PREFIX.describe.onnx`` (levels + keypoints -> unit-norm descriptors) and ``PREFIX.json``
+(what the inputs and outputs mean, what the dense graphs already do, the weights' sha256) into
+``--out``; see :mod:`clidd_ros.engines.export` for the format.
 Both graphs are checked with ``onnx.checker`` (``--no-check`` skips it, e.g. without onnx).
 The network size is fixed at export (multiples of 32): export once per camera resolution, as
 ``Extractor`` does (it runs at the input size rounded down to multiples of 32, or at
@@ -29,6 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
     onnx.add_argument("--width", type=int, default=640,
                       help="network input width, a multiple of 32 (default 640)")
     onnx.add_argument("--opset", type=int, default=None, help="ONNX opset (>= 16; default 17)")
+    onnx.add_argument("--keypoints", type=int, default=1024,
+                      help="keypoints the dense graphs select (NMS, border, top-k) as their "
+                           "top_scores / top_indices outputs (default 1024); 0: no selection "
+                           "in the graphs, select from 'logits' yourself (faster with OpenVINO: "
+                           "docs/bench/engine_graph.md)")
+    onnx.add_argument("--nms-radius", type=int, default=2,
+                      help="NMS radius of that selection (default 2, the Extractor's; 0: none)")
     onnx.add_argument("--prefix", default=None,
                       help="file name prefix (default clidd_VARIANT_HxW)")
     onnx.add_argument("--out", required=True, help="output folder (created when missing)")
@@ -38,24 +49,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run_onnx(args: argparse.Namespace) -> int:
-    from ..engines.export import OPSET, check_net_size, check_onnx, export_onnx, graph_paths
+    from ..engines.export import (
+        DENSE_GRAPHS,
+        OPSET,
+        Selection,
+        check_net_size,
+        check_onnx,
+        export_onnx,
+        graph_paths,
+    )
     from ..extractor import Extractor
 
     net_size = check_net_size((args.height, args.width))
+    if args.keypoints < 0 or args.nms_radius < 0:
+        raise ValueError(f"--keypoints and --nms-radius must be >= 0, got {args.keypoints} and "
+                         f"{args.nms_radius}")
     extractor = Extractor(args.variant, weights=args.weights, device="cpu", backend="torch")
     prefix = args.prefix or f"clidd_{extractor.variant}_{net_size[0]}x{net_size[1]}"
     out = Path(args.out)
     sidecar = export_onnx(extractor.model, net_size, out, prefix,
                           weights=extractor.weights_source,
                           weights_sha256=extractor.weights_sha256(),
-                          opset=args.opset or OPSET)
+                          opset=args.opset or OPSET,
+                          selection=Selection(args.keypoints, args.nms_radius)
+                          if args.keypoints else None)
     paths = graph_paths(out, prefix)
     if args.check:
         check_onnx(paths)
     checked = "checked with onnx.checker" if args.check else "not checked"
+    inside = (f"top {args.keypoints} keypoints after NMS r={args.nms_radius} inside"
+              if args.keypoints else "no keypoint selection inside")
     print(f"clidd-export: {extractor.variant} ({extractor.weights_source} weights) at "
-          f"{net_size[1]}x{net_size[0]}, opset {sidecar['opset']}, {checked}:")
-    for part in ("dense", "describe", "sidecar"):
+          f"{net_size[1]}x{net_size[0]}, opset {sidecar['opset']}, {inside}, {checked}:")
+    for part in (*DENSE_GRAPHS, "describe", "sidecar"):
         print(f"  {paths[part]}")
     return 0
 
