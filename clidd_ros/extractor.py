@@ -235,6 +235,18 @@ class Extractor:
         features.timings_ms["total"] = _lap(start, self.device)
         return features
 
+    def network_tensor(self, image: np.ndarray, gray_channels: int = 3) -> torch.Tensor:
+        """``image`` as the network's (1, C, h, w) float input on this extractor's device:
+        [0, 1] scaling, then the antialiased resize to the network size (ValueError for an
+        image it refuses)."""
+        tensor = image_to_tensor(image, gray_channels=gray_channels).to(self.device)
+        height, width = tensor.shape[-2:]
+        net_h, net_w = network_size(height, width, self.max_image_size)
+        if (net_h, net_w) != (height, width):
+            tensor = F.interpolate(tensor, size=(net_h, net_w), mode="bilinear",
+                                   align_corners=False, antialias=True)
+        return tensor
+
     @torch.inference_mode()
     def _extract(self, image: np.ndarray, start: float) -> Features:
         timings = {}
@@ -246,12 +258,7 @@ class Extractor:
             network_input = image  # the engine's dense_rgb8 / dense_gray8 graph converts it
         else:
             # An engine has a graph for gray images (dense_gray): no three-channel copy for it.
-            network_input = image_to_tensor(image, gray_channels=3 if self._engine is None
-                                            else 1).to(self.device)
-            if (net_h, net_w) != (height, width):
-                network_input = F.interpolate(network_input, size=(net_h, net_w),
-                                              mode="bilinear", align_corners=False,
-                                              antialias=True)
+            network_input = self.network_tensor(image, 3 if self._engine is None else 1)
         timings["preprocess"] = _lap(start, self.device)
         logits, levels, top = self._dense(network_input, timings)
         t = time.perf_counter()

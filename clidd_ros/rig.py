@@ -26,9 +26,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from .extractor import Extractor, Features, _lap, image_to_tensor, network_size
+from .extractor import Extractor, Features, _lap
 
 DEFAULT_CAMERAS = ("",)  # one camera on the node's own `image` / `features` topics
 # One ROS name token: the camera's topics are `<name>/image`, `<name>/features`, and a pair's
@@ -208,13 +207,8 @@ def batch_input(extractor: Extractor, image: np.ndarray) -> BatchInput:
     """What the single-image path feeds the network (``Extractor.__call__``: validation, [0, 1]
     scaling, the same antialiased resize to the network size); ValueError for an image the
     extractor refuses (dtype, layout, too small)."""
-    tensor = image_to_tensor(image, gray_channels=3)
-    height, width = tensor.shape[-2:]
-    net_h, net_w = network_size(height, width, extractor.max_image_size)
-    tensor = tensor.to(extractor.device)
-    if (net_h, net_w) != (height, width):
-        tensor = F.interpolate(tensor, size=(net_h, net_w), mode="bilinear",
-                               align_corners=False, antialias=True)
+    tensor = extractor.network_tensor(image)
+    height, width = image.shape[:2]
     return BatchInput(tensor, (int(height), int(width)))
 
 
