@@ -21,8 +21,10 @@ one channel.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -40,6 +42,9 @@ from .model.weights import (
     sha256_of,
     shipped_state_dict,
 )
+
+if TYPE_CHECKING:
+    from .engines.auto import BackendDecision
 
 MIN_SIDE = 32
 
@@ -127,9 +132,12 @@ class Extractor:
 
     ``weights``: None = the shipped weights of ``variant``; a path = our own or an official
     release file (plain state dict, loaded with weights_only=True); "random" = random init.
-    ``backend``: auto (triton on CUDA when installed, else torch), torch, triton, onnxruntime
-    or openvino (CPU engines: ``device`` auto then means the CPU; a missing engine package is
-    an EngineUnavailable error naming ``pip install .[engines]``).
+    ``backend``: auto, torch, triton, onnxruntime or openvino (CPU engines: ``device`` auto
+    then means the CPU; a missing engine package is an EngineUnavailable error naming
+    ``pip install .[engines]``). auto is triton on CUDA when installed; on the CPU it is the
+    fastest of torch and the installed engines, timed on the first frame of each network size
+    (:mod:`clidd_ros.engines.auto`; ``backend`` says torch until then, ``backend_decisions``
+    holds each choice and its table).
     """
 
     def __init__(
@@ -157,6 +165,10 @@ class Extractor:
         self.device = resolve_device("cpu" if backend in ENGINES and device == "auto"
                                      else device)
         self.backend = resolve_backend(backend, self.device)
+        # backend auto on the CPU: torch until the first frame of each network size picks
+        # the fastest of torch and the installed engines (engines/auto.py).
+        self._auto_cpu = backend == "auto" and self.device.type == "cpu"
+        self.backend_decisions: dict[tuple[int, int], BackendDecision] = {}
         self.max_keypoints = int(max_keypoints)
         self.nms_radius = int(nms_radius)
         self.score_threshold = score_threshold
@@ -164,7 +176,8 @@ class Extractor:
         self.subpixel = subpixel
         self._fuse = fuse
         self.weights_source = "random" if weights == "random" else str(weights or "shipped")
-        self._engine = None  # an engines.network.EngineNetwork for the engine backends
+        self._engine = None  # the EngineNetwork of the current backend (None for torch/triton)
+        self._engines: dict[str, object] = {}  # engines.network.EngineNetwork per engine
         network = build_model(self.config)
         if weights is None:
             load_into(network, shipped_state_dict(self.variant), f"shipped {self.variant} weights")
@@ -175,10 +188,52 @@ class Extractor:
     def _set_network(self, network: torch.nn.Module) -> None:
         network = network.eval()
         self.model = (fuse_bn(network) if self._fuse else network).to(self.device)
-        if self.backend in ENGINES:
+        self._engines.clear()
+        if self._auto_cpu:  # new weights: the choices are made again
+            self.backend_decisions.clear()
+            self._use("torch")
+        else:
+            self._use(self.backend)
+
+    def _use(self, backend: str) -> None:
+        """Make ``backend`` the current one (an engine's network built on first use)."""
+        if backend in ENGINES and backend not in self._engines:
             from .engines.network import EngineNetwork
-            self._engine = EngineNetwork(self.backend, self.model, weights=self.weights_source,
-                                         weights_sha256=self.weights_sha256())
+            self._engines[backend] = EngineNetwork(backend, self.model,
+                                                   weights=self.weights_source,
+                                                   weights_sha256=self.weights_sha256())
+        self.backend = backend
+        self._engine = self._engines.get(backend)
+
+    def _backend_for(self, net_size: tuple[int, int], input_kind: str,
+                     call: Callable[[], object]) -> None:
+        """backend auto on the CPU: use the backend chosen for ``net_size``, choosing it now
+        (timing ``call``, one extraction of this frame) on the first frame of that size."""
+        decision = self.backend_decisions.get(net_size)
+        if decision is None:
+            from .engines import auto
+
+            def with_backend(backend: str) -> Callable[[], object]:
+                def run():
+                    self._use(backend)
+                    return call()
+                return run
+
+            key = auto.cache_key(self.variant, net_size, input_kind, self.max_keypoints,
+                                 self.nms_radius, self.subpixel, torch.get_num_threads())
+            decision = self.backend_decisions[net_size] = auto.decide(net_size, key,
+                                                                      with_backend)
+        self._use(decision.backend)
+
+    def warm_up(self, side: int = 64) -> None:
+        """One extraction of a blank side x side image, so that a caller's first frame pays
+        no lazy set-up; ``backend: auto`` makes no choice at this size."""
+        blank = np.zeros((side, side), np.uint8)
+        if self._auto_cpu:
+            self._use("torch")
+            self._extract(blank, time.perf_counter(), choose_backend=False)
+        else:
+            self(blank)
 
     def weights_sha256(self) -> str | None:
         """sha256 of the weights file (None for random weights), for the engine's sidecar."""
@@ -194,6 +249,11 @@ class Extractor:
         load_into(network, read_state_dict(path), str(path))
         self.weights_source = str(path)
         self._set_network(network)
+
+    @property
+    def backend_auto(self) -> bool:
+        """Whether ``backend`` is chosen per network size (auto on the CPU)."""
+        return self._auto_cpu
 
     @property
     def descriptor_dim(self) -> int:
@@ -213,6 +273,14 @@ class Extractor:
         if height % 32 or width % 32 or height < MIN_SIDE or width < MIN_SIDE:
             raise ValueError(f"H and W must be multiples of 32 (>= 32), got {height}x{width}")
         images = images.to(self.device, torch.float32)
+        if self._auto_cpu:
+            self._backend_for((int(height), int(width)), f"tensor{len(images)}",
+                              lambda: self._extract_batch(images))
+        return self._extract_batch(images)
+
+    def _extract_batch(self, images: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor,
+                                                                   torch.Tensor]]:
+        height, width = images.shape[-2:]
         logits, levels, top = self._dense(images)
         selected = self._select(logits, top)
         counts = [len(k) for k, _ in selected]
@@ -248,11 +316,17 @@ class Extractor:
         return tensor
 
     @torch.inference_mode()
-    def _extract(self, image: np.ndarray, start: float) -> Features:
+    def _extract(self, image: np.ndarray, start: float, choose_backend: bool = True
+                 ) -> Features:
         timings = {}
         check_image(image)
         height, width = image.shape[:2]
         net_h, net_w = network_size(height, width, self.max_image_size)
+        if self._auto_cpu and choose_backend:
+            kind = f"{image.dtype}{'x3' if image.ndim == 3 else ''}" + (
+                "" if (net_h, net_w) == (height, width) else "-resized")
+            self._backend_for((net_h, net_w), kind, lambda: self._extract(
+                image, time.perf_counter(), choose_backend=False))
         if (self._engine is not None and image.dtype == np.uint8
                 and (net_h, net_w) == (height, width)):
             network_input = image  # the engine's dense_rgb8 / dense_gray8 graph converts it

@@ -38,6 +38,7 @@ from msg_adapters import (
     pointcloud2_to_features,
 )
 
+from .engines.auto import BackendDecision
 from .extractor import Extractor, Features, network_size
 from .kernels import BACKENDS
 from .matching import METHODS, match
@@ -144,6 +145,7 @@ class FrameResult:
     message: Any  # the features PointCloud2, or its CDR bytes (FeaturePipeline serialized)
     variant: str
     decision: Decision | None = None  # variant auto: the choice made on this frame
+    backend_decision: BackendDecision | None = None  # backend auto (CPU): chosen on this frame
 
 
 class FeaturePipeline:
@@ -186,7 +188,7 @@ class FeaturePipeline:
         if settings.variant == AUTO_VARIANT:
             settings = replace(settings, variant=variant)
         extractor = settings.build()
-        extractor(np.zeros((WARM_UP_SIDE, WARM_UP_SIDE), np.uint8))
+        extractor.warm_up(WARM_UP_SIDE)
         return extractor
 
     @property
@@ -253,13 +255,14 @@ class FeaturePipeline:
             except ValueError as exc:
                 raise MalformedInput(str(exc)) from exc
             extractor, made = self._resolve_auto(state, image.shape[:2])
+        decided = len(extractor.backend_decisions)
         try:
             features = extractor(image)
         except ValueError as exc:  # the extractor's checks: size, dtype, layout
             raise MalformedInput(str(exc)) from exc
         return FrameResult(image_msg.header, image, features,
                            self._pack(features, image_msg.header, extractor.variant),
-                           extractor.variant, made)
+                           extractor.variant, made, _new_decision(extractor, decided))
 
     def _pack(self, features: Features, header, variant: str):
         packed = (features.keypoints, features.scores, features.descriptors, header, variant)
@@ -302,13 +305,24 @@ class FeaturePipeline:
                 inputs[index] = batch_input(extractor, image)
             except ValueError as exc:  # the extractor's checks: size, dtype, layout
                 outcomes[index] = MalformedInput(str(exc))
+        decided = len(extractor.backend_decisions)
         batch = extract_batch(extractor, list(inputs.values()))
+        backend_made = _new_decision(extractor, decided)
         for k, (index, features) in enumerate(zip(inputs, batch.features, strict=True)):
             header = image_msgs[index].header
+            first = k == 0
             outcomes[index] = FrameResult(header, images[index], features,
                                           self._pack(features, header, extractor.variant),
-                                          extractor.variant, made if k == 0 else None)
+                                          extractor.variant, made if first else None,
+                                          backend_made if first else None)
         return SetResult(outcomes, batch.batch_sizes, batch.total_ms)
+
+
+def _new_decision(extractor: Extractor, decided: int) -> BackendDecision | None:
+    """The backend-auto choice the last call made (the extractor had ``decided`` before)."""
+    if len(extractor.backend_decisions) > decided:
+        return list(extractor.backend_decisions.values())[-1]
+    return None
 
 
 @dataclass

@@ -1,12 +1,16 @@
-"""Deadline-bounded repeated timing, shared by `clidd-bench` and `variant: auto`.
+"""Deadline-bounded repeated timing and the timing caches, shared by `clidd-bench`,
+`variant: auto` and `backend: auto`.
 
 Latency statistics use numpy's default (linear) percentile; with n samples, p99 is close to
 the maximum unless n >= 100, which the benchmark tables state next to the figure.
 """
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -45,3 +49,31 @@ def time_calls(call: Callable[[], object], max_runs: int, *, deadline: float | N
 
 def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
+
+
+def user_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/clidd_ros``, by default ``~/.cache/clidd_ros``: timings and graphs."""
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "clidd_ros"
+
+
+def read_json_cache(path: Path, version: int) -> dict:
+    """A timing cache of ``version``; {} when absent, unreadable or of another version."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return {}  # absent or unreadable: time again (and rewrite it)
+    return data if isinstance(data, dict) and data.get("version") == version else {}
+
+
+def write_json_cache(path: Path, data: dict) -> None:
+    """Write atomically (a temporary file renamed into place: concurrent readers never see
+    half a file); a read-only home only costs timing again next start-up."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
+        tmp.replace(path)
+    except OSError:
+        pass

@@ -24,7 +24,6 @@ saturates at 100 for most variants and cannot rank them.
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import time
@@ -35,7 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from .model.config import PAPER_GFLOPS, VARIANTS
-from .timing import Clock, percentile, time_calls
+from .timing import (
+    Clock,
+    percentile,
+    read_json_cache,
+    time_calls,
+    user_cache_dir,
+    write_json_cache,
+)
 
 PAPER_ORDER = ("A48", "N64", "T64", "S64", "M64", "L64", "G128", "E128", "U128")
 ACCURACY_METRIC = ("real_metrics", "pose", "AUC@10")
@@ -162,26 +168,7 @@ def cache_file() -> Path:
     """``$CLIDD_VARIANT_CACHE``, else ``$XDG_CACHE_HOME/clidd_ros/variant_timings.json``."""
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "clidd_ros" / "variant_timings.json"
-
-
-def _read_cache(path: Path) -> dict:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}  # absent or unreadable: time again (and rewrite it)
-    return data if isinstance(data, dict) and data.get("version") == CACHE_VERSION else {}
-
-
-def _write_cache(path: Path, data: dict) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(data, indent=1, sort_keys=True))
-        tmp.replace(path)
-    except OSError:
-        pass  # a read-only home only costs re-timing next start-up
+    return user_cache_dir() / "variant_timings.json"
 
 
 def _entries(cache: dict, key: str) -> dict[str, dict]:
@@ -291,7 +278,7 @@ def select_variant(
     make_runner = make_runner or extractor_runner(device, backend, image_size, max_keypoints,
                                                   nms_radius, max_image_size or None)
     path = Path(cache_path) if cache_path else cache_file()
-    cache = _read_cache(path) if use_cache else {}
+    cache = read_json_cache(path, CACHE_VERSION) if use_cache else {}
     cached = _entries(cache, key)
 
     deadline = started + time_limit_s
@@ -315,7 +302,7 @@ def select_variant(
     variant, met, reason = choose(table, order, budget)
     if use_cache and measured_any:
         cache = {"version": CACHE_VERSION, "entries": {**cache.get("entries", {}), key: cached}}
-        _write_cache(path, cache)
+        write_json_cache(path, cache)
     return Decision(variant, budget, met, reason, table, order, order_source, key,
                     clock() - started, untimed)
 

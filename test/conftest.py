@@ -7,6 +7,11 @@ from pathlib import Path
 
 import pytest
 
+# backend auto on the CPU would time the engines on each new extractor's first frame; the
+# suite tests the torch path under auto (the engines are tested by name, and auto's choice
+# in test_backend_auto.py, which unpins it). Nodes started as subprocesses inherit this.
+os.environ.setdefault("CLIDD_CPU_BACKEND", "torch")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 

@@ -19,6 +19,7 @@ import tempfile
 from pathlib import Path
 
 from ..model.weights import sha256_of
+from ..timing import user_cache_dir
 from .export import (
     GRAPHS,
     OPSET,
@@ -37,8 +38,7 @@ def cache_dir() -> Path:
     """``$CLIDD_ENGINE_CACHE``, else ``$XDG_CACHE_HOME/clidd_ros/engines`` (~/.cache/...)."""
     if os.environ.get(CACHE_ENV):
         return Path(os.environ[CACHE_ENV])
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return base / "clidd_ros" / "engines"
+    return user_cache_dir() / "engines"
 
 
 def cache_key(variant: str, params_sha256: str, net_size: tuple[int, int],

@@ -48,6 +48,8 @@ class Method:
 def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs) -> Method:
     from ..extractor import Extractor
 
+    # torch, the reference, unless asked: evaluations do not depend on which engine is faster
+    kwargs.setdefault("backend", "torch")
     extractor = Extractor(variant, weights=weights, device="cpu", max_keypoints=max_keypoints,
                           **kwargs)
 

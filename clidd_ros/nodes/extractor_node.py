@@ -92,7 +92,9 @@ PARAMS = (
     Param("device", "auto", "auto (CUDA if present, else CPU, logged), cpu, cuda or cuda:N."),
     Param("backend", "auto", "auto, torch, triton (fused description kernel, needs CUDA; auto "
           "picks it there), or a CPU engine: onnxruntime, openvino (pip install .[engines]; "
-          "graphs cached in ~/.cache/clidd_ros/engines).", choices=BACKENDS),
+          "graphs cached in ~/.cache/clidd_ros/engines). On the CPU auto times torch and the "
+          "installed engines on the first frame of each size and keeps the fastest (logged, "
+          "/diagnostics backend_auto; $CLIDD_CPU_BACKEND pins it).", choices=BACKENDS),
     Param("max_keypoints", 1024, "Most keypoints per image (top scores after NMS).",
           int_range=(1, 65536)),
     Param("nms_radius", 2, "Non-maximum suppression radius in network pixels.",
@@ -244,8 +246,7 @@ def _node_class():
                 self.health.counters.add("malformed")
                 self.health.warn(f"skipped a malformed image: {exc}")
                 return
-            if result.decision is not None:
-                self._log_decision(result.decision)
+            self._log_decisions(result)
             self._features_pub.publish(result.message)
             latency_ms = (time.perf_counter() - received) * 1e3
             extract_ms = result.features.timings_ms["total"]
@@ -272,8 +273,7 @@ def _node_class():
                     health.counters.add("malformed")
                     health.warn(f"{frame.camera}: skipped a malformed image: {outcome}")
                     continue
-                if outcome.decision is not None:
-                    self._log_decision(outcome.decision)
+                self._log_decisions(outcome)
                 self._features_pubs[frame.camera].publish(outcome.message)
                 health.latency.add((time.monotonic() - frame.arrived) * 1e3)
                 health.counters.add("processed")
@@ -343,11 +343,16 @@ def _node_class():
                 if self.get_parameter("variant_selected").value != selected:
                     self.set_parameters([Parameter("variant_selected", value=selected)])
 
-        def _log_decision(self, decision) -> None:
-            log = self.get_logger().info if decision.met else self.get_logger().warning
-            log("\n".join(decision.table_lines()))
-            self._report_selected()
-            self._log_extractor("variant auto: running")
+        def _log_decisions(self, result) -> None:
+            """Log what variant auto and backend auto chose on this frame, if anything."""
+            decision = result.decision
+            if decision is not None:
+                log = self.get_logger().info if decision.met else self.get_logger().warning
+                log("\n".join(decision.table_lines()))
+                self._report_selected()
+                self._log_extractor("variant auto: running")
+            if result.backend_decision is not None:
+                self.get_logger().info("\n".join(result.backend_decision.table_lines()))
 
         def _log_extractor(self, verb: str) -> None:
             settings, extractor = self.pipeline.settings, self.pipeline.extractor
@@ -356,10 +361,13 @@ def _node_class():
             pending = (" until variant auto has timed the candidates on the next image"
                        if settings.variant == AUTO_VARIANT and self.pipeline.decision is None
                        else "")
+            backend = ("auto (the fastest of torch and the installed engines, timed on the "
+                       "first frame of each size)" if extractor.backend_auto
+                       else extractor.backend)
             self.get_logger().info(
                 f"{verb} {extractor.variant} (D={extractor.descriptor_dim}, weights "
                 f"{extractor.weights_source}) on {extractor.device}{fallback}, backend "
-                f"{extractor.backend}, max_keypoints {extractor.max_keypoints}{pending}")
+                f"{backend}, max_keypoints {extractor.max_keypoints}{pending}")
 
         # -- diagnostics ------------------------------------------------------------------
         def _diagnostic_values(self):
@@ -383,6 +391,10 @@ def _node_class():
                 "max_keypoints": extractor.max_keypoints,
                 "descriptor_encoding": self.pipeline.descriptor_encoding,
             }
+            if extractor.backend_decisions:
+                values["backend_auto"] = "; ".join(
+                    f"{w}x{h}: {choice.reason}"
+                    for (h, w), choice in extractor.backend_decisions.items())
             if decision is not None:
                 values.update(auto_variant=decision.variant, auto_budget_ms=decision.budget_ms,
                               auto_budget_met=decision.met, auto_reason=decision.reason)
