@@ -44,6 +44,9 @@ def add_pipeline_arguments(parser) -> None:
                         help="default: the shipped weights, or random ones (said so) when "
                         "they are not there yet")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--backend", default="torch",
+                        help="the node's backend parameter (default torch, the reference; "
+                        "auto, onnxruntime, openvino, triton)")
     parser.add_argument("--width", type=int, default=640)
     parser.add_argument("--height", type=int, default=480)
     parser.add_argument("--keypoints", type=int, default=1024)
@@ -188,7 +191,7 @@ def overhead(args, weights: str, warmup: int = 10) -> dict[str, float]:
     try:
         node = make_node(context, parameter_overrides=[
             Parameter("variant", value=args.variant), Parameter("weights", value=weights),
-            Parameter("device", value=args.device),
+            Parameter("device", value=args.device), Parameter("backend", value=args.backend),
             Parameter("max_keypoints", value=args.keypoints),
             Parameter("diagnostics_period", value=0.5)])
         extract_ms: dict[int, float] = {}
@@ -251,6 +254,7 @@ def extractor_command(args, weights: str) -> list[str]:
     """The extractor node process the benchmarks start (diagnostics twice a second)."""
     command = [sys.executable, "-m", "clidd_ros.nodes.extractor_node", "--ros-args",
                "-p", f"variant:={args.variant}", "-p", f"device:={args.device}",
+               "-p", f"backend:={args.backend}",
                "-p", f"max_keypoints:={args.keypoints}", "-p", "diagnostics_period:=0.5"]
     if weights:  # rcl refuses an empty override ("weights:="); empty is the default anyway
         command += ["-p", f"weights:={weights}"]
@@ -416,7 +420,7 @@ def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
 
 def run_rig(args, machine: list[str], weights: str) -> int:
     size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
-            f"{args.device}, {args.cameras} cameras at {args.camera_rate:g} Hz each")
+            f"{args.device}/{args.backend}, {args.cameras} cameras at {args.camera_rate:g} Hz each")
     lines = []
     for rig in (True, False):
         r = rig_rate_run(args, weights, rig)
@@ -444,7 +448,8 @@ def run(args) -> int:
     if args.cameras:
         return run_rig(args, machine, _weights(args))
     weights = _weights(args)
-    size = f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, {args.device}"
+    size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
+            f"{args.device}/{args.backend}")
     result = overhead(args, weights)
     lines = [f"node overhead ({size}, {result['frames']} frames, one at a time): median "
              f"{result['overhead_p50']:.2f} ms, p99 {result['overhead_p99']:.2f} ms "

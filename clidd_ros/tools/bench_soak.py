@@ -365,7 +365,7 @@ def run(args) -> int:
     weights = _weights(args)
     source = "random weights" if weights == "random" else f"weights {weights or 'shipped'}"
     title = (f"soak: {args.width}x{args.height} at {args.rate:g} Hz, {args.variant} ({source}), "
-             f"{args.keypoints} keypoints, {args.device}")
+             f"{args.keypoints} keypoints, {args.device}/{args.backend}")
     print(title, flush=True)
     nodes = _start_nodes(args, weights)
     context = rclpy.Context()
