@@ -68,6 +68,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--perspective", type=float, default=ranges.max_perspective,
                         help="max |h31|, |h32| of the training homographies, 1/px "
                              "(default: %(default)s)")
+    parser.add_argument("--parallax-cache", default=None,
+                        help="rendered 3D pairs with parallax and occlusion (.npz, several "
+                             "joined with commas; one file is built from --images when "
+                             "missing, --parallax-pairs pairs at --crop-size)")
+    parser.add_argument("--parallax-pairs", type=int, default=444,
+                        help="pairs rendered when --parallax-cache is built (default: "
+                             "%(default)s)")
+    parser.add_argument("--parallax-fraction", type=float, default=0.5,
+                        help="share of the samples taken from --parallax-cache (default: "
+                             "%(default)s)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -86,24 +96,34 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--init: no such file: {args.init}")
     try:
         from ..model.weights import WeightsError
-        from ..training.teacher import CacheMismatch, build_cache
+        from ..training.teacher import CacheMismatch, build_cache, build_parallax_cache
         from ..training.trainer import TrainConfig, train
     except ImportError as exc:
         print(f"clidd-train needs the 'train' extra (kornia): {exc}", file=sys.stderr)
         return 2
+    if not 0.0 < args.parallax_fraction <= 1.0:
+        parser.error(f"--parallax-fraction must be in (0, 1], got {args.parallax_fraction}")
     cache = args.cache or str(args.out.parent / f"teacher_cache_{args.crop_size}.npz")
-    if "," not in cache and not Path(cache).is_file():
-        if not args.teacher.is_file():
-            print(f"teacher weights not found: {args.teacher}", file=sys.stderr)
-            return 2
-        build_cache(args.images, args.teacher, cache, args.crop_size, args.crops_per_image,
-                    args.seed)
+    missing = [(name, build) for name, build in (
+        (cache, lambda: build_cache(args.images, args.teacher, cache, args.crop_size,
+                                    args.crops_per_image, args.seed)),
+        (args.parallax_cache, lambda: build_parallax_cache(
+            args.images, args.teacher, args.parallax_cache, args.crop_size,
+            args.parallax_pairs, args.seed)))
+        if name and "," not in name and not Path(name).is_file()]
+    if missing and not args.teacher.is_file():
+        print(f"teacher weights not found: {args.teacher}", file=sys.stderr)
+        return 2
+    for _, build in missing:
+        build()
     cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
                       images=str(args.images),
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
                       threads=args.threads, seed=args.seed, schedule=args.schedule,
                       warmup_iterations=args.warmup, weights_override=args.loss_weights,
+                      parallax_cache=args.parallax_cache,
+                      parallax_fraction=args.parallax_fraction,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

@@ -117,6 +117,88 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     return cache_file
 
 
+def build_parallax_cache(images: str | Path, teacher_weights: str | Path,
+                         cache_file: str | Path, size: int = 256, pairs: int = 444,
+                         seed: int = 0) -> Path:
+    """``pairs`` rendered 3D pairs (:mod:`clidd_ros.training.parallax`) textured with the
+    photographs of ``images``, with the teacher's outputs on A and each keypoint's exact
+    position and visibility in B, in one .npz (with its provenance, as the crop caches)."""
+    from .parallax import correspondences, random_pair
+
+    cache_file = Path(cache_file)
+    if cache_file.is_file():
+        return cache_file
+    rng = np.random.default_rng(seed)
+    teacher = load_aliked(teacher_weights)
+    files = list_images(images)
+    photos = [load_rgb(path) for path in files]
+    provenance = {"kind": "parallax", "images": str(Path(images).resolve()),
+                  "image_count": len(files), "images_sha256": image_list_sha256(images),
+                  "teacher": Path(teacher_weights).name,
+                  "teacher_sha256": sha256_of(Path(teacher_weights)), "crop_size": size,
+                  "pairs": pairs, "seed": seed}
+    images_a, images_b, keypoints, descriptors, keypoints_b, visible, counts = \
+        [], [], [], [], [], [], []
+    with tqdm(total=pairs, desc="parallax cache", unit="pair") as bar:
+        while len(counts) < pairs:
+            pair = random_pair(photos, size, rng)
+            kps, desc = run_teacher(teacher, pair.image_a)
+            kps_b, seen = correspondences(pair, kps)
+            if len(kps) < 64 or seen.sum() < 32:  # little to learn from
+                continue
+            images_a.append(pair.image_a)
+            images_b.append(pair.image_b)
+            keypoints.append(kps)
+            descriptors.append(desc.astype(np.float16))
+            keypoints_b.append(kps_b)
+            visible.append(seen)
+            counts.append(len(kps))
+            bar.update(1)
+    cache_file.parent.mkdir(parents=True, exist_ok=True)
+    tmp = cache_file.with_suffix(".tmp.npz")
+    np.savez(tmp, crops=np.stack(images_a), crops_b=np.stack(images_b),
+             counts=np.array(counts), keypoints=np.concatenate(keypoints),
+             descriptors=np.concatenate(descriptors), keypoints_b=np.concatenate(keypoints_b),
+             visible=np.concatenate(visible), crop_size=size, seed=seed,
+             provenance=json.dumps(provenance))
+    tmp.rename(cache_file)
+    return cache_file
+
+
+class ParallaxCache:
+    """Random access to cached rendered pairs: (A, B, teacher keypoints and descriptors on A,
+    their positions in B, visible in B)."""
+
+    def __init__(self, cache_files: str | Path | list):
+        if isinstance(cache_files, (str, Path)):
+            cache_files = str(cache_files).split(",")
+        parts = [np.load(f) for f in cache_files]
+        if any("crops_b" not in p.files for p in parts):
+            raise ValueError("a parallax cache needs the B images (crops_b): "
+                             f"{', '.join(map(str, cache_files))} holds crops only")
+        sizes = {int(p["crop_size"]) for p in parts}
+        if len(sizes) != 1:
+            raise ValueError(f"parallax caches have different sizes: {sorted(sizes)}")
+        self.crop_size = sizes.pop()
+        self.images_a = np.concatenate([p["crops"] for p in parts])
+        self.images_b = np.concatenate([p["crops_b"] for p in parts])
+        counts = np.concatenate([p["counts"] for p in parts])
+        self.offsets = np.concatenate([[0], np.cumsum(counts)])
+        self.keypoints = np.concatenate([p["keypoints"] for p in parts])
+        self.descriptors = np.concatenate([p["descriptors"] for p in parts])
+        self.keypoints_b = np.concatenate([p["keypoints_b"] for p in parts])
+        self.visible = np.concatenate([p["visible"] for p in parts])
+
+    def __len__(self) -> int:
+        return len(self.images_a)
+
+    def __getitem__(self, index: int):
+        lo, hi = self.offsets[index], self.offsets[index + 1]
+        return (self.images_a[index], self.images_b[index], self.keypoints[lo:hi],
+                self.descriptors[lo:hi].astype(np.float32), self.keypoints_b[lo:hi],
+                self.visible[lo:hi])
+
+
 class TeacherCache:
     """Random access to the cached crops and their teacher outputs (one or more .npz files,
     given as a list or joined with commas)."""

@@ -15,9 +15,9 @@ from tqdm import tqdm
 
 from ..model import build_model, get_config
 from ..model.weights import load_into, read_state_dict, sha256_of
-from .data import HomographyRanges, make_pair
+from .data import HomographyRanges, make_pair, photometric
 from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
-from .teacher import TeacherCache, cache_provenance, check_cache
+from .teacher import ParallaxCache, TeacherCache, cache_provenance, check_cache
 
 # Loss weights (w_DS, w_OP, w_US) of the paper's Table "Loss weighting configurations".
 LOSS_WEIGHTS = {
@@ -49,6 +49,8 @@ class TrainConfig:
     threads: int = 2
     homography: HomographyRanges = field(default_factory=HomographyRanges)
     weights_override: tuple[float, float, float] | None = None  # (w_DS, w_OP, w_US)
+    parallax_cache: str | None = None  # rendered 3D pairs (teacher.build_parallax_cache)
+    parallax_fraction: float = 0.5  # of the samples, when parallax_cache is given
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
@@ -107,14 +109,30 @@ def training_step(model, batch: list[TrainSample], weights) -> dict[str, torch.T
     return {"loss": total, "ds": ds, "op": op, "us": us}
 
 
-def _sample_batch(cache: TeacherCache, cfg: TrainConfig, rng: np.random.Generator):
+def _subset(count: int, cfg: TrainConfig, rng: np.random.Generator) -> slice | np.ndarray:
+    """The teacher keypoints used for description: all, or ``max_keypoints`` at random."""
+    if count > cfg.max_keypoints:
+        return rng.choice(count, cfg.max_keypoints, replace=False)
+    return slice(None)
+
+
+def _sample_batch(cache: TeacherCache, cfg: TrainConfig, rng: np.random.Generator,
+                  parallax: ParallaxCache | None = None):
+    """A batch of homography pairs of cached crops, each replaced by a rendered 3D pair
+    with probability ``cfg.parallax_fraction`` when ``parallax`` is given."""
     batch = []
     for index in rng.integers(0, len(cache), cfg.batch_size):
+        if parallax is not None and rng.random() < cfg.parallax_fraction:
+            image_a, image_b, detections, descriptors, kps_b, visible = \
+                parallax[int(rng.integers(len(parallax)))]
+            keep = _subset(len(detections), cfg, rng)
+            batch.append(TrainSample(photometric(image_a, rng), photometric(image_b, rng),
+                                     detections, detections[keep], descriptors[keep],
+                                     kps_b[keep], visible[keep]))
+            continue
         crop, detections, descriptors = cache[int(index)]
-        keypoints = detections
-        if len(keypoints) > cfg.max_keypoints:
-            keep = rng.choice(len(keypoints), cfg.max_keypoints, replace=False)
-            keypoints, descriptors = keypoints[keep], descriptors[keep]
+        keep = _subset(len(detections), cfg, rng)
+        keypoints, descriptors = detections[keep], descriptors[keep]
         image_a, image_b, kps_b, visible, _ = make_pair(crop, keypoints, cfg.homography, rng)
         batch.append(TrainSample(image_a, image_b, detections, keypoints, descriptors, kps_b,
                                  visible))
@@ -187,6 +205,17 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     data = [check_cache(f, cfg.images) if cfg.images else cache_provenance(f)
             for f in cache_files]
     cache = TeacherCache(cache_files)
+    parallax = None
+    if cfg.parallax_cache:
+        if not 0.0 < cfg.parallax_fraction <= 1.0:
+            raise ValueError(f"parallax_fraction must be in (0, 1], got {cfg.parallax_fraction}")
+        parallax_files = cfg.parallax_cache.split(",")
+        data += [check_cache(f, cfg.images) if cfg.images else cache_provenance(f)
+                 for f in parallax_files]
+        parallax = ParallaxCache(parallax_files)
+        if parallax.crop_size != cache.crop_size:
+            raise ValueError(f"the parallax cache's pairs are {parallax.crop_size} px, the "
+                             f"crops {cache.crop_size} px: a batch needs one size")
     start_iter, elapsed_before = 0, 0.0
     segment = LrSegment(peak_lr=cfg.lr)
     if resume and checkpoint_path.is_file():
@@ -224,7 +253,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             lr = lr_at(cfg, segment, progress, iteration)
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            losses = training_step(model, _sample_batch(cache, cfg, rng), cfg.loss_weights)
+            losses = training_step(model, _sample_batch(cache, cfg, rng, parallax),
+                                   cfg.loss_weights)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
