@@ -93,10 +93,7 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     rng = np.random.default_rng(seed)
     teacher = load_aliked(teacher_weights)
     files = list_images(images)
-    provenance = {"images": str(Path(images).resolve()), "image_count": len(files),
-                  "images_sha256": image_list_sha256(images),
-                  "teacher": Path(teacher_weights).name,
-                  "teacher_sha256": sha256_of(Path(teacher_weights)), "crop_size": crop_size,
+    provenance = {**_sources(images, files, teacher_weights), "crop_size": crop_size,
                   "crops_per_image": crops_per_image, "seed": seed}
     crops, keypoints, descriptors, counts = [], [], [], []
     for path in tqdm(files, desc="teacher cache", unit="img"):
@@ -108,11 +105,23 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
             keypoints.append(kps)
             descriptors.append(desc.astype(np.float16))
             counts.append(len(kps))
+    return _save(cache_file, provenance, crops=np.stack(crops), counts=np.array(counts),
+                 keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
+                 crop_size=crop_size, seed=seed)
+
+
+def _sources(images: str | Path, files: list[Path], teacher_weights: str | Path) -> dict:
+    """What a cache records of the photographs and the teacher it was made from."""
+    return {"images": str(Path(images).resolve()), "image_count": len(files),
+            "images_sha256": image_list_sha256(images), "teacher": Path(teacher_weights).name,
+            "teacher_sha256": sha256_of(Path(teacher_weights))}
+
+
+def _save(cache_file: Path, provenance: dict, **arrays) -> Path:
+    """Write the .npz under a temporary name, then rename it: never half a cache."""
     cache_file.parent.mkdir(parents=True, exist_ok=True)
     tmp = cache_file.with_suffix(".tmp.npz")
-    np.savez(tmp, crops=np.stack(crops), counts=np.array(counts),
-             keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
-             crop_size=crop_size, seed=seed, provenance=json.dumps(provenance))
+    np.savez(tmp, **arrays, provenance=json.dumps(provenance))
     tmp.rename(cache_file)
     return cache_file
 
@@ -132,11 +141,8 @@ def build_parallax_cache(images: str | Path, teacher_weights: str | Path,
     teacher = load_aliked(teacher_weights)
     files = list_images(images)
     photos = [load_rgb(path) for path in files]
-    provenance = {"kind": "parallax", "images": str(Path(images).resolve()),
-                  "image_count": len(files), "images_sha256": image_list_sha256(images),
-                  "teacher": Path(teacher_weights).name,
-                  "teacher_sha256": sha256_of(Path(teacher_weights)), "crop_size": size,
-                  "pairs": pairs, "seed": seed}
+    provenance = {"kind": "parallax", **_sources(images, files, teacher_weights),
+                  "crop_size": size, "pairs": pairs, "seed": seed}
     images_a, images_b, keypoints, descriptors, keypoints_b, visible, counts = \
         [], [], [], [], [], [], []
     with tqdm(total=pairs, desc="parallax cache", unit="pair") as bar:
@@ -154,15 +160,11 @@ def build_parallax_cache(images: str | Path, teacher_weights: str | Path,
             visible.append(seen)
             counts.append(len(kps))
             bar.update(1)
-    cache_file.parent.mkdir(parents=True, exist_ok=True)
-    tmp = cache_file.with_suffix(".tmp.npz")
-    np.savez(tmp, crops=np.stack(images_a), crops_b=np.stack(images_b),
-             counts=np.array(counts), keypoints=np.concatenate(keypoints),
-             descriptors=np.concatenate(descriptors), keypoints_b=np.concatenate(keypoints_b),
-             visible=np.concatenate(visible), crop_size=size, seed=seed,
-             provenance=json.dumps(provenance))
-    tmp.rename(cache_file)
-    return cache_file
+    return _save(cache_file, provenance, crops=np.stack(images_a), crops_b=np.stack(images_b),
+                 counts=np.array(counts), keypoints=np.concatenate(keypoints),
+                 descriptors=np.concatenate(descriptors),
+                 keypoints_b=np.concatenate(keypoints_b), visible=np.concatenate(visible),
+                 crop_size=size, seed=seed)
 
 
 class ParallaxCache:
