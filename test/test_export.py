@@ -167,8 +167,16 @@ def test_keypoint_selection_in_the_dense_graphs_is_torchs(radius, top_k, ties, t
             if ties:  # wide plateaus of exactly equal logits, every pixel of them kept
                 assert len(np.unique(logits)) < logits.size / 10, engine
         for uint8, float32 in (("dense_rgb8", "dense"), ("dense_gray8", "dense_gray")):
-            for got, want in zip(outputs[uint8], outputs[float32], strict=True):
-                np.testing.assert_allclose(got, want, rtol=0, atol=TOL, err_msg=engine)
+            *got, got_indices = outputs[uint8]
+            *want, want_indices = outputs[float32]
+            for got_part, want_part in zip(got, want, strict=True):
+                np.testing.assert_allclose(got_part, want_part, rtol=0, atol=TOL, err_msg=engine)
+            # The order of pixels whose scores tie within TOL may differ (rounding differs
+            # between the graphs, and between CPUs): a different index must hold a score
+            # equal to the one wanted there.
+            differs = got_indices != want_indices
+            np.testing.assert_allclose(want[0].reshape(-1)[got_indices[differs]],
+                                       want[-1][differs], rtol=0, atol=TOL, err_msg=engine)
     if radius == 3 and not ties:  # fewer pixels survive NMS than the top-k asks for
         assert not np.isfinite(outputs["dense"][-2]).all()
 
