@@ -109,3 +109,32 @@ def test_ship_weights_attaches_real_metrics_only_to_the_measured_file(tmp_path, 
                               str(homography)]) == 0
     again = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
     assert "homography" not in again["real_metrics"] and again["real_metrics"]["pose"] == real
+
+
+def test_new_weights_never_inherit_the_validation_metrics_of_the_file_they_replace(
+        tmp_path, monkeypatch):
+    from clidd_ros.tools import ship_weights
+
+    shipped = tmp_path / "weights"
+    shipped.mkdir()
+    monkeypatch.setattr(ship_weights, "WEIGHTS_DIR", shipped)
+    monkeypatch.setattr(ship_weights, "MANIFEST", shipped / "manifest.json")
+    (shipped / "manifest.json").write_text(json.dumps({"variants": {"M64": {
+        "sha256": "00" * 32, "metrics": {"MHA@3": 90.0}, "metrics_protocol": "old"}}}))
+    run = tmp_path / "runs" / "M64"
+    run.mkdir(parents=True)
+    (run / "M64.pt").write_bytes(b"new M64 weights")
+    (run / "summary.json").write_text(json.dumps({
+        "iterations": 10, "wall_time_s": 5.0, "machine": "x86_64 1 threads",
+        "final_losses": {}, "config": {"variant": "M64"}, "data": []}))
+    assert ship_weights.main([str(tmp_path / "runs"), "M64"]) == 0
+    entry = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
+    assert "metrics" not in entry  # the old file's figures are not this file's
+    # an evaluation of the shipped file (rows named CLIDD-M64) records them afterwards
+    val = tmp_path / "val.json"
+    val.write_text(json.dumps([{"method": "CLIDD-M64", "MHA@3": 100.0, "corner_errors": [1]},
+                               {"method": "CLIDD-M64 (other.pt)", "MHA@3": 1.0}]))
+    assert ship_weights.main(["--metrics-only", "M64", "--metrics", str(val),
+                              "--eval-protocol", "62 pairs"]) == 0
+    entry = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
+    assert entry["metrics"] == {"MHA@3": 100.0} and entry["metrics_protocol"] == "62 pairs"

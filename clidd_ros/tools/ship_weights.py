@@ -71,7 +71,8 @@ def _metrics_by_variant(paths: list[Path]) -> dict[str, dict]:
             name = row["method"]
             if name.startswith("CLIDD-") and " " not in name:  # default settings rows only
                 variant = name.removeprefix("CLIDD-")
-                found[variant] = {k: v for k, v in row.items() if k != "method"}
+                found[variant] = {k: v for k, v in row.items()
+                                  if k not in ("method", "corner_errors")}
     return found
 
 
@@ -127,8 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     for variant in args.variants or list(VARIANTS):
         if args.metrics_only:
             entry = manifest["variants"].get(variant)
-            if entry is not None and _record_real(entry, real):
+            if entry is None:
+                continue
+            if _record_real(entry, real):
                 print(f"recorded real-pair metrics of {variant}")
+            if variant in metrics:  # rows named CLIDD-<V>: measured on the shipped file
+                entry["metrics"] = metrics[variant]
+                entry["metrics_protocol"] = args.eval_protocol
+                print(f"recorded validation metrics of {variant}")
             continue
         run = args.runs / variant
         exported = run / f"{variant}.pt"
@@ -155,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         if variant in metrics:
             entry["metrics"] = metrics[variant]
             entry["metrics_protocol"] = args.eval_protocol
-        elif "metrics" in previous:
+        elif "metrics" in previous and previous.get("sha256") == entry["sha256"]:
+            # only the figures of this very file; new weights wait for their own
             entry["metrics"] = previous["metrics"]
             entry["metrics_protocol"] = previous.get("metrics_protocol")
         if previous.get("sha256") == entry["sha256"] and "real_metrics" in previous:
