@@ -119,6 +119,8 @@ def test_new_weights_never_inherit_the_validation_metrics_of_the_file_they_repla
     shipped.mkdir()
     monkeypatch.setattr(ship_weights, "WEIGHTS_DIR", shipped)
     monkeypatch.setattr(ship_weights, "MANIFEST", shipped / "manifest.json")
+    from clidd_ros.model import weights
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", shipped)  # never the package's own folder
     (shipped / "manifest.json").write_text(json.dumps({"variants": {"M64": {
         "sha256": "00" * 32, "metrics": {"MHA@3": 90.0}, "metrics_protocol": "old"}}}))
     run = tmp_path / "runs" / "M64"
