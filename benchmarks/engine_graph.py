@@ -21,9 +21,7 @@ Each move times the same work with the stage outside the graph and inside it:
 - NMS alone, as a bool mask output: torch's ``nms_mask`` on the logits against what the
   mask graph costs over the plain one (the rest of the selection being the same either way);
 - not a move, but the shape that decides them: the plain graph and the one with the selection
-  with a dynamic batch axis against a batch fixed at 1 (the "outside" column is the dynamic),
-  and the plain graph with dynamic H and W against the one fixed at 640x480 (one graph for
-  every image size, or one per size as the engine cache keeps them).
+  with a dynamic batch axis against a batch fixed at 1 (the "outside" column is the dynamic).
 
 Besides, each stage alone, and the whole frame, before (the three-pass conversion that
 ``image_to_tensor`` did: float copy, division, transposed copy; the plain graph with its
@@ -111,16 +109,11 @@ def candidate_graphs(model, engine: str, folder: Path) -> dict:
     with torch.no_grad():
         for name, (module, example) in [*candidates.items(),
                                         *[(f"{name}_dynamic_batch", candidates[name])
-                                          for name in ("plain", "selection")],
-                                        ("plain_dynamic_size", candidates["plain"])]:
+                                          for name in ("plain", "selection")]]:
             path = folder / f"{name}.onnx"
             outputs = [f"output{i}" for i in range(len(module.eval()(example)))]
-            dynamic = None
-            if name.endswith("_dynamic_batch"):
-                dynamic = {axis: {0: "batch"} for axis in ["image", *outputs]}
-            elif name.endswith("_dynamic_size"):  # each output at its own scale of H, W
-                dynamic = {axis: {2: f"{axis}_h", 3: f"{axis}_w"}
-                           for axis in ["image", *outputs]}
+            dynamic = ({axis: {0: "batch"} for axis in ["image", *outputs]}
+                       if name.endswith("_dynamic_batch") else None)
             trace_to_onnx(module, (example,), path, ["image"], outputs, dynamic)
             # The runner picks its part by the input (dtype, channels): one file for all.
             graphs[name] = open_runner(engine, dict.fromkeys(DENSE_GRAPHS, path), 1).dense
@@ -162,7 +155,6 @@ def measure(engine: str, variant: str, rgb: np.ndarray, folder: Path,
         "conversion_1pass": lambda: image_to_tensor(rgb),
         "graph_plain": lambda: graphs["plain"](image),
         "graph_plain_dynamic_batch": lambda: graphs["plain_dynamic_batch"](image),
-        "graph_plain_dynamic_size": lambda: graphs["plain_dynamic_size"](image),
         "graph_selection": lambda: graphs["selection"](image),
         "graph_selection_dynamic_batch": lambda: graphs["selection_dynamic_batch"](image),
         "graph_nms_mask": lambda: graphs["nms_mask"](image),
@@ -205,9 +197,7 @@ def move_rows(engine: str, variant: str, m: dict[str, float]) -> list[dict]:
              ("batch of 1 fixed", "plain graph, batch dynamic / 1", m["graph_plain_dynamic_batch"],
               m["graph_plain"]),
              ("batch of 1 fixed", "graph with selection, dynamic / 1",
-              m["graph_selection_dynamic_batch"], m["graph_selection"]),
-             ("H, W fixed", "plain graph, H x W dynamic / fixed",
-              m["graph_plain_dynamic_size"], m["graph_plain"]))
+              m["graph_selection_dynamic_batch"], m["graph_selection"]))
     return [{"engine": engine, "variant": variant, "move": move, "work": work,
              "outside": outside, "inside": inside, "gain": outside - inside}
             for move, work, outside, inside in moves]
