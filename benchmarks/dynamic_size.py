@@ -16,7 +16,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from clidd_ros.runtime import configure_openmp
@@ -31,6 +30,7 @@ from clidd_ros.engines.export import DENSE_GRAPHS, DenseGraph, trace_to_onnx  # 
 from clidd_ros.engines.runners import open_runner  # noqa: E402
 from clidd_ros.extractor import Extractor  # noqa: E402
 from clidd_ros.render import procedural_texture  # noqa: E402
+from clidd_ros.timing import time_in_turn  # noqa: E402
 from clidd_ros.tools.report import machine_lines, markdown_table  # noqa: E402
 
 SIZES = ((480, 640), (704, 1280))
@@ -57,15 +57,8 @@ def measure(engine: str, variant: str, folder: Path, rounds: int) -> list[dict]:
         image = np.ascontiguousarray(image, dtype=np.float32) / 255
         for got, want in zip(dynamic(image), fixed(image), strict=True):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
-        graphs = {"fixed": fixed, "dynamic": dynamic}
-        for run in graphs.values():
-            run(image)
-        times: dict[str, list[float]] = {name: [] for name in graphs}
-        for index in range(rounds):
-            for name in list(graphs) if index % 2 == 0 else list(graphs)[::-1]:
-                start = time.perf_counter()
-                graphs[name](image)
-                times[name].append((time.perf_counter() - start) * 1e3)
+        times = time_in_turn({"fixed": lambda _, run=fixed, x=image: run(x),
+                              "dynamic": lambda _, x=image: dynamic(x)}, rounds)
         fixed_ms, dynamic_ms = (statistics.median(times[n]) for n in ("fixed", "dynamic"))
         rows.append({"engine": engine, "variant": variant, "size": f"{size[1]}x{size[0]}",
                      "fixed": fixed_ms, "dynamic": dynamic_ms,

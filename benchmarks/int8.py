@@ -24,7 +24,6 @@ import os
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 from clidd_ros.runtime import configure_openmp
@@ -38,6 +37,7 @@ import torch  # noqa: E402
 from clidd_ros.engines.cache import cached_graphs  # noqa: E402
 from clidd_ros.extractor import Extractor, image_to_tensor  # noqa: E402
 from clidd_ros.model.postprocess import select_keypoints  # noqa: E402
+from clidd_ros.timing import time_in_turn  # noqa: E402
 from clidd_ros.tools.bench_extract import benchmark_images  # noqa: E402
 from clidd_ros.tools.report import machine_lines, markdown_table  # noqa: E402
 
@@ -114,34 +114,26 @@ def measure(variant: str, images: list[np.ndarray], calibration: list[np.ndarray
     paths, _ = cached_graphs(extractor.model, SIZE, root=folder)
     int8 = folder / f"{variant}_int8.onnx"
     quantise(paths["dense"], int8, calibration)
-    graphs = {("f32", engine): run for engine, run in sessions(paths["dense"]).items()}
-    graphs.update({("int8", engine): run for engine, run in sessions(int8).items()})
+    f32, q8 = sessions(paths["dense"]), sessions(int8)
     agreement, logit_error = {}, {}
-    for (precision, engine), run in graphs.items():
-        if precision == "int8":
-            shared, errors = [], []
-            for image in images:
-                reference = graphs[("f32", engine)](image)[0]
-                quantised = run(image)[0]
-                errors.append(float(np.abs(reference - quantised).max()))
-                a, b = keypoints(reference), keypoints(quantised)
-                shared.append(float((torch.cdist(b, a).min(1).values <= 1.0).float().mean()))
-            agreement[engine], logit_error[engine] = statistics.mean(shared), max(errors)
-    latencies: dict[tuple, list[float]] = {key: [] for key in graphs}
-    for run in graphs.values():
-        run(images[0])  # warm-up
-    for index in range(calls):
-        image = images[index % len(images)]
-        for key in list(graphs) if index % 2 == 0 else list(graphs)[::-1]:
-            start = time.perf_counter()
-            graphs[key](image)
-            latencies[key].append((time.perf_counter() - start) * 1e3)
+    for engine in f32:
+        shared, errors = [], []
+        for image in images:
+            reference, quantised = f32[engine](image)[0], q8[engine](image)[0]
+            errors.append(float(np.abs(reference - quantised).max()))
+            a, b = keypoints(reference), keypoints(quantised)
+            shared.append(float((torch.cdist(b, a).min(1).values <= 1.0).float().mean()))
+        agreement[engine], logit_error[engine] = statistics.mean(shared), max(errors)
+    latencies = time_in_turn(
+        {f"{precision} {engine}": lambda index, run=run: run(images[index % len(images)])
+         for precision, graphs in (("f32", f32), ("int8", q8)) for engine, run in graphs.items()},
+        calls)
     rows = []
     for engine in ("onnxruntime", "openvino"):
-        f32 = statistics.median(latencies[("f32", engine)])
-        q8 = statistics.median(latencies[("int8", engine)])
-        rows.append({"variant": variant, "engine": engine, "f32": f32, "int8": q8,
-                     "speedup": f32 / q8, "error": logit_error[engine],
+        f32_ms = statistics.median(latencies[f"f32 {engine}"])
+        q8_ms = statistics.median(latencies[f"int8 {engine}"])
+        rows.append({"variant": variant, "engine": engine, "f32": f32_ms, "int8": q8_ms,
+                     "speedup": f32_ms / q8_ms, "error": logit_error[engine],
                      "shared": 100 * agreement[engine]})
     return rows
 

@@ -47,6 +47,24 @@ def time_calls(call: Callable[[], object], max_runs: int, *, deadline: float | N
     return latencies
 
 
+def time_in_turn(calls: dict[str, Callable[[int], object]], rounds: int,
+                 clock: Clock = time.perf_counter) -> dict[str, list[float]]:
+    """Latencies (ms) of each call over ``rounds`` rounds of one call each, after one warm-up
+    call each; the order is reversed every other round, so a change of load from other jobs
+    hits every candidate alike. ``call(index)`` gets the round's index (e.g. to pick an image).
+    """
+    for call in calls.values():
+        call(0)
+    latencies: dict[str, list[float]] = {name: [] for name in calls}
+    names = list(calls)
+    for index in range(rounds):
+        for name in names if index % 2 == 0 else names[::-1]:
+            start = clock()
+            calls[name](index)
+            latencies[name].append((clock() - start) * 1e3)
+    return latencies
+
+
 def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 

@@ -84,7 +84,10 @@ def random_pair(photos: list[np.ndarray], size: int, rng: np.random.Generator) -
     eye = np.array([0.0, 0.0, 1.5])
     target = np.array([wall_distance, rng.uniform(-1.0, 1.0), 1.5 + rng.uniform(-0.5, 0.5)])
     pose_a = look_at(eye, target)
-    pick = lambda: photos[int(rng.integers(len(photos)))]  # noqa: E731 - three uses below
+
+    def pick() -> np.ndarray:
+        return photos[int(rng.integers(len(photos)))]
+
     planes = []
     # the back wall, wide enough for both views
     half = wall_distance * np.tan(np.radians(fov / 2)) * 2.2
