@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from clidd_ros.model.postprocess import soft_argmax_refine
 from clidd_ros.model.weights import WeightsError, sha256_of
 from clidd_ros.training.data import HomographyRanges, make_pair, random_homography, warp_points
 from clidd_ros.training.losses import (
@@ -269,3 +270,40 @@ def test_unfold_softmax_known_values():
     loss = unfold_softmax_loss(_peaked_logits(pair, 30.0),
                                [torch.tensor(pair, dtype=torch.float64)])
     assert loss.item() == pytest.approx(math.log(2) / cells, rel=1e-6)
+
+
+def _fitted_logits(keypoints: torch.Tensor, target: str, steps: int = 300) -> torch.Tensor:
+    """A free 32x32 logit map fitted to ``keypoints`` by the detection loss alone."""
+    logits = torch.zeros(1, 1, 32, 32, dtype=torch.float64, requires_grad=True)
+    optimizer = torch.optim.Adam([logits], lr=0.5)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        unfold_softmax_loss(logits, [keypoints], target=target).backward()
+        optimizer.step()
+    return logits.detach()[0, 0]
+
+
+def test_bilinear_detection_target_teaches_the_subpixel_position():
+    # Keypoints between pixels, one inside a cell and one across a cell border (x 7.6 lies
+    # between pixels 7 and 8 of two windows). Fitted to the bilinear target, the inference
+    # refinement (soft-argmax around the integer peak) finds them within 0.1 px; fitted to
+    # the rounded target it returns the pixel, 0.3-0.45 px off.
+    keypoints = torch.tensor([[17.3, 12.6], [7.6, 25.2]], dtype=torch.float64)
+    for target, tolerance in (("bilinear", 0.1), ("nearest", None)):
+        logits = _fitted_logits(keypoints, target)
+        peaks = keypoints.round()
+        refined = soft_argmax_refine(logits, peaks, radius=2)
+        error = (refined - keypoints).norm(dim=1)
+        if tolerance is not None:
+            assert error.max() < tolerance, (target, refined)
+        else:
+            assert error.min() > 0.3, (target, refined)
+    # Exact values: a keypoint a quarter pixel right of a pixel centre targets 3/4 and 1/4.
+    logits = torch.full((1, 1, 16, 16), -30.0, dtype=torch.float64)
+    logits[0, 0, 4, 4], logits[0, 0, 4, 5] = 30.0 + math.log(3.0), 30.0
+    loss = unfold_softmax_loss(logits, [torch.tensor([[4.25, 4.0]], dtype=torch.float64)],
+                               target="bilinear")
+    entropy = -(0.75 * math.log(0.75) + 0.25 * math.log(0.25))
+    assert loss.item() == pytest.approx(entropy / 4, rel=1e-4)
+    with pytest.raises(ValueError, match="detection target"):
+        unfold_softmax_loss(logits, [torch.zeros(1, 2)], target="gaussian")

@@ -78,6 +78,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--parallax-fraction", type=float, default=0.5,
                         help="share of the samples taken from --parallax-cache (default: "
                              "%(default)s)")
+    parser.add_argument("--detection-target", choices=("nearest", "bilinear"),
+                        default="nearest",
+                        help="detection loss target: the teacher keypoint rounded to a pixel "
+                             "(the paper), or split bilinearly over its four pixels so the "
+                             "sub-pixel refinement learns its position (default: "
+                             "%(default)s)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
@@ -124,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                       warmup_iterations=args.warmup, weights_override=args.loss_weights,
                       parallax_cache=args.parallax_cache,
                       parallax_fraction=args.parallax_fraction,
+                      detection_target=args.detection_target,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

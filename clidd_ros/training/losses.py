@@ -46,27 +46,51 @@ def orthogonal_procrustes_loss(student: torch.Tensor, teacher: torch.Tensor) -> 
     return ((1.0 - cosine) ** 2).mean()
 
 
-def unfold_softmax_loss(logits: torch.Tensor, keypoints: list[torch.Tensor], cell: int = 8
-                        ) -> torch.Tensor:
+DETECTION_TARGETS = ("nearest", "bilinear")
+
+
+def _keypoint_mass(keypoints: torch.Tensor, height: int, width: int, target: str
+                   ) -> torch.Tensor:
+    """(H, W) map of keypoint mass: 1 on the pixel nearest each keypoint ("nearest"), or 1
+    split over the four pixels around it by bilinear weights ("bilinear")."""
+    mass = torch.zeros(height * width, dtype=torch.float64)
+    x, y = keypoints[:, 0].double(), keypoints[:, 1].double()
+    if target == "nearest":
+        corners = [(x.round(), y.round(), torch.ones_like(x))]
+    else:
+        x0, y0 = x.floor(), y.floor()
+        fx, fy = x - x0, y - y0
+        corners = [(x0, y0, (1 - fx) * (1 - fy)), (x0 + 1, y0, fx * (1 - fy)),
+                   (x0, y0 + 1, (1 - fx) * fy), (x0 + 1, y0 + 1, fx * fy)]
+    for cx, cy, weight in corners:
+        index = cy.long().clamp(0, height - 1) * width + cx.long().clamp(0, width - 1)
+        mass.index_add_(0, index, weight)
+    return mass.view(height, width)
+
+
+def unfold_softmax_loss(logits: torch.Tensor, keypoints: list[torch.Tensor], cell: int = 8,
+                        target: str = "nearest") -> torch.Tensor:
     """Detection loss on the raw (B, 1, H, W) logit map against teacher keypoints.
 
     The map is unfolded into non-overlapping cell x cell windows; each window is one
     classification over its cell^2 pixels plus a dustbin with a fixed logit of 0. A window
     holding teacher keypoints targets them (uniformly when several); an empty window targets
     the dustbin. This keeps the logits calibrated (0 = "no keypoint") without any activation.
+
+    ``target="bilinear"`` spreads each sub-pixel keypoint over its four neighbouring pixels,
+    so the window softmax learns where between pixels it lies and the soft-argmax refinement
+    at inference (postprocess.soft_argmax_refine) can recover it; a window holding less than
+    one keypoint's mass gives the rest to the dustbin. "nearest" (the paper) rounds.
     """
+    if target not in DETECTION_TARGETS:
+        raise ValueError(f"detection target must be one of {DETECTION_TARGETS}, got {target!r}")
     batch, _, height, width = logits.shape
     windows = F.pixel_unshuffle(logits, cell)  # (B, cell^2, H/cell, W/cell)
     dustbin = torch.full_like(windows[:, :1], DUSTBIN_LOGIT)
     log_prob = torch.log_softmax(torch.cat([windows, dustbin], dim=1), dim=1)
-    target = torch.zeros_like(log_prob)
-    for b, kps in enumerate(keypoints):
-        x = kps[:, 0].round().long().clamp(0, width - 1)
-        y = kps[:, 1].round().long().clamp(0, height - 1)
-        channel = (y % cell) * cell + (x % cell)
-        target[b].index_put_((channel, y // cell, x // cell), torch.ones_like(channel,
-                             dtype=target.dtype), accumulate=True)
-    empty = target.sum(dim=1, keepdim=True) == 0
-    target[:, -1:] = empty.to(target.dtype)
-    target = target / target.sum(dim=1, keepdim=True)
-    return -(target * log_prob).sum(dim=1).mean()
+    mass = torch.stack([_keypoint_mass(kps, height, width, target) for kps in keypoints])
+    pixels = F.pixel_unshuffle(mass[:, None].to(log_prob), cell)
+    rest = (1.0 - pixels.sum(dim=1, keepdim=True)).clamp(min=0.0)
+    target_prob = torch.cat([pixels, rest], dim=1)
+    target_prob = target_prob / target_prob.sum(dim=1, keepdim=True)
+    return -(target_prob * log_prob).sum(dim=1).mean()

@@ -51,6 +51,7 @@ class TrainConfig:
     weights_override: tuple[float, float, float] | None = None  # (w_DS, w_OP, w_US)
     parallax_cache: str | None = None  # rendered 3D pairs (teacher.build_parallax_cache)
     parallax_fraction: float = 0.5  # of the samples, when parallax_cache is given
+    detection_target: str = "nearest"  # losses.DETECTION_TARGETS: rounded or bilinear keypoints
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
@@ -82,7 +83,8 @@ def _images(arrays: list[np.ndarray]) -> torch.Tensor:
     return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
 
 
-def training_step(model, batch: list[TrainSample], weights) -> dict[str, torch.Tensor]:
+def training_step(model, batch: list[TrainSample], weights,
+                  detection_target: str = "nearest") -> dict[str, torch.Tensor]:
     """The weighted DS + OP + US loss of one batch, with its parts."""
     w_ds, w_op, w_us = weights
     images_a = _images([s.image_a for s in batch])
@@ -104,7 +106,8 @@ def training_step(model, batch: list[TrainSample], weights) -> dict[str, torch.T
     if w_op > 0:
         teacher = torch.from_numpy(np.concatenate([s.teacher_descriptors for s in batch]))
         op = orthogonal_procrustes_loss(desc_a[valid], teacher)
-    us = unfold_softmax_loss(logits, [torch.from_numpy(s.detections) for s in batch])
+    us = unfold_softmax_loss(logits, [torch.from_numpy(s.detections) for s in batch],
+                             target=detection_target)
     total = w_ds * ds + w_op * op + w_us * us
     return {"loss": total, "ds": ds, "op": op, "us": us}
 
@@ -254,7 +257,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             for group in optimizer.param_groups:
                 group["lr"] = lr
             losses = training_step(model, _sample_batch(cache, cfg, rng, parallax),
-                                   cfg.loss_weights)
+                                   cfg.loss_weights, cfg.detection_target)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
