@@ -14,14 +14,41 @@ def test_textured_room_bars_with_shipped_a48():
         pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
     from clidd_ros.evaluation.methods import clidd_method, opencv_method
 
+    # Pooled over 9 RANSAC draws: on these 29 short steps one draw moves the direction median
+    # by degrees (the A48 shipped until 2026-12-21 had 4.36 in match order, 5.8-8.3 in the 8
+    # other orders, 6.25 pooled), so the bar is on the pooled median, at the level of the
+    # file accepted under the earlier single-draw bar (5 degrees), and at most a third of ORB's.
     frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
-    a48 = eval_vo.evaluate(clidd_method("A48", subpixel=True), frames, VOSettings())
-    orb = eval_vo.evaluate(opencv_method("ORB"), frames, VOSettings())
+    trials = 9
+    a48 = eval_vo.evaluate(clidd_method("A48", subpixel=True), frames, VOSettings(), trials)
+    orb = eval_vo.evaluate(opencv_method("ORB"), frames, VOSettings(), trials)
     print("\n".join(eval_vo.format_table([a48, orb])))
     assert a48.pairs == len(frames.images) - 1 == orb.pairs
+    assert a48.trials == trials
     assert a48.failures == 0, a48.failure_reasons
     assert a48.rotation_median <= 0.5
-    assert a48.direction_median <= 5.0
+    assert a48.direction_median <= 6.5
+    assert a48.direction_median <= orb.direction_median / 3
+
+
+def test_ransac_trials_pool_other_orders_of_the_same_matches():
+    from clidd_ros.evaluation.methods import opencv_method
+
+    frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
+    frames.images, frames.headers, frames.truth = (frames.images[:6], frames.headers[:6],
+                                                   frames.truth[:6])
+    orb = opencv_method("ORB")
+    one = eval_vo.evaluate(orb, frames, VOSettings())
+    again = eval_vo.evaluate(orb, frames, VOSettings())
+    pooled = eval_vo.evaluate(orb, frames, VOSettings(), trials=4)
+    assert (one.pairs, one.trials, pooled.pairs, pooled.trials) == (5, 1, 5, 4)
+    assert one.direction_median == again.direction_median  # one order: deterministic
+    assert pooled.trajectory == one.trajectory  # the first trial runs in match order
+    # Other orders give USAC other samples: the pooled errors are not four copies of one run.
+    assert (pooled.direction_median, pooled.direction_p90) != (one.direction_median,
+                                                              one.direction_p90)
+    with pytest.raises(ValueError, match="trials"):
+        eval_vo.evaluate(orb, frames, VOSettings(), trials=0)
 
 
 def test_cli_on_the_bag_writes_table_json_and_plot(tmp_path, capsys):

@@ -99,6 +99,7 @@ class Row:
     # Median normalised squared errors per degree of freedom (normalised_errors).
     translation_nees: float = math.nan
     rotation_nees: float = math.nan
+    trials: int = 1  # VO runs pooled (evaluate: the same matches in other orders)
     trajectory: list[list[float]] = field(default_factory=list, repr=False)  # world x, y, z
 
 
@@ -215,44 +216,63 @@ def read_stereo_bag(path: Path, left: str = "cam0", right: str = "cam1") -> Ster
 
 # ----------------------------------------------------------------------------- evaluation
 
-def evaluate(method, frames: Frames, settings: VOSettings) -> Row:
-    """Detect, match and run the VO over ``frames``; errors against its ground truth."""
+def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1) -> Row:
+    """Detect, match and run the VO over ``frames``; errors against its ground truth.
+
+    ``trials`` > 1 runs the VO that many times over the same matches, fed in another seeded
+    order each time (the first in match order), so USAC draws other minimal samples; the row
+    pools the steps of all runs. On short steps one draw decides a direction error by several
+    degrees (docs/vo.md), which a pooled median does not depend on.
+    """
+    if trials < 1:
+        raise ValueError(f"trials must be >= 1, got {trials}")
     features = [method.detect(image) for image in frames.images]
-    messages = []
-    for k in range(len(features) - 1):
-        (kp0, desc0), (kp1, desc1) = features[k], features[k + 1]
-        idx0, idx1 = method.match(desc0, desc1)
-        messages.append(matches_to_pointcloud2(
-            kp0[idx0], kp1[idx1], np.ones(len(idx0), np.float32), idx0, idx1,
-            frames.headers[k], frames.headers[k + 1], POINTCLOUD2, POINT_FIELD))
+    matches = [method.match(features[k][1], features[k + 1][1])
+               for k in range(len(features) - 1)]
     truth = frames.truth
-    scale = None
-    if truth is not None:
-        scale = GroundTruthScale(len(truth))
-        for header, pose in zip(frames.headers, truth):
-            scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
-    records = list(odometry_records(((msg, frames.camera_info) for msg in messages),
-                                    settings, ground_truth=scale))
-    return score(frames.name, method.name, records, truth)
+    records = []
+    for trial in range(trials):
+        orders = np.random.default_rng(trial)
+        messages = []
+        for k, (idx0, idx1) in enumerate(matches):
+            if trial:
+                order = orders.permutation(len(idx0))
+                idx0, idx1 = idx0[order], idx1[order]
+            messages.append(matches_to_pointcloud2(
+                features[k][0][idx0], features[k + 1][0][idx1], np.ones(len(idx0), np.float32),
+                idx0, idx1, frames.headers[k], frames.headers[k + 1], POINTCLOUD2, POINT_FIELD))
+        scale = None
+        if truth is not None:
+            scale = GroundTruthScale(len(truth))
+            for header, pose in zip(frames.headers, truth):
+                scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
+        records += odometry_records(((msg, frames.camera_info) for msg in messages),
+                                    settings, ground_truth=scale)
+    return score(frames.name, method.name, records, truth, trials=trials)
 
 
 def score(source: str, method: str, records: Sequence[OdometryRecord],
-          truth: Sequence[np.ndarray] | None, metric: bool = False) -> Row:
+          truth: Sequence[np.ndarray] | None, metric: bool = False, trials: int = 1) -> Row:
     """A row of one method's records (one per consecutive frame pair) against the
     world-from-camera ``truth`` per frame (None: inliers and failures only). ``metric``: the
-    steps have their own length (stereo), so their length error is scored too."""
+    steps have their own length (stereo), so their length error is scored too. ``records``
+    may hold ``trials`` runs over the same pairs, one after the other: the statistics pool
+    them, failures count over all of them and the trajectory is the first run's."""
+    pairs = len(records) // trials
     ok = [r for r in records if r.step.ok]
     failures: dict[str, int] = {}
     for record in records:
         if not record.step.ok:
             failures[record.step.reason] = failures.get(record.step.reason, 0) + 1
-    row = Row(source, method, len(records), len(records) - len(ok), failures,
+    row = Row(source, method, pairs, len(records) - len(ok), failures,
               float(np.mean([r.step.inliers for r in ok])) if ok else 0.0,
-              float(np.mean([r.step.inlier_ratio for r in ok])) if ok else 0.0, metric=metric)
+              float(np.mean([r.step.inlier_ratio for r in ok])) if ok else 0.0, metric=metric,
+              trials=trials)
     if truth is None:
         return row
     rotation_errors, direction_errors, length_errors, normalised = [], [], [], []
-    for k, record in enumerate(records):
+    for index, record in enumerate(records):
+        k = index % pairs
         if record.step.ok:
             relative = np.linalg.inv(truth[k]) @ truth[k + 1]
             motion = record.step.motion
@@ -269,7 +289,7 @@ def score(source: str, method: str, records: Sequence[OdometryRecord],
         row.translation_nees, row.rotation_nees = np.median(normalised, axis=0).tolist()
     optical_from_odom = make_pose(BODY_FROM_OPTICAL.T, np.zeros(3))
     row.trajectory = [truth[0][:3, 3].tolist()] + [
-        (truth[0] @ optical_from_odom @ r.pose)[:3, 3].tolist() for r in records]
+        (truth[0] @ optical_from_odom @ r.pose)[:3, 3].tolist() for r in records[:pairs]]
     return row
 
 
@@ -444,6 +464,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-frames", type=int, default=None, help="first N frames only")
     parser.add_argument("--threshold-px", type=float, default=VOSettings.threshold_px,
                         help="USAC_MAGSAC threshold in pixels")
+    parser.add_argument("--ransac-trials", type=int, default=1,
+                        help="monocular rows: run the VO this many times over the same "
+                             "matches in other orders and pool the errors (default: "
+                             "%(default)s)")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "vo_eval",
                         help="results.json and <bag>_trajectory.png go here")
     return parser
@@ -461,6 +485,8 @@ def run(args) -> tuple[list[Row], list[str]]:
     reason = settings.problem()
     if reason:
         raise ValueError(reason)
+    if args.ransac_trials < 1:
+        raise ValueError(f"--ransac-trials must be >= 1, got {args.ransac_trials}")
     if args.stereo:
         return run_stereo(args, settings)
     methods, notes = build_methods(_names(args), args.weights, args.max_keypoints)
@@ -478,7 +504,8 @@ def run(args) -> tuple[list[Row], list[str]]:
             source.images, source.headers = (source.images[:args.max_frames],
                                              source.headers[:args.max_frames])
             source.truth = source.truth and source.truth[:args.max_frames]
-        source_rows = [evaluate(method, source, settings) for method in methods]
+        source_rows = [evaluate(method, source, settings, args.ransac_trials)
+                       for method in methods]
         rows += source_rows
         if source.truth is not None and source_rows:
             plot = args.out / f"{source.name}_trajectory.png"
