@@ -21,14 +21,15 @@ def wait_until(predicate, timeout: float = 10.0) -> bool:
 @pytest.fixture
 def worker():
     processed, errors, drops = [], [], []
-    gate = threading.Event()
+    gate, busy = threading.Event(), threading.Event()
 
     def process(item, received):
+        busy.set()
         gate.wait(10)
         processed.append((item, threading.current_thread().name))
 
     w = NewestWorker(process, lambda: drops.append(1), errors.append, name="test-worker")
-    w.processed, w.errors, w.drops, w.gate = processed, errors, drops, gate
+    w.processed, w.errors, w.drops, w.gate, w.busy = processed, errors, drops, gate, busy
     yield w
     gate.set()
     w.stop()
@@ -52,6 +53,8 @@ def test_call_raises_the_functions_exception_in_the_caller(worker):
 
 def test_call_waits_for_the_frame_in_progress_then_runs_before_the_next(worker):
     worker.put("frame 1")  # held in process() until the gate opens
+    # taken from the slot before frame 2 arrives (else frame 2 replaces it: newest only)
+    assert worker.busy.wait(10)
     caller = threading.Thread(target=lambda: worker.call(
         lambda: worker.processed.append(("job", threading.current_thread().name))))
     caller.start()
