@@ -260,6 +260,8 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert "summary" in done.stdout and "frames in 6" in done.stdout
     assert str(out.resolve()) in done.stdout
+    # The backend choice is made before the nodes start (pinned to torch in the suite).
+    assert re.search(r"^backend auto at \d+x\d+: torch$", done.stdout, re.MULTILINE), done.stdout
     # A live line per frame that came out (the first may be dropped while discovery settles:
     # the summary counts it).
     assert re.search(r"^frame +\d+: +\d+ keypoints", done.stdout, re.MULTILINE), done.stdout

@@ -104,6 +104,28 @@ def read_bag(bag: Path, topic: str) -> tuple[int, dict[int, np.ndarray]]:
     return topics[topic].count, dict(zip(stamps, homographies, strict=False))
 
 
+def first_image(bag: Path, topic: str) -> np.ndarray | None:
+    """The bag's first image on ``topic`` as the extractor node receives it."""
+    with BagReader(bag) as reader:
+        for conn, _, raw in reader.messages(reader.connections_for([topic])):
+            return image_msg_to_extractor_input(reader.deserialize(raw, conn.msgtype))
+    return None
+
+
+def choose_backend(image: np.ndarray, weights: str) -> str:
+    """The extractor node's ``backend: auto`` choice for ``image``, made here first.
+
+    auto times torch and the installed engines on the first frame of each size (seconds on a
+    machine that has not timed them; cached per machine, variant, size, settings and threads).
+    Made here with the node's settings and environment before the nodes start, the node finds
+    it in the cache, instead of timing while a short bag plays past it."""
+    from ..pipeline import ExtractorSettings  # torch: only when the demo runs
+
+    extractor = ExtractorSettings(variant="A48", weights=weights, device="cpu").build()
+    extractor(image)
+    return extractor.backend
+
+
 def gt_fraction(ground_truth, stamp0: int, stamp1: int, points0, points1) -> float | None:
     """Fraction of matches whose frame-1 point maps within GT_PIXELS of its frame-0 point."""
     if stamp0 not in ground_truth or stamp1 not in ground_truth or len(points0) == 0:
@@ -289,6 +311,10 @@ def run(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(f"clidd demo: replaying {args.bag} ({args.topic}) into extractor + matcher; "
           f"output folder {out.resolve()}", flush=True)
+    image = first_image(args.bag, args.topic)
+    if image is not None:
+        print(f"backend auto at {image.shape[1]}x{image.shape[0]}: "
+              f"{choose_backend(image, args.weights or '')}", flush=True)
     # rcl cannot parse an empty `-p weights:=`; the node's default "" means shipped weights.
     weights = ["-p", f"weights:={args.weights}"] if args.weights else []
     nodes = [start_node("extractor_node", ["-r", f"image:={args.topic}", "-p", "variant:=A48",
