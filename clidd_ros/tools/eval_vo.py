@@ -230,6 +230,11 @@ def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1) -> R
     matches = [method.match(features[k][1], features[k + 1][1])
                for k in range(len(features) - 1)]
     truth = frames.truth
+    scale = None
+    if truth is not None:
+        scale = GroundTruthScale(len(truth))
+        for header, pose in zip(frames.headers, truth):
+            scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
     records = []
     for trial in range(trials):
         orders = np.random.default_rng(trial)
@@ -241,11 +246,6 @@ def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1) -> R
             messages.append(matches_to_pointcloud2(
                 features[k][0][idx0], features[k + 1][0][idx1], np.ones(len(idx0), np.float32),
                 idx0, idx1, frames.headers[k], frames.headers[k + 1], POINTCLOUD2, POINT_FIELD))
-        scale = None
-        if truth is not None:
-            scale = GroundTruthScale(len(truth))
-            for header, pose in zip(frames.headers, truth):
-                scale.add((header.stamp.sec, header.stamp.nanosec), pose[:3, 3])
         records += odometry_records(((msg, frames.camera_info) for msg in messages),
                                     settings, ground_truth=scale)
     return score(frames.name, method.name, records, truth, trials=trials)
