@@ -91,13 +91,18 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
              keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
              crop_size=64, seed=0)
     out = tmp_path / "run"
+    # "auto": the CPU here, the GPU where one is visible, so a GPU machine runs this test there
     cfg = TrainConfig(variant="A48", cache=str(cache), out=str(out), iterations=60,
-                      batch_size=2, checkpoint_every=30, threads=1)
+                      batch_size=2, checkpoint_every=30, threads=1, device="auto")
     exported = train(cfg)
     log = np.genfromtxt(out / "log.csv", delimiter=",", names=True)
     assert len(log) == 60
     assert log["us"][-10:].mean() < log["us"][:10].mean()
     assert (out / "loss_curve.png").stat().st_size > 0
+    device = json.loads((out / "summary.json").read_text())["device"]
+    assert device == (torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")
+    # The exported file holds CPU tensors whatever the device trained on.
+    assert {v.device.type for v in torch.load(exported, weights_only=True).values()} == {"cpu"}
     extractor = Extractor("A48", weights=exported, device="cpu")
     assert extractor(crops[0]).descriptors.shape[1] == 48
     # Resuming continues from the checkpoint instead of starting over.
@@ -130,6 +135,15 @@ def test_train_cli_refuses_init_with_resume_and_missing_init(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*base, "--init", str(tmp_path / "w.pt"), "--resume"])
     assert "give one of them" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*base, "--device", "tpu"])
+    assert "--device: device must be 'auto', 'cpu' or 'cuda[:N]', got 'tpu'" in \
+        capsys.readouterr().err
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit):
+            main([*base, "--device", "cuda"])
+        assert "--device: device='cuda' requested but CUDA is not available" in \
+            capsys.readouterr().err
 
 
 def test_teacher_loads_and_detects(shared_dir):

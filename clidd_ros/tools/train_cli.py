@@ -84,7 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "(the paper), or split bilinearly over its four pixels so the "
                              "sub-pixel refinement learns its position (default: "
                              "%(default)s)")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu",
+                        help="where the network trains: cpu, cuda[:N] or auto (cuda when "
+                             "available); batches are built on the CPU (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch CPU threads (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     parser.add_argument("--init", type=Path, default=None,
@@ -109,6 +113,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not 0.0 < args.parallax_fraction <= 1.0:
         parser.error(f"--parallax-fraction must be in (0, 1], got {args.parallax_fraction}")
+    from ..extractor import resolve_device
+    try:
+        resolve_device(args.device)
+    except (RuntimeError, ValueError) as exc:
+        parser.error(f"--device: {exc}")
     cache = args.cache or str(args.out.parent / f"teacher_cache_{args.crop_size}.npz")
     missing = [(name, build) for name, build in (
         (cache, lambda: build_cache(args.images, args.teacher, cache, args.crop_size,
@@ -130,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
                       warmup_iterations=args.warmup, weights_override=args.loss_weights,
                       parallax_cache=args.parallax_cache,
                       parallax_fraction=args.parallax_fraction,
-                      detection_target=args.detection_target,
+                      detection_target=args.detection_target, device=args.device,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from ..extractor import resolve_device
 from ..model import build_model, get_config
 from ..model.weights import load_into, read_state_dict, sha256_of
 from .data import HomographyRanges, make_pair, photometric
@@ -52,6 +53,7 @@ class TrainConfig:
     parallax_cache: str | None = None  # rendered 3D pairs (teacher.build_parallax_cache)
     parallax_fraction: float = 0.5  # of the samples, when parallax_cache is given
     detection_target: str = "nearest"  # losses.DETECTION_TARGETS: rounded or bilinear keypoints
+    device: str = "cpu"  # "cpu", "cuda[:N]" or "auto"; batches are built on the CPU either way
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
@@ -59,14 +61,15 @@ class TrainConfig:
         return tuple(self.weights_override or LOSS_WEIGHTS[self.variant])
 
 
-def _pad(points: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+def _pad(points: list[np.ndarray], device: torch.device
+         ) -> tuple[torch.Tensor, torch.Tensor]:
     n_max = max(len(p) for p in points)
     padded = torch.zeros(len(points), n_max, 2)
     valid = torch.zeros(len(points), n_max, dtype=torch.bool)
     for b, p in enumerate(points):
         padded[b, :len(p)] = torch.from_numpy(p)
         valid[b, :len(p)] = True
-    return padded, valid
+    return padded.to(device), valid.to(device)
 
 
 class TrainSample(NamedTuple):
@@ -79,32 +82,34 @@ class TrainSample(NamedTuple):
     visible: np.ndarray  # (N,) bool, keypoints_b inside B
 
 
-def _images(arrays: list[np.ndarray]) -> torch.Tensor:
-    return torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
+def _images(arrays: list[np.ndarray], device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.stack(arrays)).to(device).permute(0, 3, 1, 2).float() / 255.0
 
 
 def training_step(model, batch: list[TrainSample], weights,
                   detection_target: str = "nearest") -> dict[str, torch.Tensor]:
-    """The weighted DS + OP + US loss of one batch, with its parts."""
+    """The weighted DS + OP + US loss of one batch, with its parts, on the model's device."""
     w_ds, w_op, w_us = weights
-    images_a = _images([s.image_a for s in batch])
-    images_b = _images([s.image_b for s in batch])
+    device = next(model.parameters()).device
+    images_a = _images([s.image_a for s in batch], device)
+    images_b = _images([s.image_b for s in batch], device)
     size = tuple(images_a.shape[-2:])
     count = len(batch)
     levels = model.backbone(torch.cat([images_a, images_b]))
     logits = model.detect([level[:count] for level in levels])
-    kps_a, valid = _pad([s.keypoints_a for s in batch])
-    kps_b, _ = _pad([s.keypoints_b for s in batch])
+    kps_a, valid = _pad([s.keypoints_a for s in batch], device)
+    kps_b, _ = _pad([s.keypoints_b for s in batch], device)
     desc_a = model.describe([level[:count] for level in levels], kps_a, size, backend="torch")
     desc_b = model.describe([level[count:] for level in levels], kps_b, size, backend="torch")
     ds = torch.stack([
         dual_softmax_loss(desc_a[b][valid[b]], desc_b[b][valid[b]],
-                          torch.from_numpy(batch[b].visible))
+                          torch.from_numpy(batch[b].visible).to(device))
         for b in range(count)
     ]).mean()
-    op = torch.zeros(())
+    op = torch.zeros((), device=device)
     if w_op > 0:
         teacher = torch.from_numpy(np.concatenate([s.teacher_descriptors for s in batch]))
+        teacher = teacher.to(device)
         op = orthogonal_procrustes_loss(desc_a[valid], teacher)
     us = unfold_softmax_loss(logits, [torch.from_numpy(s.detections) for s in batch],
                              target=detection_target)
@@ -201,8 +206,9 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     out.mkdir(parents=True, exist_ok=True)
     checkpoint_path = out / "checkpoint.pt"
     log_path = out / "log.csv"
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
-    model = build_model(get_config(cfg.variant)).train()
+    model = build_model(get_config(cfg.variant)).to(device).train()
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     cache_files = cfg.cache.split(",")
     data = [check_cache(f, cfg.images) if cfg.images else cache_provenance(f)
@@ -276,11 +282,13 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     wall = time.time() - started
     _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall, cfg, segment)
     exported = out / f"{cfg.variant}.pt"
-    torch.save({k: v.half() if v.is_floating_point() else v
+    torch.save({k: (v.half() if v.is_floating_point() else v).cpu()
                 for k, v in model.state_dict().items()}, exported)
     summary = {"variant": cfg.variant, "iterations": iteration, "wall_time_s": round(wall, 1),
                "machine": f"{platform.machine()} {platform.processor() or ''} "
                           f"{torch.get_num_threads()} threads".strip(),
+               "device": torch.cuda.get_device_name(device) if device.type == "cuda"
+               else "cpu",
                "final_losses": last, "config": asdict(cfg), "data": data}
     if (out / "init.json").is_file():
         summary["init"] = json.loads((out / "init.json").read_text())
