@@ -150,7 +150,7 @@ class Extractor:
         nms_radius: int = 2,
         score_threshold: float | None = None,
         max_image_size: int | None = None,
-        subpixel: bool = False,
+        subpixel: bool = True,
         fuse: bool = True,
         **ablation,
     ):

@@ -73,7 +73,7 @@ class ExtractorSettings:
     nms_radius: int = 2
     score_threshold: float = float("-inf")
     max_image_size: int = 0
-    subpixel: bool = False
+    subpixel: bool = True
     target_fps: float = 0.0  # variant auto: budget 1000 / target_fps ms; 0 = unset
     latency_budget_ms: float = 0.0  # variant auto: wins over target_fps when > 0
 

@@ -34,9 +34,9 @@
     score_threshold: -.inf
     # Longer side the network runs at (input resized down); 0 = the input size.
     max_image_size: 0
-    # Refine keypoints by a soft-argmax over the NMS window (sub-pixel positions; off reproduces
-    # the authors' integer-pixel keypoints).
-    subpixel: false
+    # Refine keypoints by a soft-argmax over the NMS window (sub-pixel positions, what the
+    # shipped weights are measured with; off gives the authors' integer-pixel keypoints).
+    subpixel: true
     # Descriptors on `features`: float32, or int8 (round(127 v), 4x smaller). One of: float32,
     # int8.
     descriptor_encoding: "float32"

@@ -18,6 +18,7 @@ from clidd_ros.evaluation.pose import (
 )
 from clidd_ros.render import render, rotation_about, to_uint8
 from clidd_ros.render.scenes import default_camera, room_scene, room_trajectory
+from clidd_ros.tools.eval_cli import build_pose_parser, methods_from_args
 from clidd_ros.tools.eval_cli import main as eval_main
 
 
@@ -87,7 +88,8 @@ def test_pose_eval_on_rendered_scenes(tmp_path, capsys):
     assert min(p["error_deg"] for p in wrong) > 20.0, wrong
     assert row["scenes"]["room"]["AUC@10"] > row["scenes"]["room_wrong"]["AUC@10"] + 20
     assert (out / "auc_vs_fps.png").stat().st_size > 1000
-    assert (out / "results.csv").read_text().startswith("method,matcher,weights_sha256,AUC@5")
+    assert (out / "results.csv").read_text().startswith(
+        "method,matcher,weights_sha256,keypoints,AUC@5")
 
 
 def test_pose_eval_names_a_malformed_cameras_file(tmp_path, capsys):
@@ -159,3 +161,18 @@ def test_max_image_size_runs_the_network_smaller_with_keypoints_in_image_pixels(
     assert rows[None]["method"] == "CLIDD-A48" and rows[160]["method"] == "CLIDD-A48 max 160 px"
     # measured AUC@10: 83.7 at 320x240, 58.6 with the network at 160x96 (fewer, coarser points)
     assert rows[None]["AUC@10"] > 70.0 and 40.0 < rows[160]["AUC@10"] < rows[None]["AUC@10"]
+
+
+@pytest.mark.parametrize(("flags", "expected"), [
+    ([], [("CLIDD-A48", "subpixel")]),
+    (["--keypoints", "integer"], [("CLIDD-A48 integer", "integer")]),
+    (["--keypoints", "both"], [("CLIDD-A48", "subpixel"), ("CLIDD-A48 integer", "integer")]),
+    (["--subpixel"], [("CLIDD-A48", "subpixel"), ("CLIDD-A48 integer", "integer")]),
+    (["--baselines", "SIFT"], [("CLIDD-A48", "subpixel"), ("SIFT", None)]),
+])
+def test_keypoint_modes_name_their_rows(flags, expected):
+    """Sub-pixel keypoints are the default (the extractor's); integer rows say so in their name
+    and in their keypoints field, which ship_weights reads."""
+    args = build_pose_parser().parse_args(["--root", ".", "--variant", "A48", *flags])
+    methods = methods_from_args(args)
+    assert [(m.name, m.keypoints) for m in methods] == expected

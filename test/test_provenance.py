@@ -90,17 +90,33 @@ def test_ship_weights_attaches_real_metrics_only_to_the_measured_file(tmp_path, 
     pose = tmp_path / "pose.json"
     pose.write_text(json.dumps([
         {"method": "CLIDD-M64 (M64.pt)", "matcher": "mnn", "weights_sha256": new_sha,
-         "AUC@5": 63.0, "AUC@10": 77.0, "AUC@20": 85.0, "pairs": 185,
-         "scenes": {"a": {"AUC@10": 70.0}}},
-        {"method": "CLIDD-M64", "matcher": "mnn", "weights_sha256": "00" * 32, "AUC@10": 1.0},
+         "keypoints": "subpixel", "AUC@5": 63.0, "AUC@10": 77.0, "AUC@20": 85.0,
+         "pairs": 185, "scenes": {"a": {"AUC@10": 70.0}}},
+        {"method": "CLIDD-M64 (M64.pt) integer", "matcher": "mnn", "weights_sha256": new_sha,
+         "keypoints": "integer", "AUC@10": 3.0},
+        {"method": "CLIDD-M64", "matcher": "mnn", "weights_sha256": "00" * 32,
+         "keypoints": "subpixel", "AUC@10": 1.0},
         {"method": "CLIDD-M64 (M64.pt)", "matcher": "dual_softmax", "weights_sha256": new_sha,
-         "AUC@10": 2.0}]))
+         "keypoints": "subpixel", "AUC@10": 2.0}]))
     assert ship_weights.main([str(tmp_path / "runs"), "M64", "--real-pose", str(pose)]) == 0
     entry = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
     assert entry["training_data"] == {"caches": data}
     real = entry["real_metrics"]["pose"]
     assert (real["AUC@10"], real["per_scene_AUC@10"]) == (77.0, {"a": 70.0})
-    assert "185 real pairs" in real["protocol"]
+    assert "185 real pairs" in real["protocol"] and "sub-pixel keypoints" in real["protocol"]
+    # Results written before rows had a keypoints field name only their sub-pixel rows.
+    legacy = tmp_path / "legacy_pose.json"
+    legacy.write_text(json.dumps([
+        {"method": "CLIDD-M64 (M64.pt)", "matcher": "mnn", "weights_sha256": new_sha,
+         "AUC@10": 76.0},
+        {"method": "CLIDD-M64 (M64.pt) subpixel", "matcher": "mnn", "weights_sha256": new_sha,
+         "AUC@10": 78.0}]))
+    for mode, expected in (("integer", 76.0), ("subpixel", 78.0)):
+        assert ship_weights.main(["--metrics-only", "M64", "--real-pose", str(legacy),
+                                  "--keypoints", mode]) == 0
+        recorded = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
+        assert recorded["real_metrics"]["pose"]["AUC@10"] == expected
+    assert ship_weights.main(["--metrics-only", "M64", "--real-pose", str(pose)]) == 0
     # metrics of other weights never land on this entry
     homography = tmp_path / "homography.json"
     homography.write_text(json.dumps([{"method": "CLIDD-M64", "matcher": "mnn",
@@ -134,8 +150,9 @@ def test_new_weights_never_inherit_the_validation_metrics_of_the_file_they_repla
     assert "metrics" not in entry  # the old file's figures are not this file's
     # an evaluation of the shipped file (rows named CLIDD-M64) records them afterwards
     val = tmp_path / "val.json"
-    val.write_text(json.dumps([{"method": "CLIDD-M64", "MHA@3": 100.0, "corner_errors": [1]},
-                               {"method": "CLIDD-M64 (other.pt)", "MHA@3": 1.0}]))
+    val.write_text(json.dumps([
+        {"method": "CLIDD-M64", "keypoints": "subpixel", "MHA@3": 100.0, "corner_errors": [1]},
+        {"method": "CLIDD-M64 (other.pt)", "keypoints": "subpixel", "MHA@3": 1.0}]))
     assert ship_weights.main(["--metrics-only", "M64", "--metrics", str(val),
                               "--eval-protocol", "62 pairs"]) == 0
     entry = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]

@@ -128,22 +128,24 @@ def shipped():
     return ExtractorSettings(device="cpu", max_keypoints=300).build()
 
 
-def assert_same_features(batched, single, atol: float = 1e-4) -> None:
+def assert_same_features(batched, single, atol: float = 1e-4, position_tol: float = 1e-3
+                         ) -> None:
     """The same keypoints with the same scores and descriptors (to ``atol``), in any order
     among equal scores: a batched convolution sums in another order, so two keypoints whose
-    scores agree to ~1e-6 may trade places, or trade the last place of max_keypoints."""
-    def by_position(features):
-        return {tuple(point): k for k, point in enumerate(features.keypoints.tolist())}
-
-    a, b = by_position(batched), by_position(single)
-    assert len(a) == len(batched.keypoints) and len(b) == len(single.keypoints)
-    for only, rows, features in ((a.keys() - b.keys(), a, batched),
-                                 (b.keys() - a.keys(), b, single)):
+    scores agree to ~1e-6 may trade places, or trade the last place of max_keypoints. The same
+    keypoint is the same pixel, or for sub-pixel ones (the default) a position within
+    ``position_tol`` px: their soft-argmax is of logits that differ by float rounding."""
+    distance = np.abs(batched.keypoints[:, None] - single.keypoints[None]).max(axis=2)
+    nearest = distance.argmin(axis=1) if distance.size else np.empty(0, np.int64)
+    pairs = [(i, j) for i, j in enumerate(nearest) if distance[i, j] <= position_tol]
+    rows_a = np.array([i for i, _ in pairs], np.int64)
+    rows_b = np.array([j for _, j in pairs], np.int64)
+    assert len(np.unique(rows_b)) == len(rows_b)  # one partner each
+    for features, rows in ((batched, rows_a), (single, rows_b)):
+        only = np.setdiff1d(np.arange(len(features.keypoints)), rows)
         cut = features.scores.min()  # only at the max_keypoints cut, only on a tie
-        assert all(abs(features.scores[rows[point]] - cut) <= atol for point in only), only
-    common = sorted(a.keys() & b.keys())
-    assert len(common) >= 0.99 * len(b)
-    rows_a, rows_b = [a[p] for p in common], [b[p] for p in common]
+        assert np.all(np.abs(features.scores[only] - cut) <= atol), features.keypoints[only]
+    assert len(pairs) >= 0.99 * len(single.keypoints)
     np.testing.assert_allclose(batched.scores[rows_a], single.scores[rows_b], atol=atol)
     np.testing.assert_allclose(batched.descriptors[rows_a], single.descriptors[rows_b],
                                atol=atol)

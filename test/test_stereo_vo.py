@@ -361,7 +361,7 @@ def test_cli_stereo_writes_table_json_and_plot_and_refuses_orb(tmp_path, capsys)
     assert "stereo_room" in out and "len% med" in out
     rows = json.loads((tmp_path / "results.json").read_text())
     assert [(r["method"], r["pairs"], r["metric"]) for r in rows] == [
-        ("CLIDD-A48 subpixel stereo", 2, True), ("CLIDD-A48 subpixel mono", 2, False)]
+        ("CLIDD-A48 stereo", 2, True), ("CLIDD-A48 mono", 2, False)]
     for row in rows:  # random descriptors: whatever failed is counted by its reason
         assert sum(row["failure_reasons"].values()) == row["failures"] <= 2
     assert (tmp_path / "stereo_room_stereo_trajectory.png").stat().st_size > 10_000

@@ -180,8 +180,10 @@ def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp
         "final_losses": {"loss": 1.0}, "config": {"variant": "A48"},
         "init": {"path": "runs/init/A48.pt", "sha256": start_hash}}))
     metrics = tmp_path / "results.json"
-    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "MHA@3": 97.0},
-                                   {"method": "CLIDD-A48 subpixel", "MHA@3": 1.0}]))
+    metrics.write_text(json.dumps([
+        {"method": "CLIDD-A48", "keypoints": "subpixel", "MHA@3": 97.0},
+        {"method": "CLIDD-A48 integer", "keypoints": "integer", "MHA@3": 1.0},
+        {"method": "CLIDD-A48 max 320 px", "keypoints": "subpixel", "MHA@3": 2.0}]))
     assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
     entry = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
     assert (shipped / "A48.pt").read_bytes() == exported.read_bytes()
@@ -190,7 +192,8 @@ def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp
     assert entry["fine_tuned_from"] == {"sha256": start_hash, "iterations": 11709,
                                         "wall_time_s": 3000.1}
     # Shipped again with fresh metrics: the same file, so the same origin.
-    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "MHA@3": 98.0}]))
+    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "keypoints": "subpixel",
+                                    "MHA@3": 98.0}]))
     assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
     again = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
     assert again["metrics"] == {"MHA@3": 98.0}

@@ -27,6 +27,7 @@ class Method:
     binary: bool = False  # Hamming-distance descriptors (ORB)
     matcher: str = "mnn"  # for float descriptors; binary ones are always matched by MNN
     weights_sha256: str | None = None  # the CLIDD weights evaluated (results name them)
+    keypoints: str | None = None  # CLIDD rows: "subpixel" (the default) or "integer"
 
     def match(self, desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest neighbours (the default protocol) or dual-softmax (the paper's
@@ -60,11 +61,24 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
     label = f"CLIDD-{variant}"
     if weights is not None:
         label += f" ({Path(str(weights)).name})"
-    if kwargs.get("subpixel"):
-        label += " subpixel"
+    if not extractor.subpixel:
+        label += " integer"
     if kwargs.get("max_image_size"):
         label += f" max {kwargs['max_image_size']} px"
-    return Method(label, detect, weights_sha256=extractor.weights_sha256())
+    return Method(label, detect, weights_sha256=extractor.weights_sha256(),
+                  keypoints=keypoint_mode(extractor.subpixel))
+
+
+def keypoint_mode(subpixel: bool) -> str:
+    return "subpixel" if subpixel else "integer"
+
+
+def row_keypoints(row: dict) -> str | None:
+    """"subpixel" or "integer" for a CLIDD result row, None for other methods. Rows written
+    before the field (until 2026-12-22, integer keypoints by default) tell it by their name."""
+    if not row["method"].startswith("CLIDD-"):
+        return None
+    return row.get("keypoints") or keypoint_mode("subpixel" in row["method"].split())
 
 
 def opencv_method(name: str, max_keypoints: int = 1024) -> Method:

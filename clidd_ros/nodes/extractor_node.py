@@ -103,8 +103,9 @@ PARAMS = (
           "max_keypoints best whatever their score."),
     Param("max_image_size", 0, "Longer side the network runs at (input resized down); 0 = "
           "the input size.", int_range=(0, 16384)),
-    Param("subpixel", False, "Refine keypoints by a soft-argmax over the NMS window (sub-pixel "
-          "positions; off reproduces the authors' integer-pixel keypoints)."),
+    Param("subpixel", True, "Refine keypoints by a soft-argmax over the NMS window (sub-pixel "
+          "positions, what the shipped weights are measured with; off gives the authors' "
+          "integer-pixel keypoints)."),
     Param("descriptor_encoding", "float32", "Descriptors on `features`: float32, or int8 "
           "(round(127 v), 4x smaller).", choices=DESCRIPTOR_ENCODINGS),
     Param("publish_debug_image", False, "Always publish `features/debug_image`; when false it "

@@ -8,7 +8,8 @@
       synthetic homographies of single photos (MHA@1/3/5, precision@3px, inliers)
   clidd-eval vo ...   (visual-odometry front-end evaluation, see `clidd-eval vo --help`)
 
-methods: --variant V (repeatable, or 'all') [--weights FILE per variant] [--subpixel]
+methods: --variant V (repeatable, or 'all') [--weights FILE per variant]
+         [--keypoints subpixel|integer|both]
          [--baselines ORB,SIFT,aliked-t16,aliked-n16,aliked-n32] [--matcher mnn|dual_softmax]
 
 Exit status: 0 done; 2 bad arguments or unreadable input.
@@ -25,6 +26,7 @@ from ..evaluation.methods import MATCHERS
 from ..model.config import VARIANTS
 
 BASELINES = ("ORB", "SIFT", "aliked-t16", "aliked-n16", "aliked-n32")
+KEYPOINT_MODES = ("subpixel", "integer", "both")
 
 
 def _add_method_arguments(parser: argparse.ArgumentParser, keypoints: int) -> None:
@@ -35,8 +37,13 @@ def _add_method_arguments(parser: argparse.ArgumentParser, keypoints: int) -> No
                         help="weights file(s), one per --variant (default: shipped)")
     parser.add_argument("--baselines", default="",
                         help=f"comma-separated rows among {', '.join(BASELINES)}")
-    parser.add_argument("--subpixel", action="store_true",
-                        help="add a row per CLIDD variant with sub-pixel keypoint refinement")
+    parser.add_argument("--keypoints", choices=KEYPOINT_MODES, default="subpixel",
+                        help="CLIDD keypoint positions: sub-pixel refined (the extractor's "
+                             "default), integer pixels (rows named '... integer'), or a row "
+                             "of each (default: %(default)s)")
+    parser.add_argument("--subpixel", dest="keypoints", action="store_const", const="both",
+                        help="the same as --keypoints both (the flag of the results recorded "
+                             "until 2026-12-22, when integer keypoints were the default)")
     parser.add_argument("--max-keypoints", type=int, default=keypoints,
                         help="keypoints per image (default: %(default)s)")
     parser.add_argument("--max-image-size", type=int, default=None,
@@ -103,10 +110,10 @@ def methods_from_args(args) -> list:
         raise ValueError("give one --weights per --variant (or none)")
     methods = []
     size = {"max_image_size": args.max_image_size} if args.max_image_size else {}
+    modes = [True, False] if args.keypoints == "both" else [args.keypoints == "subpixel"]
     for variant, path in zip(variants, weights):
-        methods.append(clidd_method(variant, path, args.max_keypoints, **size))
-        if args.subpixel:
-            methods.append(clidd_method(variant, path, args.max_keypoints, subpixel=True,
+        for subpixel in modes:
+            methods.append(clidd_method(variant, path, args.max_keypoints, subpixel=subpixel,
                                         **size))
     for name in filter(None, (b.strip() for b in args.baselines.split(","))):
         if name.upper() in ("ORB", "SIFT"):
@@ -172,7 +179,8 @@ def run_homography(args) -> int:
     print(f"{'method':<28}{'MHA@1':>7}{'MHA@3':>7}{'MHA@5':>7}{'prec@3':>8}{'match':>7}"
           f"{'inl':>6}{'s/img':>8}")
     for method in methods:
-        row = {"method": method.name, **evaluate_pairs(method, pairs)}
+        row = {"method": method.name, "keypoints": method.keypoints,
+               **evaluate_pairs(method, pairs)}
         results.append(row)
         print(f"{row['method']:<28}{row['MHA@1']:>7.1f}{row['MHA@3']:>7.1f}{row['MHA@5']:>7.1f}"
               f"{row['precision@3']:>8.1f}{row['matches']:>7.0f}{row['inliers']:>6.0f}"
@@ -196,7 +204,7 @@ def run_real_homography(args) -> int:
     results = []
     for method in methods:
         row = {"method": method.name, "matcher": method.matcher,
-               "weights_sha256": method.weights_sha256,
+               "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
                **evaluate_pairs(method, pairs, thresholds)}
         results.append(row)
         print(f"{row['method']:<28}" + "".join(f"{row[f'MHA@{t}']:>8.1f}" for t in thresholds)
@@ -227,7 +235,8 @@ def run_pose(args) -> int:
         summary = summarise(pair_results)
         overall = summary["all"]
         row = {"method": method.name, "matcher": method.matcher,
-               "weights_sha256": method.weights_sha256, **overall,
+               "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
+               **overall,
                "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
                "scenes": {n: summary[n] for n in names},
                "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),

@@ -342,7 +342,7 @@ def evaluate_stereo(variant: str, frames: StereoFrames, settings: VOSettings,
             mono_records.append(mono.process(sequential))
         stereo.add_stereo(matched(left, right))
         previous = left
-    name = f"CLIDD-{variant} subpixel"
+    name = f"CLIDD-{variant}"
     return (score(frames.name, f"{name} stereo", stereo_records, frames.truth, metric=True),
             score(frames.name, f"{name} mono", mono_records, frames.truth))
 

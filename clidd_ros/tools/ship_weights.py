@@ -2,12 +2,13 @@
 (re)write manifest.json with hashes, training provenance and validation metrics.
 
   python -m clidd_ros.tools.ship_weights RUNS_DIR [--metrics results.json] [VARIANT ...]
-      [--real-pose results.json] [--real-homography results.json]
+      [--real-pose results.json] [--real-homography results.json] [--keypoints MODE]
   python -m clidd_ros.tools.ship_weights --metrics-only --real-pose ... [VARIANT ...]
 
 Real-pair metrics (``clidd-eval pose`` / ``clidd-eval homography`` results) are recorded for
 a variant only from rows whose ``weights_sha256`` is the shipped file's: figures can never
-be attached to weights they were not measured on.
+be attached to weights they were not measured on. Only rows of the ``--keypoints`` mode
+(sub-pixel, the extractor's default) and the MNN matcher are read.
 """
 from __future__ import annotations
 
@@ -17,15 +18,17 @@ import shutil
 import sys
 from pathlib import Path
 
+from ..evaluation.methods import row_keypoints
 from ..model.config import VARIANTS
 from ..model.weights import MANIFEST, WEIGHTS_DIR, sha256_of, shipped_path
 
 REAL_POSE_PROTOCOL = ("clidd-eval pose --root ../shared/data/realval/pose: 185 real pairs "
-                      "of 6 calibrated scenes, 2048 keypoints, MNN, essential matrix "
+                      "of 6 calibrated scenes, 2048 {keypoints} keypoints, MNN, essential matrix "
                       "USAC_MAGSAC at 1 px / focal, error = max(rotation, translation "
                       "direction), failure = 180 deg, AUC in %")
 REAL_HOMOGRAPHY_PROTOCOL = ("clidd-eval homography --root ../shared/data/realval/homography: "
-                            "14 extreme-viewpoint planar pairs (EVD), 2048 keypoints, MNN, "
+                            "14 extreme-viewpoint planar pairs (EVD), 2048 {keypoints} "
+                            "keypoints, MNN, "
                             "USAC_MAGSAC 3 px, MHA@t = % of pairs with mean corner error <= t")
 POSE_KEYS = ("AUC@5", "AUC@10", "AUC@20", "median_error_deg", "matches", "inliers", "pairs")
 HOMOGRAPHY_KEYS = ("MHA@1", "MHA@3", "MHA@5", "MHA@10", "precision@3", "matches", "inliers",
@@ -47,14 +50,15 @@ def training_data(summary: dict) -> dict:
                     "files are gone", "caches": files}
 
 
-def _real_rows(path: Path | None, keys: tuple[str, ...]) -> dict[str, dict]:
-    """clidd-eval pose/homography rows at the default settings -> {weights sha256: metrics}."""
+def _real_rows(path: Path | None, keys: tuple[str, ...], keypoints: str) -> dict[str, dict]:
+    """clidd-eval pose/homography CLIDD rows with MNN and ``keypoints`` positions ->
+    {weights sha256: metrics}."""
     if path is None:
         return {}
     found = {}
     for row in json.loads(path.read_text()):
-        if not row["method"].startswith("CLIDD-") or "subpixel" in row["method"] \
-                or row.get("matcher", "mnn") != "mnn" or not row.get("weights_sha256"):
+        if row_keypoints(row) != keypoints or row.get("matcher", "mnn") != "mnn" \
+                or not row.get("weights_sha256"):
             continue
         metrics = {k: row[k] for k in keys if k in row}
         if "scenes" in row:
@@ -63,16 +67,17 @@ def _real_rows(path: Path | None, keys: tuple[str, ...]) -> dict[str, dict]:
     return found
 
 
-def _metrics_by_variant(paths: list[Path]) -> dict[str, dict]:
-    """clidd-eval results.json rows named 'CLIDD-<V>...' -> {V: metrics}."""
+def _metrics_by_variant(paths: list[Path], keypoints: str) -> dict[str, dict]:
+    """clidd-eval results.json rows of the shipped files ('CLIDD-<V>', no weights file or
+    size cap named) with ``keypoints`` positions -> {V: metrics}."""
     found = {}
     for path in paths:
         for row in json.loads(path.read_text()):
-            name = row["method"]
-            if name.startswith("CLIDD-") and " " not in name:  # default settings rows only
-                variant = name.removeprefix("CLIDD-")
-                found[variant] = {k: v for k, v in row.items()
-                                  if k not in ("method", "corner_errors")}
+            name, *qualifiers = row["method"].split()
+            if row_keypoints(row) == keypoints \
+                    and set(qualifiers) <= {"integer", "subpixel"}:
+                found[name.removeprefix("CLIDD-")] = {k: v for k, v in row.items() if k not in (
+                    "method", "keypoints", "corner_errors")}
     return found
 
 
@@ -112,19 +117,25 @@ def main(argv: list[str] | None = None) -> int:
                         help="clidd-eval homography results.json (real planar pairs)")
     parser.add_argument("--metrics", type=Path, action="append", default=[],
                         help="clidd-eval results.json with validation rows")
+    parser.add_argument("--keypoints", choices=("subpixel", "integer"), default="subpixel",
+                        help="read the rows of this keypoint mode (default: %(default)s, the "
+                             "extractor's)")
     parser.add_argument("--eval-protocol", default="clidd-eval on ../shared/data/images/val: "
-                        "62 synthetic homography pairs, 640x480, 1024 keypoints, MNN, "
-                        "USAC_MAGSAC, seed 0")
+                        "62 synthetic homography pairs, 640x480, 1024 {keypoints} keypoints, "
+                        "MNN, USAC_MAGSAC, seed 0")
     args = parser.parse_args(argv)
     if args.metrics_only and args.runs is not None and args.runs.name in VARIANTS:
         args.variants, args.runs = [args.runs.name, *args.variants], None
     if args.runs is None and not args.metrics_only:
         parser.error("give RUNS_DIR, or --metrics-only")
     manifest = json.loads(MANIFEST.read_text()) if MANIFEST.is_file() else {"variants": {}}
-    metrics = _metrics_by_variant(args.metrics)
-    real = {"pose": (_real_rows(args.real_pose, POSE_KEYS), REAL_POSE_PROTOCOL),
-            "homography": (_real_rows(args.real_homography, HOMOGRAPHY_KEYS),
-                           REAL_HOMOGRAPHY_PROTOCOL)}
+    metrics = _metrics_by_variant(args.metrics, args.keypoints)
+    mode = {"keypoints": "sub-pixel" if args.keypoints == "subpixel" else "integer"}
+    eval_protocol = args.eval_protocol.format(**mode)
+    real = {"pose": (_real_rows(args.real_pose, POSE_KEYS, args.keypoints),
+                     REAL_POSE_PROTOCOL.format(**mode)),
+            "homography": (_real_rows(args.real_homography, HOMOGRAPHY_KEYS, args.keypoints),
+                           REAL_HOMOGRAPHY_PROTOCOL.format(**mode))}
     for variant in args.variants or list(VARIANTS):
         if args.metrics_only:
             entry = manifest["variants"].get(variant)
@@ -134,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"recorded real-pair metrics of {variant}")
             if variant in metrics:  # rows named CLIDD-<V>: measured on the shipped file
                 entry["metrics"] = metrics[variant]
-                entry["metrics_protocol"] = args.eval_protocol
+                entry["metrics_protocol"] = eval_protocol
                 print(f"recorded validation metrics of {variant}")
             continue
         run = args.runs / variant
@@ -161,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
             entry["fine_tuned_from"] = _origin(summary["init"], previous, entry["sha256"])
         if variant in metrics:
             entry["metrics"] = metrics[variant]
-            entry["metrics_protocol"] = args.eval_protocol
+            entry["metrics_protocol"] = eval_protocol
         elif "metrics" in previous and previous.get("sha256") == entry["sha256"]:
             # only the figures of this very file; new weights wait for their own
             entry["metrics"] = previous["metrics"]
