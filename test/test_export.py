@@ -239,6 +239,36 @@ def test_cli_exports_shipped_a48_with_sidecar(tmp_path, capsys):
     image = cv2.resize(procedural_texture(300, 400, seed=9), (320, 224),
                        interpolation=cv2.INTER_AREA)
     assert_graphs_match_torch(extractor, paths, image)
+    assert_sidecar_subpixel_step_gives_the_extractors_keypoints(extractor, paths, image)
+
+
+def assert_sidecar_subpixel_step_gives_the_extractors_keypoints(extractor, paths, image):
+    """A consumer of the graphs who follows the sidecar's "subpixel" recipe (written out here
+    in numpy) gets the keypoints and descriptors of the extractor's default, sub-pixel ones."""
+    assert extractor.subpixel and "softmax" in json.loads(
+        paths["sidecar"].read_text())["postprocess"]["subpixel"]
+    logits, *levels, top_scores, top_indices = _session(paths["dense_rgb8"]).run(
+        None, {"image": image[None]})
+    height, width = logits.shape[-2:]
+    kept = top_indices[0][np.isfinite(top_scores[0])]
+    pixels = np.stack([kept % width, kept // width], axis=1)
+    r = max(extractor.nms_radius, 1)
+    dy, dx = (d.ravel() for d in np.mgrid[-r:r + 1, -r:r + 1])
+    window = logits[0, 0][np.clip(pixels[:, 1:] + dy, 0, height - 1),
+                          np.clip(pixels[:, :1] + dx, 0, width - 1)]
+    weights = np.exp(window - window.max(axis=1, keepdims=True))
+    weights /= weights.sum(axis=1, keepdims=True)
+    keypoints = pixels + np.stack([(weights * dx).sum(1), (weights * dy).sum(1)], axis=1)
+    descriptors = _session(paths["describe"]).run(None, {
+        "level1": levels[0], "level2": levels[1], "level3": levels[2],
+        "keypoints": keypoints[None].astype(np.float32)})[0][0]
+    features = extractor(image)
+    distance = np.abs(features.keypoints[:, None] - keypoints[None]).max(axis=2)
+    nearest = distance.argmin(axis=1)
+    assert len(features) == len(keypoints) > 500
+    np.testing.assert_array_less(distance[np.arange(len(nearest)), nearest], 1e-3)
+    assert len(np.unique(nearest)) == len(nearest)
+    np.testing.assert_allclose(features.descriptors, descriptors[nearest], rtol=0, atol=TOL)
 
 
 def test_shipped_a48_on_a_real_photograph(shared_dir, tmp_path):

@@ -302,6 +302,11 @@ def export_onnx(model: CLIDD, net_size: tuple[int, int], folder: str | Path, pre
             "from_the_graph": ("with top_k inside: keep the top_scores > the threshold (> -inf "
                                "without one); pixel (x, y) = (i % W, i // W) of each top_indices "
                                "i; NMS, border and top-k are done"),
+            "subpixel": ("the extractor's default, with which the shipped weights are "
+                         "measured: shift each kept pixel (x, y) by sum(w * (dx, dy)) over the "
+                         "offsets dx, dy in [-r, r], r = max(nms_radius, 1), w = softmax of the "
+                         "logits at (x + dx, y + dy) (clamped into the image); describe at the "
+                         "shifted positions"),
             "score": "logit; > 0 means more likely a keypoint than not",
         },
     }
