@@ -11,6 +11,8 @@ import pytest
 from clidd_ros.evaluation.homography import real_pairs
 from clidd_ros.evaluation.pose import (
     Camera,
+    PoseResult,
+    leave_one_scene_out,
     load_scenes,
     pose_auc,
     pose_error,
@@ -18,7 +20,7 @@ from clidd_ros.evaluation.pose import (
 )
 from clidd_ros.render import render, rotation_about, to_uint8
 from clidd_ros.render.scenes import default_camera, room_scene, room_trajectory
-from clidd_ros.tools.eval_cli import build_pose_parser, methods_from_args
+from clidd_ros.tools.eval_cli import build_pose_parser, gains_against_first, methods_from_args
 from clidd_ros.tools.eval_cli import main as eval_main
 
 
@@ -87,6 +89,10 @@ def test_pose_eval_on_rendered_scenes(tmp_path, capsys):
              p["pair"][1] == "08.png"]
     assert min(p["error_deg"] for p in wrong) > 20.0, wrong
     assert row["scenes"]["room"]["AUC@10"] > row["scenes"]["room_wrong"]["AUC@10"] + 20
+    # leaving out the scene with the wrong ground truth leaves the exact one's AUC
+    without = row["AUC@10_leave_one_scene_out"]
+    assert without["room_wrong"] == pytest.approx(row["scenes"]["room"]["AUC@10"])
+    assert without["room"] == pytest.approx(row["scenes"]["room_wrong"]["AUC@10"])
     assert (out / "auc_vs_fps.png").stat().st_size > 1000
     assert (out / "results.csv").read_text().startswith(
         "method,matcher,weights_sha256,keypoints,AUC@5")
@@ -176,3 +182,30 @@ def test_keypoint_modes_name_their_rows(flags, expected):
     args = build_pose_parser().parse_args(["--root", ".", "--variant", "A48", *flags])
     methods = methods_from_args(args)
     assert [(m.name, m.keypoints) for m in methods] == expected
+
+
+def _row(method: str, errors: dict[str, list[float]]) -> dict:
+    """A pose result row as clidd-eval writes it, from per-scene pair errors."""
+    results = [PoseResult(scene, (f"{k}a", f"{k}b"), error, 100, 50)
+               for scene, scene_errors in errors.items()
+               for k, error in enumerate(scene_errors)]
+    return {"method": method, "matcher": "mnn", "keypoints": "subpixel",
+            "AUC@10": pose_auc(np.array([r.error_deg for r in results]))["AUC@10"],
+            "pairs_detail": [{"scene": r.scene, "pair": list(r.pair), "error_deg": r.error_deg,
+                              "matches": r.matches, "inliers": r.inliers} for r in results]}
+
+
+def test_leave_one_scene_out_shows_a_gain_that_one_scene_makes_alone():
+    """B gains overall only because 4 pairs of scene 'small' go from failures to 1 degree;
+    on the other two scenes it is worse: the shipping rule must see that."""
+    base = _row("CLIDD-G128 (old.pt)", {"a": [2.0] * 10, "b": [3.0] * 10, "small": [180.0] * 4})
+    new = _row("CLIDD-G128 (new.pt)", {"a": [2.5] * 10, "b": [3.5] * 10, "small": [1.0] * 4})
+    assert new["AUC@10"] > base["AUC@10"] + 10
+    without = leave_one_scene_out([PoseResult(p["scene"], tuple(p["pair"]), p["error_deg"], 0, 0)
+                                   for p in new["pairs_detail"]])
+    assert without["small"] == pytest.approx(pose_auc(np.array([2.5] * 10 + [3.5] * 10))[
+        "AUC@10"])
+    other = _row("CLIDD-M64", {"a": [1.0] * 10, "b": [1.0] * 10, "small": [1.0] * 4})
+    [line] = gains_against_first([base, other, new])  # M64 has no earlier row of its own
+    assert line.startswith("CLIDD-G128 (new.pt) against CLIDD-G128 (old.pt): AUC@10 +")
+    assert line.endswith("-4.9 at worst (without small)")  # 70.9 against 75.8 by hand

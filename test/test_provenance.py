@@ -91,7 +91,8 @@ def test_ship_weights_attaches_real_metrics_only_to_the_measured_file(tmp_path, 
     pose.write_text(json.dumps([
         {"method": "CLIDD-M64 (M64.pt)", "matcher": "mnn", "weights_sha256": new_sha,
          "keypoints": "subpixel", "AUC@5": 63.0, "AUC@10": 77.0, "AUC@20": 85.0,
-         "pairs": 185, "scenes": {"a": {"AUC@10": 70.0}}},
+         "pairs": 185, "scenes": {"a": {"AUC@10": 70.0}, "b": {"AUC@10": 80.0}},
+         "AUC@10_leave_one_scene_out": {"a": 80.0, "b": 70.0}},
         {"method": "CLIDD-M64 (M64.pt) integer", "matcher": "mnn", "weights_sha256": new_sha,
          "keypoints": "integer", "AUC@10": 3.0},
         {"method": "CLIDD-M64", "matcher": "mnn", "weights_sha256": "00" * 32,
@@ -102,7 +103,8 @@ def test_ship_weights_attaches_real_metrics_only_to_the_measured_file(tmp_path, 
     entry = json.loads((shipped / "manifest.json").read_text())["variants"]["M64"]
     assert entry["training_data"] == {"caches": data}
     real = entry["real_metrics"]["pose"]
-    assert (real["AUC@10"], real["per_scene_AUC@10"]) == (77.0, {"a": 70.0})
+    assert (real["AUC@10"], real["per_scene_AUC@10"]) == (77.0, {"a": 70.0, "b": 80.0})
+    assert real["AUC@10_leave_one_scene_out"] == {"a": 80.0, "b": 70.0}
     assert "185 real pairs" in real["protocol"] and "sub-pixel keypoints" in real["protocol"]
     # Results written before rows had a keypoints field name only their sub-pixel rows.
     legacy = tmp_path / "legacy_pose.json"

@@ -24,6 +24,7 @@ from .methods import Method
 
 AUC_THRESHOLDS = (5, 10, 20)
 FAILED_DEG = 180.0
+LEAVE_ONE_OUT = "AUC@10_leave_one_scene_out"  # the results' field of leave_one_scene_out
 
 
 @dataclass(frozen=True)
@@ -185,6 +186,26 @@ def evaluate_scenes(method: Method, scenes: list[PoseScene], threshold_px: float
                 inliers = estimate[2]
             results.append(PoseResult(scene.name, (name0, name1), error, len(idx0), inliers))
     return results, float(np.mean(detect_times)) if detect_times else 0.0
+
+
+def leave_one_scene_out(results: list[PoseResult], threshold: int = 10) -> dict[str, float]:
+    """AUC@``threshold`` over the pairs of every scene but one, per scene left out. A gain
+    that one scene makes on its own (a few pairs whose errors cross the threshold) shows as a
+    loss with that scene left out."""
+    scenes = dict.fromkeys(r.scene for r in results)
+    return {left_out: pose_auc(np.array([r.error_deg for r in results if r.scene != left_out]),
+                               (threshold,))[f"AUC@{threshold}"]
+            for left_out in scenes if len(scenes) > 1}
+
+
+def row_leave_one_scene_out(row: dict) -> dict[str, float]:
+    """:func:`leave_one_scene_out` of a ``clidd-eval pose`` result row: its field, or computed
+    from its ``pairs_detail`` (rows written before the field), {} when it has neither."""
+    if row.get(LEAVE_ONE_OUT):
+        return row[LEAVE_ONE_OUT]
+    return leave_one_scene_out([PoseResult(p["scene"], tuple(p["pair"]), p["error_deg"],
+                                           p["matches"], p["inliers"])
+                                for p in row.get("pairs_detail", [])])
 
 
 def summarise(results: list[PoseResult]) -> dict[str, dict[str, float]]:

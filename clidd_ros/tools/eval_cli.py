@@ -22,7 +22,8 @@ import json
 import sys
 from pathlib import Path
 
-from ..evaluation.methods import MATCHERS
+from ..evaluation.methods import MATCHERS, row_keypoints
+from ..evaluation.pose import LEAVE_ONE_OUT, row_leave_one_scene_out
 from ..model.config import VARIANTS
 
 BASELINES = ("ORB", "SIFT", "aliked-t16", "aliked-n16", "aliked-n32")
@@ -215,8 +216,36 @@ def run_real_homography(args) -> int:
     return 0
 
 
+def gains_against_first(results: list[dict]) -> list[str]:
+    """For each CLIDD row after the first of its variant (same keypoints and matcher): its
+    AUC@10 change against that row overall, and the smallest change with one scene left out
+    (a gain that one scene makes alone is no gain there)."""
+    lines, first = [], {}
+    for row in results:
+        left_out = row_leave_one_scene_out(row)
+        if not row["method"].startswith("CLIDD-") or not left_out:
+            continue
+        key = (row["method"].split()[0], row_keypoints(row), row.get("matcher"))
+        base = first.setdefault(key, row)
+        if base is row:
+            continue
+        base_left_out = row_leave_one_scene_out(base)
+        change = {scene: left_out[scene] - base_left_out[scene] for scene in left_out}
+        worst = min(change, key=change.get)
+        lines.append(f"{row['method']} against {base['method']}: AUC@10 "
+                     f"{row['AUC@10'] - base['AUC@10']:+.1f}; with one scene left out "
+                     f"{change[worst]:+.1f} at worst (without {worst})")
+    return lines
+
+
 def run_pose(args) -> int:
-    from ..evaluation.pose import AUC_THRESHOLDS, evaluate_scenes, load_scenes, summarise
+    from ..evaluation.pose import (
+        AUC_THRESHOLDS,
+        evaluate_scenes,
+        leave_one_scene_out,
+        load_scenes,
+        summarise,
+    )
 
     _set_threads(args.threads)
     scenes = load_scenes(args.root)
@@ -239,6 +268,7 @@ def run_pose(args) -> int:
                **overall,
                "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
                "scenes": {n: summary[n] for n in names},
+               LEAVE_ONE_OUT: leave_one_scene_out(pair_results),
                "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),
                                  "error_deg": r.error_deg, "matches": r.matches,
                                  "inliers": r.inliers} for r in pair_results]}
@@ -246,9 +276,12 @@ def run_pose(args) -> int:
         print(f"{row['method']:<28}" + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
               + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
               + " ".join(f"{summary[n]['AUC@10']:.1f}" for n in names), flush=True)
+    gains = gains_against_first(results)
+    for line in gains:
+        print(line)
     write_results(args.out, results, markdown_table(
         results, [f"AUC@{t}" for t in AUC_THRESHOLDS] + ["matches", "inliers", "fps"],
-        scenes=True))
+        scenes=True) + "".join(f"\n{line}\n" for line in gains))
     if args.plot and args.out:
         plot_auc_vs_fps(results, args.out / "auc_vs_fps.png",
                         f"{pairs} real pose pairs, {args.max_keypoints} keypoints")

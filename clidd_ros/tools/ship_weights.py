@@ -19,6 +19,7 @@ import sys
 from pathlib import Path
 
 from ..evaluation.methods import row_keypoints
+from ..evaluation.pose import LEAVE_ONE_OUT, row_leave_one_scene_out
 from ..model.config import VARIANTS
 from ..model.weights import MANIFEST, WEIGHTS_DIR, sha256_of, shipped_path
 
@@ -63,6 +64,8 @@ def _real_rows(path: Path | None, keys: tuple[str, ...], keypoints: str) -> dict
         metrics = {k: row[k] for k in keys if k in row}
         if "scenes" in row:
             metrics["per_scene_AUC@10"] = {n: s["AUC@10"] for n, s in row["scenes"].items()}
+        if row_leave_one_scene_out(row):  # pose rows
+            metrics[LEAVE_ONE_OUT] = row_leave_one_scene_out(row)
         found[row["weights_sha256"]] = metrics
     return found
 
