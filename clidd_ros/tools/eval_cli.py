@@ -23,7 +23,15 @@ import sys
 from pathlib import Path
 
 from ..evaluation.methods import MATCHERS, row_keypoints
-from ..evaluation.pose import LEAVE_ONE_OUT, row_leave_one_scene_out
+from ..evaluation.pose import (
+    AUC_THRESHOLDS,
+    LEAVE_ONE_OUT,
+    evaluate_scenes,
+    leave_one_scene_out,
+    load_scenes,
+    row_leave_one_scene_out,
+    summarise,
+)
 from ..model.config import VARIANTS
 
 BASELINES = ("ORB", "SIFT", "aliked-t16", "aliked-n16", "aliked-n32")
@@ -220,16 +228,15 @@ def gains_against_first(results: list[dict]) -> list[str]:
     """For each CLIDD row after the first of its variant (same keypoints and matcher): its
     AUC@10 change against that row overall, and the smallest change with one scene left out
     (a gain that one scene makes alone is no gain there)."""
-    lines, first = [], {}
+    lines, first = [], {}  # first: {(variant, keypoints, matcher): (row, its left-out AUCs)}
     for row in results:
-        left_out = row_leave_one_scene_out(row)
-        if not row["method"].startswith("CLIDD-") or not left_out:
+        left_out = row_leave_one_scene_out(row) if row["method"].startswith("CLIDD-") else {}
+        if not left_out:
             continue
         key = (row["method"].split()[0], row_keypoints(row), row.get("matcher"))
-        base = first.setdefault(key, row)
+        base, base_left_out = first.setdefault(key, (row, left_out))
         if base is row:
             continue
-        base_left_out = row_leave_one_scene_out(base)
         change = {scene: left_out[scene] - base_left_out[scene] for scene in left_out}
         worst = min(change, key=change.get)
         lines.append(f"{row['method']} against {base['method']}: AUC@10 "
@@ -239,14 +246,6 @@ def gains_against_first(results: list[dict]) -> list[str]:
 
 
 def run_pose(args) -> int:
-    from ..evaluation.pose import (
-        AUC_THRESHOLDS,
-        evaluate_scenes,
-        leave_one_scene_out,
-        load_scenes,
-        summarise,
-    )
-
     _set_threads(args.threads)
     scenes = load_scenes(args.root)
     methods = methods_from_args(args)

@@ -64,8 +64,9 @@ def _real_rows(path: Path | None, keys: tuple[str, ...], keypoints: str) -> dict
         metrics = {k: row[k] for k in keys if k in row}
         if "scenes" in row:
             metrics["per_scene_AUC@10"] = {n: s["AUC@10"] for n, s in row["scenes"].items()}
-        if row_leave_one_scene_out(row):  # pose rows
-            metrics[LEAVE_ONE_OUT] = row_leave_one_scene_out(row)
+        left_out = row_leave_one_scene_out(row)
+        if left_out:  # pose rows
+            metrics[LEAVE_ONE_OUT] = left_out
         found[row["weights_sha256"]] = metrics
     return found
 
