@@ -17,6 +17,7 @@ from clidd_ros.training.losses import (
     dual_softmax_loss,
     orthogonal_procrustes_loss,
     procrustes_targets,
+    similarity_distillation_loss,
     unfold_softmax_loss,
 )
 
@@ -122,6 +123,19 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     with pytest.raises(WeightsError, match="does not fit N64"):
         train(TrainConfig(variant="N64", cache=str(cache), out=str(tmp_path / "wrong"),
                           iterations=1, batch_size=2, threads=1), init=exported)
+    # Distillation from the trained A48 (48-D) into an N64 (64-D): the KD term is logged,
+    # is what the loss adds, and the reference file is on record.
+    distilled = TrainConfig(variant="N64", cache=str(cache), out=str(tmp_path / "kd"),
+                            iterations=3, batch_size=2, threads=1,
+                            distil_from=f"A48={exported}", distil_weight=2.0)
+    train(distilled)
+    kd_log = np.genfromtxt(tmp_path / "kd" / "log.csv", delimiter=",", names=True)
+    assert (kd_log["kd"] > 0).all()
+    assert kd_log["loss"] == pytest.approx(0.1 * kd_log["ds"] + kd_log["op"] + kd_log["us"]
+                                           + 2.0 * kd_log["kd"], abs=1e-3)  # N64: 0.1/1/1
+    summary = json.loads((tmp_path / "kd" / "summary.json").read_text())
+    assert {"distilled_from": {"variant": "A48", "path": str(exported),
+                               "sha256": sha256_of(exported)}} in summary["data"]
 
 
 def test_train_cli_refuses_init_with_resume_and_missing_init(tmp_path, capsys):
@@ -324,3 +338,40 @@ def test_bilinear_detection_target_teaches_the_subpixel_position():
     assert loss.item() == pytest.approx(entropy / 4, rel=1e-4)
     with pytest.raises(ValueError, match="detection target"):
         unfold_softmax_loss(logits, [torch.zeros(1, 2)], target="gaussian")
+
+
+def test_similarity_distillation_is_zero_on_the_reference_and_pulls_a_student_towards_it():
+    generator = torch.Generator().manual_seed(0)
+    # a 64-D reference and a 128-D student: only the similarity matrices are compared
+    ref_a = F.normalize(torch.randn(50, 64, generator=generator), dim=1)
+    ref_b = F.normalize(ref_a + 0.3 * torch.randn(50, 64, generator=generator), dim=1)
+    visible = torch.ones(50, dtype=torch.bool)
+    visible[45:] = False
+    padded = lambda d: F.pad(d, (0, 64))  # noqa: E731  (same similarities, 128-D)
+    same = similarity_distillation_loss(padded(ref_a), padded(ref_b), ref_a, ref_b, visible)
+    assert same.item() == pytest.approx(0.0, abs=1e-5)
+    student_a = torch.randn(50, 128, generator=generator, requires_grad=True)
+    student_b = torch.randn(50, 128, generator=generator, requires_grad=True)
+    optimizer = torch.optim.Adam([student_a, student_b], lr=0.05)
+    losses = []
+    for _ in range(150):
+        loss = similarity_distillation_loss(F.normalize(student_a, dim=1),
+                                            F.normalize(student_b, dim=1),
+                                            ref_a, ref_b, visible)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.1 * losses[0]
+    # the student learnt the reference's similarities, which a plain dual-softmax fit of the
+    # diagonal alone does not pin down
+    with torch.no_grad():
+        student = F.normalize(student_a, dim=1)[:45] @ F.normalize(student_b, dim=1)[:45].t()
+        reference = ref_a[:45] @ ref_b[:45].t()
+    assert torch.corrcoef(torch.stack([student.flatten(), reference.flatten()]))[0, 1] > 0.8
+    # invisible points play no part
+    moved = student_b.detach().clone()
+    moved[45:] = torch.randn(5, 128, generator=generator)
+    assert similarity_distillation_loss(F.normalize(student_a, dim=1), F.normalize(moved, dim=1),
+                                        ref_a, ref_b, visible).item() == pytest.approx(
+        losses[-1], rel=0.05)

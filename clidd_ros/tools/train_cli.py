@@ -84,6 +84,12 @@ def build_parser() -> argparse.ArgumentParser:
                              "(the paper), or split bilinearly over its four pixels so the "
                              "sub-pixel refinement learns its position (default: "
                              "%(default)s)")
+    parser.add_argument("--distil-from", default=None, metavar="VARIANT[=FILE]",
+                        help="also learn the similarity matrices of this trained CLIDD "
+                             "network (its shipped file, or FILE): KL of their row and "
+                             "column softmaxes; descriptor sizes may differ")
+    parser.add_argument("--distil-weight", type=float, default=1.0,
+                        help="weight of that term (default: %(default)s)")
     parser.add_argument("--device", default="cpu",
                         help="where the network trains: cpu, cuda[:N] or auto (cuda when "
                              "available); batches are built on the CPU (default: %(default)s)")
@@ -113,6 +119,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if not 0.0 < args.parallax_fraction <= 1.0:
         parser.error(f"--parallax-fraction must be in (0, 1], got {args.parallax_fraction}")
+    if args.distil_from is not None:
+        variant, _, path = args.distil_from.partition("=")
+        if variant not in VARIANTS:
+            parser.error(f"--distil-from: unknown variant {variant!r} (one of "
+                         f"{', '.join(VARIANTS)})")
+        if path and not Path(path).is_file():
+            parser.error(f"--distil-from: no such file: {path}")
+    if args.distil_weight < 0:
+        parser.error(f"--distil-weight must be >= 0, got {args.distil_weight}")
     from ..extractor import resolve_device
     try:
         resolve_device(args.device)
@@ -140,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
                       parallax_cache=args.parallax_cache,
                       parallax_fraction=args.parallax_fraction,
                       detection_target=args.detection_target, device=args.device,
+                      distil_from=args.distil_from, distil_weight=args.distil_weight,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

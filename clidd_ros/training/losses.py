@@ -24,6 +24,32 @@ def dual_softmax_loss(desc_a: torch.Tensor, desc_b: torch.Tensor, visible: torch
     return -log_p.mean()
 
 
+def similarity_distillation_loss(desc_a: torch.Tensor, desc_b: torch.Tensor,
+                                 ref_a: torch.Tensor, ref_b: torch.Tensor,
+                                 visible: torch.Tensor,
+                                 temperature: float = TEMPERATURE) -> torch.Tensor:
+    """KL(reference || student) of the row and of the column softmaxes of tS, one image.
+
+    desc_a, desc_b: (N, D) student descriptors of corresponding points; ref_a, ref_b: (N, D')
+    a reference network's descriptors of the same points (D' may differ from D: only the
+    similarity matrices are compared). Over the visible points, as ``dual_softmax_loss``.
+    Unlike that loss, which only asks that each point's partner wins and saturates once it
+    does, this carries how much every other point resembles it in the reference, which is
+    what a student that generalises better knows and a larger one can learn from.
+    """
+    a, b = desc_a[visible], desc_b[visible]
+    if a.shape[0] < 2:
+        return desc_a.sum() * 0.0
+    student = temperature * (a @ b.t())
+    with torch.no_grad():
+        reference = temperature * (ref_a[visible] @ ref_b[visible].t())
+    rows = F.kl_div(torch.log_softmax(student, 1), torch.log_softmax(reference, 1),
+                    reduction="batchmean", log_target=True)
+    cols = F.kl_div(torch.log_softmax(student, 0).t(), torch.log_softmax(reference, 0).t(),
+                    reduction="batchmean", log_target=True)
+    return 0.5 * (rows + cols)
+
+
 def procrustes_targets(teacher: torch.Tensor, dim: int) -> torch.Tensor:
     """Rank-``dim`` approximation U_C S_C of the (B*N, C_t) teacher descriptors, rows unit norm."""
     u, s, _ = torch.linalg.svd(teacher, full_matrices=False)

@@ -15,9 +15,14 @@ from tqdm import tqdm
 
 from ..extractor import resolve_device
 from ..model import build_model, get_config
-from ..model.weights import load_into, read_state_dict, sha256_of
+from ..model.weights import load_into, read_state_dict, sha256_of, shipped_path
 from .data import HomographyRanges, make_pair, photometric
-from .losses import dual_softmax_loss, orthogonal_procrustes_loss, unfold_softmax_loss
+from .losses import (
+    dual_softmax_loss,
+    orthogonal_procrustes_loss,
+    similarity_distillation_loss,
+    unfold_softmax_loss,
+)
 from .teacher import ParallaxCache, TeacherCache, cache_provenance, check_cache
 
 # Loss weights (w_DS, w_OP, w_US) of the paper's Table "Loss weighting configurations".
@@ -26,7 +31,7 @@ LOSS_WEIGHTS = {
     "S64": (1.0, 0.0, 1.0), "M64": (1.0, 0.0, 1.0), "L64": (1.0, 0.0, 1.0),
     "G128": (1.0, 0.0, 1.0), "E128": (1.0, 0.0, 1.0), "U128": (1.0, 0.0, 1.0),
 }
-LOG_FIELDS = ["iteration", "elapsed_s", "lr", "loss", "ds", "op", "us"]
+LOG_FIELDS = ["iteration", "elapsed_s", "lr", "loss", "ds", "op", "us", "kd"]
 
 
 @dataclass
@@ -54,6 +59,10 @@ class TrainConfig:
     parallax_fraction: float = 0.5  # of the samples, when parallax_cache is given
     detection_target: str = "nearest"  # losses.DETECTION_TARGETS: rounded or bilinear keypoints
     device: str = "cpu"  # "cpu", "cuda[:N]" or "auto"; batches are built on the CPU either way
+    # a trained CLIDD network whose similarity matrices the student also learns
+    # (losses.similarity_distillation_loss): "VARIANT" (its shipped file) or "VARIANT=PATH"
+    distil_from: str | None = None
+    distil_weight: float = 1.0
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
@@ -87,8 +96,10 @@ def _images(arrays: list[np.ndarray], device: torch.device) -> torch.Tensor:
 
 
 def training_step(model, batch: list[TrainSample], weights,
-                  detection_target: str = "nearest") -> dict[str, torch.Tensor]:
-    """The weighted DS + OP + US loss of one batch, with its parts, on the model's device."""
+                  detection_target: str = "nearest", reference=None,
+                  distil_weight: float = 1.0) -> dict[str, torch.Tensor]:
+    """The weighted DS + OP + US (+ KD with a ``reference`` network) loss of one batch, with
+    its parts, on the model's device."""
     w_ds, w_op, w_us = weights
     device = next(model.parameters()).device
     images_a = _images([s.image_a for s in batch], device)
@@ -113,8 +124,32 @@ def training_step(model, batch: list[TrainSample], weights,
         op = orthogonal_procrustes_loss(desc_a[valid], teacher)
     us = unfold_softmax_loss(logits, [torch.from_numpy(s.detections) for s in batch],
                              target=detection_target)
-    total = w_ds * ds + w_op * op + w_us * us
-    return {"loss": total, "ds": ds, "op": op, "us": us}
+    kd = torch.zeros((), device=device)
+    if reference is not None:
+        with torch.no_grad():
+            ref_levels = reference.backbone(torch.cat([images_a, images_b]))
+            ref_a = reference.describe([level[:count] for level in ref_levels], kps_a, size,
+                                       backend="torch")
+            ref_b = reference.describe([level[count:] for level in ref_levels], kps_b, size,
+                                       backend="torch")
+        kd = torch.stack([
+            similarity_distillation_loss(desc_a[b][valid[b]], desc_b[b][valid[b]],
+                                         ref_a[b][valid[b]], ref_b[b][valid[b]],
+                                         torch.from_numpy(batch[b].visible).to(device))
+            for b in range(count)
+        ]).mean()
+    total = w_ds * ds + w_op * op + w_us * us + distil_weight * kd
+    return {"loss": total, "ds": ds, "op": op, "us": us, "kd": kd}
+
+
+def load_reference(spec: str, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """The frozen network named by ``TrainConfig.distil_from`` and a record of its file."""
+    variant, _, path = spec.partition("=")
+    path = Path(path) if path else shipped_path(variant)
+    reference = build_model(get_config(variant))
+    load_into(reference, read_state_dict(path), str(path))
+    reference = reference.to(device).eval().requires_grad_(False)
+    return reference, {"variant": variant, "path": str(path), "sha256": sha256_of(path)}
 
 
 def _subset(count: int, cfg: TrainConfig, rng: np.random.Generator) -> slice | np.ndarray:
@@ -225,6 +260,10 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
         if parallax.crop_size != cache.crop_size:
             raise ValueError(f"the parallax cache's pairs are {parallax.crop_size} px, the "
                              f"crops {cache.crop_size} px: a batch needs one size")
+    reference, distilled_from = None, None
+    if cfg.distil_from:
+        reference, distilled_from = load_reference(cfg.distil_from, device)
+        data.append({"distilled_from": distilled_from})
     start_iter, elapsed_before = 0, 0.0
     segment = LrSegment(peak_lr=cfg.lr)
     if resume and checkpoint_path.is_file():
@@ -246,12 +285,13 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     rng = np.random.default_rng(cfg.seed + start_iter)
     (out / "config.json").write_text(json.dumps({**asdict(cfg), "data": data}, indent=2))
     new_log = not log_path.exists()
+    fields = LOG_FIELDS if new_log else _log_header(log_path)
     started = time.time() - elapsed_before
     iteration = start_iter
     last = {}
     with open(log_path, "a", newline="") as log_file, \
             tqdm(total=cfg.iterations, initial=start_iter, desc=f"train {cfg.variant}") as bar:
-        writer = csv.DictWriter(log_file, LOG_FIELDS)
+        writer = csv.DictWriter(log_file, fields, extrasaction="ignore")
         if new_log:
             writer.writeheader()
         while True:
@@ -263,7 +303,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             for group in optimizer.param_groups:
                 group["lr"] = lr
             losses = training_step(model, _sample_batch(cache, cfg, rng, parallax),
-                                   cfg.loss_weights, cfg.detection_target)
+                                   cfg.loss_weights, cfg.detection_target, reference,
+                                   cfg.distil_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
@@ -274,7 +315,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
                              **{k: round(v, 5) for k, v in last.items()}})
             bar.update(1)
             bar.set_postfix(loss=f"{last['loss']:.3f}", ds=f"{last['ds']:.2f}",
-                            us=f"{last['us']:.3f}")
+                            us=f"{last['us']:.3f}", kd=f"{last['kd']:.3f}")
             if iteration % cfg.checkpoint_every == 0:
                 log_file.flush()
                 _save_checkpoint(checkpoint_path, model, optimizer, iteration,
@@ -295,6 +336,12 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     plot_losses(log_path, out / "loss_curve.png", cfg.variant)
     return exported
+
+
+def _log_header(log_path: Path) -> list[str]:
+    """The columns of an existing log (a run resumed from before a loss term existed)."""
+    with open(log_path, newline="") as handle:
+        return next(csv.reader(handle), LOG_FIELDS)
 
 
 def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float,
@@ -321,7 +368,9 @@ def plot_losses(log_path: Path, png_path: Path, title: str) -> None:
     fig, ax = plt.subplots(figsize=(7, 4))
     window = max(1, len(rows) // 50)
     kernel = np.ones(window) / window
-    for key in ("loss", "ds", "op", "us"):
+    for key in ("loss", "ds", "op", "us", "kd"):
+        if key not in rows[0]:
+            continue
         values = np.array([float(r[key]) for r in rows])
         if np.allclose(values, 0):
             continue
