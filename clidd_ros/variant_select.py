@@ -13,8 +13,13 @@ speed/accuracy Pareto front of what was timed. Timing a variant stops as soon as
 two calls. A variant is not started when its warm-up and one call (extrapolated from the
 previous variant by the paper's GFLOPs ratio) would end past the time limit.
 
-The choice: the most accurate timed variant whose p90 meets the budget; when none does, the
-fastest timed one, with ``met=False`` and a reason saying so.
+The choice, among the timed variants whose p90 meets the budget: the fastest one that no
+slower one beats beyond the noise of the real pairs, i.e. for which no slower variant's
+paired-bootstrap AUC@10 gain over it has a 5th percentile above zero (the manifest's
+``real_metrics.pose.versus``, written by ``clidd-train record``; a pair without that figure
+counts as no gain). A slower variant is paid for only when it is surely better. Without
+any paired figures, the most accurate by the order below. When no variant meets the budget,
+the fastest timed one, with ``met=False`` and a reason saying so.
 
 Accuracy order: the relative-pose AUC@10 on real image pairs from the shipped manifest
 (``clidd_ros/weights/manifest.json``, "variants" -> {V: {"real_metrics": {"pose":
@@ -136,13 +141,36 @@ def default_candidates(manifest: dict | None = None) -> list[str]:
     return shipped or list(VARIANTS)
 
 
-def choose(table: Sequence[VariantTiming], order: Sequence[str], budget: float
-           ) -> tuple[str, bool, str]:
-    """(variant, met, reason): the most accurate row with p90 <= budget, else the fastest."""
+def paired_gains(manifest: dict) -> dict[str, dict[str, float]]:
+    """{V: {W: 5th percentile of V's paired AUC@10 gain over W}} from the manifest, kept only
+    where the figure was measured on the file W ships now."""
+    entries = manifest.get("variants", {})
+    gains = {}
+    for variant, entry in entries.items():
+        versus = _metric(entry, ("real_metrics", "pose", "versus")) or {}
+        gains[variant] = {other: float(record["interval"][0])
+                          for other, record in versus.items()
+                          if entries.get(other, {}).get("sha256") == record.get("sha256")}
+    return {v: g for v, g in gains.items() if g}
+
+
+def choose(table: Sequence[VariantTiming], order: Sequence[str], budget: float,
+           gains: dict[str, dict[str, float]] | None = None) -> tuple[str, bool, str]:
+    """(variant, met, reason): among the rows with p90 <= budget, the fastest that no slower
+    one beats beyond the noise (``gains``, see :func:`paired_gains`); without ``gains`` the
+    most accurate by ``order``. No row within the budget: the fastest."""
     if not table:
         raise ValueError("no variant could be timed")
     rank = {v: i for i, v in enumerate(order)}
-    within = [row for row in table if row.p90_ms <= budget]
+    within = sorted((row for row in table if row.p90_ms <= budget), key=lambda r: r.p90_ms)
+    if within and gains:
+        for index, row in enumerate(within):  # the last one has nothing slower: always taken
+            if not any(gains.get(slower.variant, {}).get(row.variant, 0.0) > 0
+                       for slower in within[index + 1:]):
+                return row.variant, True, (
+                    f"chose {row.variant}: p90 {row.p90_ms:.1f} ms <= {budget:.1f} ms, the "
+                    "fastest variant that no slower one within the budget beats beyond the "
+                    "noise of the real pairs (paired AUC@10 gain, 5th percentile > 0)")
     if within:
         best = max(within, key=lambda row: rank[row.variant])
         return best.variant, True, (f"chose {best.variant}: the most accurate variant with "
@@ -299,7 +327,7 @@ def select_variant(
             cached[variant] = {"p50_ms": row.p50_ms, "p90_ms": row.p90_ms, "runs": row.runs}
             measured_any = True
         table.append(row)
-    variant, met, reason = choose(table, order, budget)
+    variant, met, reason = choose(table, order, budget, paired_gains(manifest))
     if use_cache and measured_any:
         cache = {"version": CACHE_VERSION, "entries": {**cache.get("entries", {}), key: cached}}
         write_json_cache(path, cache)
@@ -308,4 +336,4 @@ def select_variant(
 
 
 __all__ = ["Decision", "VariantTiming", "PAPER_ORDER", "accuracy_order", "budget_ms",
-           "cache_file", "choose", "default_candidates", "select_variant"]
+           "cache_file", "choose", "default_candidates", "paired_gains", "select_variant"]

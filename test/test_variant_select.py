@@ -185,6 +185,55 @@ def test_manifest_accuracy_order_when_every_candidate_has_it():
     assert order == ["A48", "N64", "T64", "S64"] and source == "paper"
 
 
+def _versus(gains: dict[str, dict[str, float]]) -> dict:
+    """A manifest whose files have the given paired-gain lower bounds (V over W)."""
+    variants = {v: {"sha256": f"sha-{v}", "real_metrics": {"pose": {"AUC@10": 70.0}}}
+                for v in PAPER_ORDER}
+    for variant, over in gains.items():
+        variants[variant]["real_metrics"]["pose"]["versus"] = {
+            other: {"sha256": f"sha-{other}", "delta": low + 1.0, "interval": [low, low + 2.0]}
+            for other, low in over.items()}
+    return {"variants": variants}
+
+
+def test_a_slower_variant_is_chosen_only_when_it_is_better_beyond_the_noise():
+    timed = ("A48", "N64", "M64", "E128", "U128")
+    table = [VariantTiming(v, 10.0 * (i + 1), 10.0 * (i + 1), 10) for i, v in enumerate(timed)]
+    # N64 surely beats A48; U128 looks better than M64 but not beyond the noise; E128 surely
+    # beats N64 but not M64: M64 is the fastest variant nothing slower surely beats.
+    manifest = _versus({"N64": {"A48": 1.9}, "M64": {"A48": 3.4, "N64": -0.5},
+                        "E128": {"N64": 0.6, "M64": -1.2}, "U128": {"M64": -0.3}})
+    gains = variant_select.paired_gains(manifest)
+    order = list(PAPER_ORDER)
+    assert choose(table, order, 1e9, gains)[0] == "M64"
+    assert "beyond the noise" in choose(table, order, 1e9, gains)[2]
+    assert choose(table, order, 25.0, gains)[0] == "N64"  # M64 and slower out of budget
+    assert choose(table, order, 15.0, gains)[0] == "A48"
+    # without paired figures: the most accurate by the order, as before
+    assert choose(table, order, 1e9)[0] == "U128"
+    # a figure measured on a file that is no longer shipped does not count
+    manifest["variants"]["A48"]["sha256"] = "sha-A48-retrained"
+    assert "A48" not in variant_select.paired_gains(manifest).get("N64", {})
+
+
+def test_the_accurate_preset_names_what_auto_puts_first_with_no_budget():
+    from pathlib import Path
+
+    import yaml
+
+    from clidd_ros.model.weights import load_manifest
+
+    manifest = load_manifest()
+    gains = variant_select.paired_gains(manifest)
+    assert gains, "the shipped manifest has no paired figures: run clidd-train record"
+    shipped = [v for v in PAPER_ORDER if v in manifest["variants"]]
+    # speed order: the paper's GFLOPs (what a CPU or GPU run ranks the same way)
+    table = [VariantTiming(v, PAPER_GFLOPS[v], PAPER_GFLOPS[v], 10) for v in shipped]
+    first = choose(table, shipped, float("inf"), gains)[0]
+    path = Path(__file__).resolve().parents[1] / "config" / "presets" / "accurate.yaml"
+    assert yaml.safe_load(path.read_text())["/**"]["ros__parameters"]["variant"] == first
+
+
 def test_candidates_default_to_the_shipped_variants(tmp_path):
     manifest = {"variants": {"A48": {"sha256": "x"}, "N64": {"sha256": "y"}}}
     machine = FakeMachine(linear_latencies())

@@ -188,8 +188,8 @@ def run_homography(args) -> int:
     print(f"{'method':<28}{'MHA@1':>7}{'MHA@3':>7}{'MHA@5':>7}{'prec@3':>8}{'match':>7}"
           f"{'inl':>6}{'s/img':>8}")
     for method in methods:
-        row = {"method": method.name, "keypoints": method.keypoints,
-               **evaluate_pairs(method, pairs)}
+        row = {"method": method.name, "weights_sha256": method.weights_sha256,
+               "keypoints": method.keypoints, **evaluate_pairs(method, pairs)}
         results.append(row)
         print(f"{row['method']:<28}{row['MHA@1']:>7.1f}{row['MHA@3']:>7.1f}{row['MHA@5']:>7.1f}"
               f"{row['precision@3']:>8.1f}{row['matches']:>7.0f}{row['inliers']:>6.0f}"

@@ -1,4 +1,7 @@
-"""`clidd-train`: distil a CLIDD variant from ALIKED-N32 on a folder of photographs."""
+"""`clidd-train`: distil a CLIDD variant from ALIKED-N32 on a folder of photographs.
+
+`clidd-train ship ...` and `clidd-train record ...` apply the shipping rule (see
+``clidd-train ship --help``)."""
 from __future__ import annotations
 
 import argparse
@@ -104,6 +107,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in ("ship", "record"):
+        from .ship_cli import main as ship_main
+
+        return ship_main(argv)
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.init is not None and args.resume:

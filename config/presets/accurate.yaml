@@ -1,10 +1,12 @@
-# Preset: accuracy first: the largest variant (U128, 128-D descriptors) with the paper's
-# accuracy protocol (4096 keypoints, NMS radius 2). Needs a GPU for camera rate; on a CPU
-# expect about one frame per second or less at 480x640.
+# Preset: accuracy first, with the paper's accuracy protocol (4096 keypoints, NMS radius 2).
+# The variant is the one `variant: auto` puts first with no budget: the fastest variant that
+# no slower one beats beyond the noise of the real pose pairs (the paired-bootstrap figures
+# in clidd_ros/weights/manifest.json); a larger variant is not surely a more accurate one.
+# On a CPU expect a few frames per second at 480x640; a GPU for camera rate.
 #   clidd-extractor --ros-args --params-file config/presets/accurate.yaml
 /**:
   ros__parameters:
-    variant: "U128"
+    variant: "M64"
     weights: ""
     device: "auto"
     backend: "auto"
