@@ -178,7 +178,7 @@ def test_max_image_size_runs_the_network_smaller_with_keypoints_in_image_pixels(
 ])
 def test_keypoint_modes_name_their_rows(flags, expected):
     """Sub-pixel keypoints are the default (the extractor's); integer rows say so in their name
-    and in their keypoints field, which ship_weights reads."""
+    and in their keypoints field, which clidd-train ship and record read."""
     args = build_pose_parser().parse_args(["--root", ".", "--variant", "A48", *flags])
     methods = methods_from_args(args)
     assert [(m.name, m.keypoints) for m in methods] == expected

@@ -234,3 +234,38 @@ def test_record_attaches_metrics_only_to_the_measured_file_and_counts_candidates
     assert recorded["AUC@10"] == row["AUC@10"] and "interval" in recorded["protocol"]
     assert recorded["candidates_measured"] == 2  # this file and the other one
     assert entry["metrics"] == {"MHA@3": 99.0}
+
+
+def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figures(tmp_path):
+    shipped = tmp_path / "shipped.pt"
+    shipped.write_bytes(b"shipped weights")
+    weights_dir = _weights_dir(tmp_path, shipped)
+    shipped_sha = sha256_of(weights_dir / "A48.pt")
+    manifest = json.loads((weights_dir / "manifest.json").read_text())
+    manifest["variants"]["A48"].update({"wall_time_s": 3000.1, "metrics": {"MHA@3": 90.0},
+                                        "metrics_protocol": "old"})
+    (weights_dir / "manifest.json").write_text(json.dumps(manifest))
+    candidate = _candidate_run(tmp_path, shipped)
+    candidate.write_bytes(b"fine-tuned weights")
+    summary = json.loads((candidate.parent / "summary.json").read_text())
+    data = [{"file": "cache/a.npz", "sha256": "cd" * 32, "images_sha256": "ef" * 32}]
+    summary.update({"data": data, "init": {"path": "x/A48.pt", "sha256": shipped_sha}})
+    (candidate.parent / "summary.json").write_text(json.dumps(summary))
+    keys = [(s, f"{i}.jpg", f"{i + 1}.jpg") for s in ("a", "b") for i in range(40)]
+    base = {k: 2.0 + (i % 7) for i, k in enumerate(keys)}
+    rows = [_row(base, shipped_sha), _row({k: e / 3 for k, e in base.items()},
+                                          sha256_of(candidate))]
+    for row in rows:
+        row["method"] = "CLIDD-A48 (A48.pt)"
+    pose = tmp_path / "pose.json"
+    pose.write_text(json.dumps(rows))
+    assert train_cli.main(["ship", "--variant", "A48", "--candidate", str(candidate),
+                           "--real-pose", str(pose), "--weights-dir", str(weights_dir),
+                           "--draws", "300"]) == 0
+    entry = json.loads((weights_dir / "manifest.json").read_text())["variants"]["A48"]
+    assert entry["training_data"] == {"caches": data}
+    # what it was fine-tuned from, with what that file had cost
+    assert entry["fine_tuned_from"] == {"sha256": shipped_sha, "iterations": 7,
+                                        "wall_time_s": 3000.1}
+    assert "metrics" not in entry  # the old file's synthetic figures are not this file's
+    assert entry["real_metrics"]["pose"]["AUC@10"] == rows[1]["AUC@10"]

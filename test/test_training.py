@@ -172,48 +172,6 @@ def test_teacher_loads_and_detects(shared_dir):
     np.testing.assert_allclose(np.linalg.norm(desc, axis=1), 1.0, atol=1e-4)
 
 
-def test_ship_weights_records_hash_metrics_and_what_a_fine_tune_started_from(tmp_path,
-                                                                            monkeypatch):
-    from clidd_ros.model import weights
-    from clidd_ros.tools import ship_weights
-
-    shipped = tmp_path / "weights"
-    shipped.mkdir()
-    monkeypatch.setattr(weights, "WEIGHTS_DIR", shipped)
-    monkeypatch.setattr(ship_weights, "WEIGHTS_DIR", shipped)
-    monkeypatch.setattr(ship_weights, "MANIFEST", shipped / "manifest.json")
-    run = tmp_path / "runs" / "A48"
-    run.mkdir(parents=True)
-    exported = run / "A48.pt"
-    exported.write_bytes(b"weights of the fine-tuned run")
-    start_hash = "ab" * 32
-    (shipped / "manifest.json").write_text(json.dumps({"variants": {"A48": {
-        "sha256": start_hash, "iterations": 11709, "wall_time_s": 3000.1}}}))
-    (run / "summary.json").write_text(json.dumps({
-        "iterations": 500, "wall_time_s": 60.0, "machine": "x86_64 1 threads",
-        "final_losses": {"loss": 1.0}, "config": {"variant": "A48"},
-        "init": {"path": "runs/init/A48.pt", "sha256": start_hash}}))
-    metrics = tmp_path / "results.json"
-    metrics.write_text(json.dumps([
-        {"method": "CLIDD-A48", "keypoints": "subpixel", "MHA@3": 97.0},
-        {"method": "CLIDD-A48 integer", "keypoints": "integer", "MHA@3": 1.0},
-        {"method": "CLIDD-A48 max 320 px", "keypoints": "subpixel", "MHA@3": 2.0}]))
-    assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
-    entry = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
-    assert (shipped / "A48.pt").read_bytes() == exported.read_bytes()
-    assert entry["sha256"] == sha256_of(exported) and entry["iterations"] == 500
-    assert entry["metrics"] == {"MHA@3": 97.0}
-    assert entry["fine_tuned_from"] == {"sha256": start_hash, "iterations": 11709,
-                                        "wall_time_s": 3000.1}
-    # Shipped again with fresh metrics: the same file, so the same origin.
-    metrics.write_text(json.dumps([{"method": "CLIDD-A48", "keypoints": "subpixel",
-                                    "MHA@3": 98.0}]))
-    assert ship_weights.main([str(tmp_path / "runs"), "A48", "--metrics", str(metrics)]) == 0
-    again = json.loads((shipped / "manifest.json").read_text())["variants"]["A48"]
-    assert again["metrics"] == {"MHA@3": 98.0}
-    assert again["fine_tuned_from"] == entry["fine_tuned_from"]
-
-
 # ----------------------------------------------------------------------------- known answers
 # Each loss term on inputs whose value follows from the formula by hand, so that a wrong sign,
 # transpose, mask or temperature in any one term fails here even when the total still falls.
