@@ -333,3 +333,85 @@ def test_similarity_distillation_is_zero_on_the_reference_and_pulls_a_student_to
     assert similarity_distillation_loss(F.normalize(student_a, dim=1), F.normalize(moved, dim=1),
                                         ref_a, ref_b, visible).item() == pytest.approx(
         losses[-1], rel=0.05)
+
+
+def _blob_cache(path, size: int = 64, crops_count: int = 4):
+    """A small synthetic teacher cache: blob crops with keypoints at the blobs."""
+    rng = np.random.default_rng(0)
+    crops, counts, keypoints, descriptors = [], [], [], []
+    for _ in range(crops_count):
+        crop = np.zeros((size, size, 3), np.uint8)
+        points = rng.uniform(8, size - 8, (40, 2)).astype(np.float32)
+        for x, y in points.astype(int):
+            crop[y - 2:y + 3, x - 2:x + 3] = rng.integers(80, 255, 3)
+        crops.append(crop)
+        counts.append(len(points))
+        keypoints.append(points)
+        descriptors.append(F.normalize(torch.randn(40, 128), dim=1).numpy().astype(np.float16))
+    np.savez(path, crops=np.stack(crops), counts=np.array(counts),
+             keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
+             crop_size=size, seed=0, provenance=json.dumps({"images_sha256": "ab" * 32}))
+    return path
+
+
+def test_a_pack_trains_like_its_cache_in_legs_that_resume(tmp_path):
+    from clidd_ros.tools import train_cli
+    from clidd_ros.training.teacher import TeacherCache, cache_provenance
+    from clidd_ros.training.trainer import TrainConfig, train
+
+    cache = _blob_cache(tmp_path / "cache.npz")
+    pack = tmp_path / "pack.npz"
+    assert train_cli.main(["pack", "--cache", str(cache), "--out", str(pack)]) == 0
+    full, packed = TeacherCache(cache), TeacherCache(pack)
+    assert len(packed) == len(full) and not packed.has_descriptors and full.has_descriptors
+    # JPEG at quality 90: saturated colour blobs are its worst case (photographs: ~2)
+    assert np.abs(packed.crops.astype(int) - full.crops.astype(int)).mean() < 6.0
+    np.testing.assert_allclose(packed.keypoints, full.keypoints, atol=0.05)  # float16
+    recorded = cache_provenance(pack)
+    assert recorded["images_sha256"] == "ab" * 32
+    assert recorded["packed_from"][0]["sha256"] == cache_provenance(cache)["sha256"]
+    # the OP loss needs teacher descriptors, which the pack left out
+    with pytest.raises(ValueError, match="holds no teacher descriptors"):
+        train(TrainConfig(variant="A48", cache=str(pack), out=str(tmp_path / "op"),
+                          iterations=1, batch_size=2, threads=1))
+    # a leg ends on time, exports, and a resumed leg goes on under the same schedule
+    cfg = TrainConfig(variant="A48", cache=str(pack), out=str(tmp_path / "legs"),
+                      iterations=6, batch_size=2, threads=1, weights_override=(0.05, 0, 1),
+                      leg_minutes=1e-6)
+    exported = train(cfg)
+    first = np.genfromtxt(tmp_path / "legs" / "log.csv", delimiter=",", names=True, ndmin=1)
+    assert len(first) == 1 and exported.is_file()
+    cfg.leg_minutes = None
+    train(cfg, resume=True)
+    log = np.genfromtxt(tmp_path / "legs" / "log.csv", delimiter=",", names=True)
+    assert len(log) == 6 and log["lr"][1] > log["lr"][0]  # still warming up: one schedule
+
+
+@pytest.mark.slow
+def test_the_gpu_training_script_runs_legs_that_resume(tmp_path):
+    """scripts/gpu_train_128.sh, here on the CPU (DEVICE=cpu): each call is one leg from the
+    shipped file (then from the checkpoint), distilling the shipped M64, outputs in $OUT."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from clidd_ros.tools import train_cli
+
+    repo = Path(__file__).resolve().parents[1]
+    pack = tmp_path / "pack.npz"
+    assert train_cli.main(["pack", "--cache", str(_blob_cache(tmp_path / "c.npz")),
+                           "--out", str(pack)]) == 0
+    run, out = tmp_path / "runs" / "gpu_U128", tmp_path / "out"
+    env = {**os.environ, "PYTHON": sys.executable, "DEVICE": "cpu", "PACK": str(pack),
+           "RUN": str(run), "OUT": str(out), "BATCH": "2", "KEYPOINTS": "32",
+           "THREADS": "1", "ITERATIONS": "5"}
+    for leg in (1, 2):
+        subprocess.run(["bash", "scripts/gpu_train_128.sh", "U128", "0.0001"], cwd=repo,
+                       env=env, check=True, capture_output=True, timeout=600)
+        log = np.genfromtxt(out / str(run).lstrip("/") / "log.csv", delimiter=",",
+                            names=True, ndmin=1)
+        assert len(log) == leg and (log["kd"] > 0).all()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["init"]["path"] == "clidd_ros/weights/U128.pt"
+    assert summary["config"]["distil_from"] == "M64" and summary["config"]["device"] == "cpu"

@@ -38,8 +38,9 @@ def _loss_weights(text: str) -> tuple[float, float, float]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="clidd-train", description=__doc__)
     parser.add_argument("--variant", required=True, choices=list(VARIANTS))
-    parser.add_argument("--images", required=True, type=Path,
-                        help="training photographs (never the validation folder)")
+    parser.add_argument("--images", type=Path, default=None,
+                        help="training photographs (never the validation folder); a --cache "
+                             "is checked against them; needed to build a missing cache")
     parser.add_argument("--out", required=True, type=Path, help="run folder (checkpoint, log)")
     parser.add_argument("--teacher", type=Path, default=DEFAULT_TEACHER,
                         help="ALIKED-N32 weights (default: %(default)s)")
@@ -50,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--crops-per-image", type=int, default=1)
     parser.add_argument("--iterations", type=int, default=3000)
     parser.add_argument("--minutes", type=float, default=None, help="wall-clock budget")
+    parser.add_argument("--leg-minutes", type=float, default=None,
+                        help="stop this call after so many minutes (checkpoint and export) "
+                             "without changing the schedule; --resume goes on")
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--keypoints", type=int, default=1024,
                         help="teacher keypoints used per crop (the paper: 1024)")
@@ -112,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
         from .ship_cli import main as ship_main
 
         return ship_main(argv)
+    if argv and argv[0] == "pack":
+        return pack_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.init is not None and args.resume:
@@ -149,13 +155,16 @@ def main(argv: list[str] | None = None) -> int:
             args.images, args.teacher, args.parallax_cache, args.crop_size,
             args.parallax_pairs, args.seed)))
         if name and "," not in name and not Path(name).is_file()]
+    if missing and args.images is None:
+        parser.error(f"--images is needed to build {', '.join(name for name, _ in missing)}")
     if missing and not args.teacher.is_file():
         print(f"teacher weights not found: {args.teacher}", file=sys.stderr)
         return 2
     for _, build in missing:
         build()
     cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
-                      images=str(args.images),
+                      images=str(args.images) if args.images else None,
+                      leg_minutes=args.leg_minutes,
                       iterations=args.iterations, minutes=args.minutes,
                       batch_size=args.batch_size, max_keypoints=args.keypoints, lr=args.lr,
                       threads=args.threads, seed=args.seed, schedule=args.schedule,
@@ -173,6 +182,28 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clidd-train: {exc}", file=sys.stderr)
         return 2
     print(f"weights written to {exported}")
+    return 0
+
+
+def pack_main(argv: list[str]) -> int:
+    """`clidd-train pack`: a compact copy of teacher caches for a machine that can be handed
+    only a few tens of MB (JPEG crops, float16 keypoints, descriptors only on request)."""
+    parser = argparse.ArgumentParser(prog="clidd-train pack", description=pack_main.__doc__)
+    parser.add_argument("--cache", required=True, help="teacher caches, joined with commas")
+    parser.add_argument("--out", required=True, type=Path)
+    parser.add_argument("--jpeg-quality", type=int, default=90)
+    parser.add_argument("--descriptors", action="store_true",
+                        help="keep the teacher descriptors (the OP loss needs them)")
+    args = parser.parse_args(argv)
+    missing = [f for f in args.cache.split(",") if not Path(f).is_file()]
+    if missing:
+        parser.error(f"no such cache: {', '.join(missing)}")
+    if not 1 <= args.jpeg_quality <= 100:
+        parser.error(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
+    from ..training.teacher import pack_cache
+
+    out = pack_cache(args.cache, args.out, args.jpeg_quality, args.descriptors)
+    print(f"packed {args.cache} into {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 

@@ -59,6 +59,9 @@ class TrainConfig:
     parallax_fraction: float = 0.5  # of the samples, when parallax_cache is given
     detection_target: str = "nearest"  # losses.DETECTION_TARGETS: rounded or bilinear keypoints
     device: str = "cpu"  # "cpu", "cuda[:N]" or "auto"; batches are built on the CPU either way
+    # stop this leg after so many minutes (checkpoint and export as at the end) without
+    # touching the schedule: a long run in slices that fit a machine's per-command limit
+    leg_minutes: float | None = None
     # a trained CLIDD network whose similarity matrices the student also learns
     # (losses.similarity_distillation_loss): "VARIANT" (its shipped file) or "VARIANT=PATH"
     distil_from: str | None = None
@@ -249,6 +252,10 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     data = [check_cache(f, cfg.images) if cfg.images else cache_provenance(f)
             for f in cache_files]
     cache = TeacherCache(cache_files)
+    if cfg.loss_weights[1] > 0 and not cache.has_descriptors:
+        raise ValueError(f"{cfg.cache} holds no teacher descriptors, which the OP loss "
+                         f"(w_OP = {cfg.loss_weights[1]}) needs: --loss-weights DS,0,US, or "
+                         "a pack made with descriptors")
     parallax = None
     if cfg.parallax_cache:
         if not 0.0 < cfg.parallax_fraction <= 1.0:
@@ -287,6 +294,7 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
     new_log = not log_path.exists()
     fields = LOG_FIELDS if new_log else _log_header(log_path)
     started = time.time() - elapsed_before
+    leg_ends = time.time() + 60 * cfg.leg_minutes if cfg.leg_minutes else float("inf")
     iteration = start_iter
     last = {}
     with open(log_path, "a", newline="") as log_file, \
@@ -297,8 +305,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
         while True:
             elapsed = time.time() - started
             progress = _progress(cfg, iteration, elapsed)
-            if progress >= 1.0:
-                break
+            if progress >= 1.0 or (iteration > start_iter and time.time() >= leg_ends):
+                break  # a leg makes at least one step
             lr = lr_at(cfg, segment, progress, iteration)
             for group in optimizer.param_groups:
                 group["lr"] = lr
