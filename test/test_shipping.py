@@ -227,13 +227,16 @@ def test_record_attaches_metrics_only_to_the_measured_file_and_counts_candidates
         {"method": "CLIDD-A48", "keypoints": "subpixel", "MHA@3": 2.0},  # names no file
         {"method": "CLIDD-A48", "keypoints": "subpixel", "weights_sha256": sha, "MHA@3": 99.0,
          "corner_errors": [1.0]}]))
+    table = tmp_path / "results" / "shipped.md"
     assert train_cli.main(["record", "A48", "--real-pose", str(pose), "--metrics", str(val),
-                           "--weights-dir", str(weights_dir)]) == 0
+                           "--weights-dir", str(weights_dir), "--table", str(table)]) == 0
     entry = json.loads((weights_dir / "manifest.json").read_text())["variants"]["A48"]
     recorded = entry["real_metrics"]["pose"]
     assert recorded["AUC@10"] == row["AUC@10"] and "interval" in recorded["protocol"]
     assert recorded["candidates_measured"] == 2  # this file and the other one
     assert entry["metrics"] == {"MHA@3": 99.0}
+    low, high = recorded["AUC@10_interval"]
+    assert f"| A48 | {row['AUC@10']:.1f} | {low:.1f} – {high:.1f} | 2 |" in table.read_text()
 
 
 def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figures(tmp_path):

@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     _common(ship)
     record = commands.add_parser("record", help="record the metrics of the shipped files")
     record.add_argument("variants", nargs="*", default=list(VARIANTS))
+    record.add_argument("--table", type=Path, default=None,
+                        help="also write the shipped files' figures as a markdown table")
     record.add_argument("--real-pose", type=Path, action="append", default=[],
                         help="clidd-eval pose results; every file of a variant they measured "
                              "counts as a candidate tried on these pairs")
@@ -58,7 +60,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..training.shipping import ShipError, ShipRule, judge, record_shipped, ship
+    from ..training.shipping import (
+        ShipError,
+        ShipRule,
+        judge,
+        load_manifest,
+        record_shipped,
+        ship,
+        shipped_table,
+    )
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -68,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
             for line in record_shipped(args.weights_dir, args.variants, args.real_pose,
                                        args.real_homography, args.metrics, rule):
                 print(line)
+            if args.table is not None:
+                args.table.parent.mkdir(parents=True, exist_ok=True)
+                args.table.write_text(shipped_table(load_manifest(args.weights_dir)))
             return 0
         if args.force and not args.reason:
             parser.error("--force needs --reason TEXT (recorded in the manifest)")

@@ -390,3 +390,20 @@ def versus_records(rows: dict[str, dict], rule: ShipRule = ShipRule()) -> dict[s
                 records[variant][other] = {"sha256": other_row["weights_sha256"],
                                            "delta": c.delta, "interval": [c.low, c.high]}
     return records
+
+
+def shipped_table(manifest: dict) -> str:
+    """Markdown: each shipped file's real pose AUC@10 with its interval, how many files of
+    its variant were measured on these pairs, and its EVD MHA@3 (from the manifest)."""
+    lines = ["| variant | AUC@10 | 90 % interval | files measured on these pairs | EVD MHA@3 |",
+             "|---|---:|---|---:|---:|"]
+    for variant, entry in manifest["variants"].items():
+        pose = entry.get("real_metrics", {}).get("pose", {})
+        if "AUC@10" not in pose:
+            continue
+        low, high = pose.get("AUC@10_interval", (float("nan"), float("nan")))
+        evd = entry["real_metrics"].get("homography", {}).get("MHA@3")
+        lines.append(f"| {variant} | {pose['AUC@10']:.1f} | {low:.1f} – {high:.1f} | "
+                     f"{pose.get('candidates_measured', 1)} | "
+                     f"{'' if evd is None else f'{evd:.1f}'} |")
+    return "\n".join(lines) + "\n"
