@@ -236,7 +236,8 @@ def test_record_attaches_metrics_only_to_the_measured_file_and_counts_candidates
     assert recorded["candidates_measured"] == 2  # this file and the other one
     assert entry["metrics"] == {"MHA@3": 99.0}
     low, high = recorded["AUC@10_interval"]
-    assert f"| A48 | {row['AUC@10']:.1f} | {low:.1f} – {high:.1f} | 2 |" in table.read_text()
+    assert f"| A48 | {row['AUC@10']:.1f} | {low:.1f} – {high:.1f} | 2 |  | 7 | 0.0 |" \
+        in table.read_text()
 
 
 def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figures(tmp_path):

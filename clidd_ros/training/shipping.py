@@ -392,18 +392,36 @@ def versus_records(rows: dict[str, dict], rule: ShipRule = ShipRule()) -> dict[s
     return records
 
 
+def training_budget(entry: dict) -> tuple[int, float, bool]:
+    """(iterations, seconds, complete) over the file's run and every run it was fine-tuned
+    from; ``complete`` is False when one of them did not record its budget."""
+    iterations, seconds, complete = 0, 0.0, True
+    while entry:
+        if "iterations" in entry:
+            iterations += int(entry["iterations"])
+            seconds += float(entry.get("wall_time_s", 0.0))
+        else:
+            complete = False
+        entry = entry.get("fine_tuned_from")
+    return iterations, seconds, complete
+
+
 def shipped_table(manifest: dict) -> str:
     """Markdown: each shipped file's real pose AUC@10 with its interval, how many files of
     its variant were measured on these pairs, and its EVD MHA@3 (from the manifest)."""
-    lines = ["| variant | AUC@10 | 90 % interval | files measured on these pairs | EVD MHA@3 |",
-             "|---|---:|---|---:|---:|"]
+    lines = ["| variant | AUC@10 | 90 % interval | files measured on these pairs | EVD MHA@3 "
+             "| training iterations | training hours |",
+             "|---|---:|---|---:|---:|---:|---:|"]
     for variant, entry in manifest["variants"].items():
         pose = entry.get("real_metrics", {}).get("pose", {})
         if "AUC@10" not in pose:
             continue
         low, high = pose.get("AUC@10_interval", (float("nan"), float("nan")))
         evd = entry["real_metrics"].get("homography", {}).get("MHA@3")
+        iterations, seconds, complete = training_budget(entry)
+        more = "" if complete else "+"  # a run in the chain did not record its budget
         lines.append(f"| {variant} | {pose['AUC@10']:.1f} | {low:.1f} – {high:.1f} | "
                      f"{pose.get('candidates_measured', 1)} | "
-                     f"{'' if evd is None else f'{evd:.1f}'} |")
+                     f"{'' if evd is None else f'{evd:.1f}'} | {iterations}{more} | "
+                     f"{seconds / 3600:.1f}{more} |")
     return "\n".join(lines) + "\n"
