@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from test_vo import TYPES, K, header, motion
 
+from clidd_ros import stereo_vo
 from clidd_ros.stereo_vo import (
     NO_STEREO_MATCHES,
     NOT_RECTIFIED,
@@ -336,10 +337,22 @@ def test_degenerate_points_are_a_failure_not_a_crash():
 
 # ----------------------------------------------------------------------------- evaluation
 
-def test_stereo_room_metric_scale_with_shipped_a48():
-    """bags/stereo_room through the nodes' objects. Measured (2-core CPU): rotation 0.013 deg,
-    direction 0.57 deg, step length 0.46 % (median), 1.42 % (p90), no failures; the
-    monocular VO on the same matches 0.054 / 2.83 deg."""
+# Median normalised squared error per degree of freedom of the stereo steps on stereo_room:
+# measured 0.048 (translation) and 0.047 (rotation), i.e. published standard deviations about
+# 4x the errors; 1 would be exact. Above 1 the covariance claims too much; below the floor it
+# says too little to be of use (a covariance inflated 100x gives about 0.0005).
+STEREO_ROOM_NEES = (0.01, 1.0)
+
+
+def _stereo_nees_in_range(row) -> bool:
+    low, high = STEREO_ROOM_NEES
+    return low < row.translation_nees < high and low < row.rotation_nees < high
+
+
+def test_stereo_room_metric_scale_with_shipped_a48(monkeypatch):
+    """bags/stereo_room through the nodes' objects. Measured (2-core CPU, `clidd-eval vo
+    --stereo`): rotation 0.014 deg, direction 0.48 deg, step length 0.57 % (median), 1.58 %
+    (p90), no failures; the monocular VO on the same matches 0.041 / 2.45 deg."""
     if not eval_vo.shipped_weights_available("A48"):
         pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
     frames = eval_vo.read_stereo_bag(eval_vo.DEFAULT_STEREO_BAG)
@@ -350,7 +363,15 @@ def test_stereo_room_metric_scale_with_shipped_a48():
     assert stereo.scale_median < 1.0 and stereo.scale_p90 < 3.0
     assert stereo.rotation_median < 0.05 and stereo.direction_median < 1.5
     assert stereo.direction_median < mono.direction_median
-    assert 0 < stereo.translation_nees < 1.0 and 0 < stereo.rotation_nees < 1.0  # conservative
+    assert _stereo_nees_in_range(stereo), (stereo.translation_nees, stereo.rotation_nees)
+    # The check tells a useful covariance from one that says nothing: inflated 100x, it fails.
+    real_covariance = stereo_vo.pnp_covariance
+    monkeypatch.setattr(stereo_vo, "pnp_covariance",
+                        lambda *args, **kwargs: 100 * real_covariance(*args, **kwargs))
+    inflated, _ = eval_vo.evaluate_stereo("A48", frames, VOSettings())
+    assert inflated.failures == 0
+    assert not _stereo_nees_in_range(inflated), (inflated.translation_nees,
+                                                 inflated.rotation_nees)
 
 
 def test_cli_stereo_writes_table_json_and_plot_and_refuses_orb(tmp_path, capsys):
