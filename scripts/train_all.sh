@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# CPU training queue used for the shipped weights (2-core machine): one variant after the
-# other with a wall-clock budget each, all from the same teacher cache.
+# Training queue: one variant after the other with a wall-clock budget each, all from the
+# same teacher cache. The shipped files came from runs of their own: each one's settings are its
+# training_config in clidd_ros/weights/manifest.json.
 # Usage: scripts/train_all.sh RUNS_DIR [VARIANT:MINUTES:BATCH:KEYPOINTS ...]
 set -euo pipefail
 runs=${1:?runs folder}; shift

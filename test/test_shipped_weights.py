@@ -78,22 +78,54 @@ def _planar_pair():
     return frame(0), frame(8), np.linalg.inv(to_first)
 
 
-# Measured on the shipped files (CPU, 1024 keypoints, planar_flight frames 0 -> 8 at 320x240):
-# dual-softmax matches, and the share of them within 3 px of the ground-truth homography.
-MEASURED_ON_PLANAR_PAIR = {"A48": (683, 0.846), "N64": (704, 0.898), "T64": (709, 0.873),
-                           "S64": (713, 0.886), "M64": (724, 0.856), "L64": (725, 0.884),
-                           "G128": (711, 0.879), "E128": (721, 0.874), "U128": (710, 0.887)}
+# Measured on the shipped files (torch on a 2-core x86 CPU, 1024 keypoints, planar_flight
+# frames 0 -> 8 at 320x240): dual-softmax matches, and the share of them within 3 px of the
+# ground-truth homography. Keyed by the file's sha256 in the manifest, so that a re-shipped
+# file has no row and fails until it is measured (the failure prints its figures).
+MEASURED_ON_PLANAR_PAIR = {
+    "007f48df87e754601fc09e73d6ad96b922995ca5e1a961f2c2954c0b57e947dd": ("A48", 689, 0.851),
+    "331b1d2859e9ed690779fa41596c8702c49256160ac500a5dbe72ba03cdee8f2": ("N64", 677, 0.911),
+    "e15e97773913f5cf2d600069cd94a726919d296349126188823712b1326e375e": ("T64", 694, 0.895),
+    "de8493e2d210ef682eae18b81a0a35acdc0c9fb83bb4790fe0b52b904664796b": ("S64", 716, 0.884),
+    "81da00cc72591cccd176672433e0e139a7b27f6edc5b1292dd31b8487e184565": ("M64", 720, 0.879),
+    "e551de31f2c30a3e9f08a9db31cc39c2a6b8cb466aeb60091916233b235a914b": ("L64", 719, 0.910),
+    "919ebe11593081d2eeb434e444da0886f244495d297f99477b8dd9e2e622f2f7": ("G128", 707, 0.887),
+    "f4386f3daf9897a2b6cb1edfbc56ca5fe6d27a462c94486c5da68c71f77cb7f1": ("E128", 712, 0.893),
+    "9dcaa8f79838a4bfdc7a74ccb4c173548efcea730c805d8a534c5fed85c34914": ("U128", 716, 0.901),
+}
+
+
+def _measured_row(variant: str, figures: str) -> tuple[int, float]:
+    """(matches, share) recorded for the shipped file of ``variant``; AssertionError naming
+    the figures to record when the file has no row (re-shipped since it was measured)."""
+    sha256 = load_manifest()["variants"][variant]["sha256"]
+    row = MEASURED_ON_PLANAR_PAIR.get(sha256)
+    assert row is not None and row[0] == variant, (
+        f"{variant} was re-shipped (sha256 {sha256}) after MEASURED_ON_PLANAR_PAIR was "
+        f"measured: replace its row with this file's figures ({figures})")
+    return row[1], row[2]
 
 
 @pytest.mark.parametrize("variant", SHIPPED)
 def test_shipped_variant_matches_a_ground_truth_pair(variant):
     """Floors with margin (15 % fewer matches, 7 points less correct) below the measured
-    figures, for other CPUs' rounding; a re-shipped file updates its row."""
-    matches, share_measured = MEASURED_ON_PLANAR_PAIR[variant]
+    figures, for other CPUs' rounding."""
     correct, total = _matches(Extractor(variant, device="cpu"), *_planar_pair())
-    print(f"{variant}: {total} matches, {correct / max(total, 1):.1%} within 3 px")
+    figures = f"{total} matches, {correct / max(total, 1):.3f} within 3 px"
+    print(f"{variant}: {figures}")
+    matches, share_measured = _measured_row(variant, figures)
     assert total >= 0.85 * matches, (total, matches)
     assert correct / total >= share_measured - 0.07, (correct, total)
+
+
+def test_a_reshipped_file_fails_until_its_row_is_updated(monkeypatch):
+    shipped = {entry["sha256"]: variant for variant, entry in load_manifest()["variants"].items()}
+    assert {sha256: row[0] for sha256, row in MEASURED_ON_PLANAR_PAIR.items()} == shipped
+    a48 = load_manifest()["variants"]["A48"]["sha256"]
+    monkeypatch.delitem(MEASURED_ON_PLANAR_PAIR, a48)  # as if A48.pt had been re-shipped
+    with pytest.raises(AssertionError, match=r"A48 was re-shipped .*\(689 matches"):
+        _measured_row("A48", "689 matches")
+    assert _measured_row("M64", "-") == (720, 0.879)
 
 
 def test_trained_a48_beats_random_init_on_a_ground_truth_pair():
