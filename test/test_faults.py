@@ -93,7 +93,7 @@ def test_truncated_weights_are_a_clear_error(tmp_path, keep):
     cut = int(len(data) * keep) if isinstance(keep, float) else keep % len(data)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(data[:cut])
-    with pytest.raises(WeightsError, match=f"cannot load {truncated} as a weights-only"):
+    with pytest.raises(WeightsError, match=f"weights {truncated} is not a PyTorch checkpoint"):
         read_state_dict(truncated)
 
 
@@ -134,7 +134,8 @@ def _tensor_rebuilt_through_eval(path: Path, marker: Path) -> None:
 def test_pickles_carrying_code_are_refused_and_never_run(tmp_path, write):
     path, marker = tmp_path / "hostile.pt", tmp_path / "code-ran"
     write(path, marker)
-    with pytest.raises(WeightsError, match=f"cannot load {path} as a weights-only state dict"):
+    with pytest.raises(WeightsError, match=f"weights {path} (is not a PyTorch checkpoint|holds "
+                       "Python objects, not only tensors: refused)"):
         read_state_dict(path)
     with pytest.raises(WeightsError):
         Extractor("A48", weights=str(path), device="cpu")

@@ -118,13 +118,75 @@ def test_official_layout_loads_strict(variant, tmp_path):
     extractor.load_official(path)
 
 
+def _weights_error(weights, variant: str = "A48") -> str:
+    """The message Extractor gives for ``weights``: one line, never torch's advice to load it
+    with weights_only=False."""
+    with pytest.raises(WeightsError) as caught:
+        Extractor(variant, weights=weights, device="cpu")
+    message = str(caught.value)
+    assert "\n" not in message and "weights_only=False" not in message.replace(" ", "")
+    assert "arbitrary code" not in message
+    return message
+
+
 def test_wrong_layout_and_missing_file_are_clear_errors(tmp_path):
     path = tmp_path / "N64.pth"
     torch.save(official_layout_state_dict("N64"), path)
-    with pytest.raises(WeightsError, match="does not fit A48"):
-        Extractor("A48", weights=path, device="cpu")
-    with pytest.raises(WeightsError, match="not found"):
-        Extractor("A48", weights=tmp_path / "nope.pth", device="cpu")
+    assert _weights_error(path) == (f"{path}: this is an N64 checkpoint, not A48; "
+                                    "set variant:=N64")
+    assert "not found" in _weights_error(tmp_path / "nope.pth")
+
+
+@pytest.mark.parametrize("variant", ["M64", "T64", "U128"])
+def test_another_variants_checkpoint_names_it_in_one_line(variant, tmp_path):
+    path = tmp_path / "weights.pt"
+    torch.save(official_layout_state_dict(variant), path)
+    article = "a" if variant[0] in "TU" else "an"
+    assert _weights_error(path).endswith(
+        f"this is {article} {variant} checkpoint, not A48; set variant:={variant}")
+
+
+def test_files_that_are_no_checkpoint_are_named_as_such(tmp_path):
+    import os
+    import pickle
+
+    text = tmp_path / "bad.pt"
+    text.write_text("not weights\n")
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    plain_pickle = tmp_path / "plain.pkl"
+    plain_pickle.write_bytes(pickle.dumps({"weight": [1.0, 2.0]}))
+    checkpoint = tmp_path / "M64.pt"
+    torch.save(official_layout_state_dict("M64"), checkpoint)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(checkpoint.read_bytes()[:checkpoint.stat().st_size // 2])
+    for path in (text, empty, plain_pickle, truncated):
+        assert _weights_error(path).startswith(f"weights {path} is not a PyTorch checkpoint")
+    assert _weights_error(tmp_path) == (f"weights {tmp_path} is a directory; give the weights "
+                                        "file (.pt) in it")
+
+    class RunsCode:
+        def __reduce__(self):
+            return (os.getcwd, ())
+
+    hostile = tmp_path / "hostile.pt"
+    torch.save({"weight": RunsCode()}, hostile)
+    assert _weights_error(hostile) == (f"weights {hostile} holds Python objects, not only "
+                                       "tensors: refused (weights are read tensors-only, so "
+                                       "no code in a file ever runs)")
+
+
+def test_a_partial_state_dict_says_what_does_not_fit_in_one_line(tmp_path):
+    state = official_layout_state_dict("A48")
+    del state["post_conv.bias"]
+    state["block1.0.layer.0.weight"] = torch.zeros(3)
+    state["extra"] = torch.zeros(1)
+    path = tmp_path / "partial.pt"
+    torch.save(state, path)
+    message = _weights_error(path)
+    assert message.startswith(f"{path} does not fit A48: parameters 1 missing (first "
+                              "post_conv.bias), 1 unexpected (first extra), 1 of another shape "
+                              "(first block1.0.layer.0.weight: file [3], A48 [")
 
 
 def test_unknown_variant_is_rejected():

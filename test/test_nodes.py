@@ -301,6 +301,15 @@ def test_bad_weights_refused_and_previous_model_kept(ros, tmp_path):
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64"),
                                                    Parameter("weights", value=str(wrong_layout))])
     assert not result.successful and "N64" in result.reason
+    # What is wrong, in one line each (never torch's advice to load with weights_only=False).
+    text, m64 = tmp_path / "bad.pt", tmp_path / "m64.pt"
+    text.write_text("not weights\n")
+    torch.save(build_model("M64").state_dict(), m64)
+    for path, says in ((text, "is not a PyTorch checkpoint"), (tmp_path, "is a directory"),
+                       (m64, "this is an M64 checkpoint, not A48; set variant:=M64")):
+        result = ros.set_parameters(node.get_name(), [Parameter("weights", value=str(path))])
+        assert not result.successful and says in result.reason, result.reason
+        assert "\n" not in result.reason and "weights_only" not in result.reason
     assert node.pipeline.extractor is before and node.get_parameter("weights").value == "random"
 
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64"),

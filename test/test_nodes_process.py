@@ -33,6 +33,7 @@ from test_nodes import (  # noqa: E402
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+WEIGHTS_DIR = REPO / "clidd_ros" / "weights"
 BIN = Path(sys.executable).parent
 RANDOM_CPU = ["-p", "weights:=random", "-p", "device:=cpu"]
 
@@ -103,6 +104,11 @@ def test_help_needs_no_dds(script):
     (["-p", "weights:=/nonexistent/A48.pt", "-p", "device:=cpu"], "/nonexistent/A48.pt"),
     (["-p", "weights:=random", "-p", "variant:=Q7"], "Q7"),
     (["-p", "weights:=random", "-p", "max_keypoints:=0"], "max_keypoints"),
+    (["-p", f"weights:={WEIGHTS_DIR / 'M64.pt'}", "-p", "device:=cpu"],
+     "this is an M64 checkpoint, not A48; set variant:=M64"),
+    (["-p", f"weights:={WEIGHTS_DIR}", "-p", "device:=cpu"], "is a directory"),
+    (["-p", f"weights:={WEIGHTS_DIR / 'manifest.json'}", "-p", "device:=cpu"],
+     "is not a PyTorch checkpoint"),
 ])
 def test_extractor_refuses_to_start_with_clear_error(spawn, ros_domain_id, args, words):
     node = spawn("clidd-extractor", *args)

@@ -119,7 +119,7 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     assert tuned_log["us"][0] < log["us"][:5].mean()
     summary = json.loads((tmp_path / "tuned" / "summary.json").read_text())
     assert summary["init"] == {"path": str(exported), "sha256": sha256_of(exported)}
-    with pytest.raises(WeightsError, match="does not fit N64"):
+    with pytest.raises(WeightsError, match="this is an A48 checkpoint, not N64"):
         train(TrainConfig(variant="N64", cache=str(cache), out=str(tmp_path / "wrong"),
                           iterations=1, batch_size=2, threads=1), init=exported)
 
