@@ -136,8 +136,9 @@ class Extractor:
     then means the CPU; a missing engine package is an EngineUnavailable error naming
     ``pip install .[engines]``). auto is triton on CUDA when installed; on the CPU it is the
     fastest of torch and the installed engines, timed on the first frame of each network size
-    (:mod:`clidd_ros.engines.auto`; ``backend`` says torch until then, ``backend_decisions``
-    holds each choice and its table).
+    and input kind (:mod:`clidd_ros.engines.auto`; ``backend`` says torch until then,
+    ``backend_decisions`` holds each choice and its table by (height, width, input kind)); an
+    engine that fails there is dropped with a warning, and the engines not chosen are closed.
     """
 
     def __init__(
@@ -168,7 +169,11 @@ class Extractor:
         # backend auto on the CPU: torch until the first frame of each network size picks
         # the fastest of torch and the installed engines (engines/auto.py).
         self._auto_cpu = backend == "auto" and self.device.type == "cpu"
-        self.backend_decisions: dict[tuple[int, int], BackendDecision] = {}
+        if self._auto_cpu:
+            from .engines import auto
+
+            auto.pinned()  # a bad or not installed $CLIDD_CPU_BACKEND fails here, not per frame
+        self.backend_decisions: dict[tuple[int, int, str], BackendDecision] = {}
         self.max_keypoints = int(max_keypoints)
         self.nms_radius = int(nms_radius)
         self.score_threshold = score_threshold
@@ -207,9 +212,10 @@ class Extractor:
 
     def _backend_for(self, net_size: tuple[int, int], input_kind: str,
                      call: Callable[[], object]) -> None:
-        """backend auto on the CPU: use the backend chosen for ``net_size``, choosing it now
-        (timing ``call``, one extraction of this frame) on the first frame of that size."""
-        decision = self.backend_decisions.get(net_size)
+        """backend auto on the CPU: use the backend chosen for ``net_size`` and ``input_kind``,
+        choosing it now (timing ``call``, one extraction of this frame) on the first such
+        frame, then closing what the engines not chosen opened for it."""
+        decision = self.backend_decisions.get((*net_size, input_kind))
         if decision is None:
             from .engines import auto
 
@@ -221,9 +227,25 @@ class Extractor:
 
             key = auto.cache_key(self.variant, net_size, input_kind, self.max_keypoints,
                                  self.nms_radius, self.subpixel, torch.get_num_threads())
-            decision = self.backend_decisions[net_size] = auto.decide(net_size, key,
-                                                                      with_backend)
+            try:
+                decision = auto.decide(net_size, key, with_backend, input_kind=input_kind)
+                self.backend_decisions[(*net_size, input_kind)] = decision
+            finally:  # what the candidates opened goes, unless chosen (now or before)
+                self._release_unchosen(net_size)
         self._use(decision.backend)
+
+    def _release_unchosen(self, net_size: tuple[int, int]) -> None:
+        """Close the graphs of ``net_size`` in engines not chosen for it, and drop engines
+        chosen for no size: timing candidates must not keep their graphs and sessions."""
+        chosen = {decision.backend for decision in self.backend_decisions.values()}
+        chosen_here = {decision.backend for key, decision in self.backend_decisions.items()
+                       if key[:2] == tuple(net_size)}
+        for name, engine in list(self._engines.items()):
+            if name not in chosen_here:
+                engine.release(net_size)
+            if name not in chosen:
+                del self._engines[name]
+        self._engine = self._engines.get(self.backend)
 
     def warm_up(self, side: int = 64) -> None:
         """One extraction of a blank side x side image, so that a caller's first frame pays

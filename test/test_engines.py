@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -265,6 +266,59 @@ def test_graphs_are_cached_per_weights_and_size(engine_cache):
     again(procedural_texture(96, 128, seed=6))
     assert again._engine.exported == [(96, 128)]
     assert not [p for p in engine_cache.iterdir() if p.name.startswith(".")]  # no staging left
+
+
+@pytest.fixture
+def fresh_export_digest():
+    """export_code_sha256 is computed once per process: forget it around a test that changes
+    what it hashes."""
+    engines.export_code_sha256.cache_clear()
+    yield
+    engines.export_code_sha256.cache_clear()
+
+
+def test_export_digest_follows_the_torch_version_and_the_traced_code(
+        fresh_export_digest, monkeypatch, tmp_path):
+    from importlib import metadata
+
+    import clidd_ros
+
+    real = engines.export_code_sha256()
+    assert real == engines.export_code_sha256() and len(real) == 64
+    real_version = metadata.version
+    monkeypatch.setattr(metadata, "version", lambda name: "9.9.9" if name == "torch"
+                        else real_version(name))
+    engines.export_code_sha256.cache_clear()
+    assert engines.export_code_sha256() != real  # another torch traces other graphs
+    monkeypatch.setattr(metadata, "version", real_version)
+    for source in engines.EXPORT_SOURCES:  # an edit to any traced file changes it
+        package = tmp_path / source.replace("/", "_")
+        for name in engines.EXPORT_SOURCES:
+            (package / name).parent.mkdir(parents=True, exist_ok=True)
+            (package / name).write_bytes((Path(clidd_ros.__file__).parent / name).read_bytes())
+        monkeypatch.setattr(engines, "_PACKAGE", package)
+        engines.export_code_sha256.cache_clear()
+        assert engines.export_code_sha256() == real
+        (package / source).write_text((package / source).read_text() + "\n# edited\n")
+        engines.export_code_sha256.cache_clear()
+        assert engines.export_code_sha256() != real, source
+
+
+def test_graphs_of_other_export_code_are_exported_again(tmp_path, monkeypatch):
+    import clidd_ros.engines.export as export_module
+
+    model = Extractor("A48", weights="random", device="cpu", backend="torch").model
+    paths, exported = cache_module.cached_graphs(model, (64, 64), root=tmp_path)
+    assert exported and cache_module.cached_graphs(model, (64, 64), root=tmp_path)[1] is False
+    sidecar = json.loads(paths["sidecar"].read_text())
+    assert sidecar["export_code_sha256"] == engines.export_code_sha256()
+    assert paths["dense"].parent.name.endswith(f"_x{engines.export_code_sha256()[:12]}")
+    for module in (cache_module, export_module):  # as after an upgrade of torch or our code
+        monkeypatch.setattr(module, "export_code_sha256", lambda: "e" * 64)
+    again, exported = cache_module.cached_graphs(model, (64, 64), root=tmp_path)
+    assert exported and again["dense"].parent != paths["dense"].parent
+    assert json.loads(again["sidecar"].read_text())["export_code_sha256"] == "e" * 64
+    assert cache_module.cached_graphs(model, (64, 64), root=tmp_path)[1] is False
 
 
 def test_concurrent_export_keeps_the_first_one(tmp_path, monkeypatch):

@@ -7,8 +7,8 @@ with ONNX Runtime also the keypoint selection, NMS + border + top-k) and the des
 (levels + keypoints -> unit-norm descriptors). What the graph does not select, and the
 threshold and the optional sub-pixel refinement, stays torch code on the engine's logits, and
 the graph's selection follows the same rules, so keypoints follow the torch rules exactly.
-Graphs are exported once per (variant, weights, network size, selection) into the user's
-cache folder (:mod:`clidd_ros.engines.cache`).
+Graphs are exported once per (variant, weights, network size, selection, torch version and
+export code) into the user's cache folder (:mod:`clidd_ros.engines.cache`).
 
 This module only names the engines and says whether they are installed: it imports neither
 torch nor an engine, so ``clidd_ros.kernels`` can resolve backends with it. The engine
@@ -17,10 +17,18 @@ backend works as before and asking for an engine is a clear error.
 """
 from __future__ import annotations
 
+import functools
+import hashlib
 import importlib.util
+from importlib import metadata
+from pathlib import Path
 
 ENGINES = ("onnxruntime", "openvino")
 INSTALL_HINT = "pip install .[engines]"
+_PACKAGE = Path(__file__).resolve().parents[1]
+# The code traced into the graphs: the export wrappers, the network, the description head.
+EXPORT_SOURCES = ("engines/export.py", "model/network.py", "model/postprocess.py",
+                  "kernels/torch_ops.py")
 
 
 class EngineUnavailable(RuntimeError):
@@ -34,6 +42,23 @@ def engine_installed(name: str) -> bool:
 
 def installed_engines() -> tuple[str, ...]:
     return tuple(name for name in ENGINES if engine_installed(name))
+
+
+@functools.cache
+def export_code_sha256() -> str:
+    """sha256 of what decides an exported graph besides the weights: the torch version (its
+    tracer and ONNX exporter) and the source of the code traced into the graphs. Part of the
+    engine cache's folder names, so that another torch or an edited export never serves an
+    older graph."""
+    try:
+        torch_version = metadata.version("torch")
+    except metadata.PackageNotFoundError:
+        torch_version = "none"
+    digest = hashlib.sha256(f"torch {torch_version}".encode())
+    for name in EXPORT_SOURCES:
+        digest.update(name.encode())
+        digest.update((_PACKAGE / name).read_bytes())
+    return digest.hexdigest()
 
 
 def require_engine(name: str, device_type: str = "cpu") -> None:
@@ -50,5 +75,5 @@ def require_engine(name: str, device_type: str = "cpu") -> None:
                                 f"folder) or pip install {name}")
 
 
-__all__ = ["ENGINES", "INSTALL_HINT", "EngineUnavailable", "engine_installed",
-           "installed_engines", "require_engine"]
+__all__ = ["ENGINES", "EXPORT_SOURCES", "INSTALL_HINT", "EngineUnavailable",
+           "engine_installed", "export_code_sha256", "installed_engines", "require_engine"]

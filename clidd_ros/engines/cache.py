@@ -1,11 +1,12 @@
 """Exported graphs on disk, one folder per (variant, parameters sha256, network size, opset,
-keypoint selection inside the dense graphs, if any: top-k and NMS radius, format version).
+keypoint selection inside the dense graphs, if any: top-k and NMS radius, format version, and
+the torch version and export code: :func:`clidd_ros.engines.export_code_sha256`).
 
 The folder is ``$CLIDD_ENGINE_CACHE`` or else ``engines/`` in the user cache folder that
 ``variant: auto`` uses for its timings: ``$XDG_CACHE_HOME/clidd_ros/engines``, by default
 ``~/.cache/clidd_ros/engines``. Deleting it (or any folder in it) is always safe: what is
 missing is exported again on the next start. A folder is used only when its sidecar names the
-same parameters and selection and every graph file still has the sha256 the sidecar
+same parameters, selection and export code and every graph file still has the sha256 the sidecar
 recorded, so a truncated or edited file is exported again (and a folder of an older format
 version, whose name differs, is never read). Exports go to a hidden temporary folder that is
 renamed into place, so two processes starting at once never read a half-written graph.
@@ -20,6 +21,7 @@ from pathlib import Path
 
 from ..model.weights import sha256_of
 from ..timing import user_cache_dir
+from . import export_code_sha256
 from .export import (
     GRAPHS,
     OPSET,
@@ -46,7 +48,7 @@ def cache_key(variant: str, params_sha256: str, net_size: tuple[int, int],
     height, width = net_size
     inside = "" if selection is None else f"_k{selection.top_k}r{selection.nms_radius}"
     return (f"{variant}_{height}x{width}_{params_sha256[:16]}_op{opset}{inside}"
-            f"_v{SIDECAR_VERSION}")
+            f"_v{SIDECAR_VERSION}_x{export_code_sha256()[:12]}")
 
 
 def _valid(paths: dict[str, Path], params_sha256: str, selection: Selection | None) -> bool:
@@ -55,6 +57,7 @@ def _valid(paths: dict[str, Path], params_sha256: str, selection: Selection | No
         sidecar = json.loads(paths["sidecar"].read_text())
         inside = sidecar["dense_graph_includes"]
         return (sidecar.get("parameters_sha256") == params_sha256
+                and sidecar.get("export_code_sha256") == export_code_sha256()
                 and (inside["top_k"], inside["nms_radius"]) == want
                 and all(sha256_of(paths[part]) == sidecar[part]["sha256"]
                         for part in GRAPHS))

@@ -30,7 +30,8 @@ cache both use it):
   and output names and shapes, the keypoint convention and the post-processing the torch path
   applies to the logits (NMS, border, threshold, top-k), which of it the dense graphs already
   do (``dense_graph_includes``), the weights' source and sha256, the sha256 of the exported
-  parameters and of the graph files.
+  parameters and of the graph files, the torch version and the sha256 of the export code
+  (``export_code_sha256``: torch version and the traced source).
 
 What went into the dense graphs, measured side by side in ``benchmarks/engine_graph.py``
 (docs/bench/engine_graph.md: 640x480, 1024 keypoints, 1 thread, loaded 2-core CPU, three runs;
@@ -61,6 +62,7 @@ from ..kernels.torch_ops import describe_torch
 from ..model.network import CLIDD
 from ..model.postprocess import BORDER
 from ..model.weights import sha256_of
+from . import export_code_sha256
 
 OPSET = 17
 DENSE_INPUTS = ("image",)
@@ -266,6 +268,7 @@ def export_onnx(model: CLIDD, net_size: tuple[int, int], folder: str | Path, pre
         "weights": weights, "weights_sha256": weights_sha256,
         "parameters_sha256": parameters_sha256(model),
         "opset": opset, "exported_with": f"torch {torch.__version__}",
+        "export_code_sha256": export_code_sha256(),
         **{part: {"file": paths[part].name, "sha256": sha256_of(paths[part]),
                   "inputs": {"image": inputs[part]}, "outputs": outputs}
            for part in DENSE_GRAPHS},

@@ -55,6 +55,16 @@ class EngineNetwork:
         self._runners.move_to_end(key)
         return runner
 
+    @property
+    def open_sizes(self) -> list[tuple[int, int]]:
+        """The network sizes whose graphs are open, least recently used first."""
+        return [key[:2] for key in self._runners]
+
+    def release(self, net_size: tuple[int, int]) -> None:
+        """Close the graphs of ``net_size`` (opened again from the disk cache when used)."""
+        for key in [key for key in self._runners if key[:2] == tuple(net_size)]:
+            del self._runners[key]
+
     def selection(self, net_size: tuple[int, int], max_keypoints: int, nms_radius: int
                   ) -> Selection | None:
         """What the dense graphs select for an extractor's settings (top-k at most the

@@ -394,8 +394,8 @@ def _node_class():
             }
             if extractor.backend_decisions:
                 values["backend_auto"] = "; ".join(
-                    f"{w}x{h}: {choice.reason}"
-                    for (h, w), choice in extractor.backend_decisions.items())
+                    f"{choice.label}: {choice.reason}"
+                    for choice in extractor.backend_decisions.values())
             if decision is not None:
                 values.update(auto_variant=decision.variant, auto_budget_ms=decision.budget_ms,
                               auto_budget_met=decision.met, auto_reason=decision.reason)
