@@ -24,7 +24,11 @@
     weights: ""
     # auto (CUDA if present, else CPU, logged), cpu, cuda or cuda:N.
     device: "auto"
-    # Description kernel; triton needs CUDA, auto picks it there. One of: auto, torch, triton.
+    # One of: auto, torch, triton (fused description kernel, needs CUDA; auto picks it there),
+    # or a CPU engine: onnxruntime, openvino (pip install .[engines]; graphs cached in
+    # ~/.cache/clidd_ros/engines). On the CPU auto times torch and the installed engines on the
+    # first frame of each size and input kind and keeps the fastest (logged, /diagnostics
+    # backend_auto; $CLIDD_CPU_BACKEND pins it).
     backend: "auto"
     # Most keypoints per image (top scores after NMS).
     max_keypoints: 1024

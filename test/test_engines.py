@@ -364,6 +364,19 @@ def test_missing_engine_is_a_clear_error(monkeypatch):
     assert Extractor("A48", weights="random", device="cpu").backend == "torch"
 
 
+def test_the_shipped_config_names_every_backend():
+    """config/extractor.yaml, the file users copy, lists every backend in its comment."""
+    lines = (Path(__file__).parents[1] / "config" / "extractor.yaml").read_text().splitlines()
+    at = next(i for i, line in enumerate(lines) if line.strip().startswith("backend:"))
+    comment = []
+    for line in reversed(lines[:at]):
+        if not line.strip().startswith("#"):
+            break
+        comment.append(line)
+    words = set(" ".join(comment).replace(",", " ").replace(":", " ").split())
+    assert set(BACKENDS) <= words, set(BACKENDS) - words
+
+
 def test_engines_run_on_the_cpu_only():
     with pytest.raises(EngineUnavailable, match="runs on the CPU"):
         resolve_backend("openvino", torch.device("cuda"))
