@@ -311,6 +311,24 @@ def test_cli_refuses_bad_sizes_and_weights(tmp_path, capsys):
     assert "more than the 1024 pixels" in capsys.readouterr().err
 
 
+def test_cli_keeps_an_earlier_export_unless_told_to_overwrite(tmp_path, capsys):
+    args = ["onnx", "--weights", "random", "--height", "64", "--width", "64", "--keypoints",
+            "0", "--no-check", "--out", str(tmp_path), "--prefix", "g"]
+    assert export_main(args) == 0
+    paths = graph_paths(tmp_path, "g")
+    assert "replacing" not in capsys.readouterr().out
+    before = {part: path.read_bytes() for part, path in paths.items()}
+    assert export_main(args) == 2  # another random network: would replace every file
+    assert capsys.readouterr().err == (
+        f"clidd-export: {paths['dense']} and 5 more files of an earlier export exist: kept; "
+        "pass --overwrite to replace them, or another --out or --prefix\n")
+    assert {part: path.read_bytes() for part, path in paths.items()} == before
+    assert export_main([*args, "--overwrite"]) == 0
+    assert "replacing 6 files of an earlier export" in capsys.readouterr().out
+    assert paths["dense"].read_bytes() != before["dense"]
+    assert export_main([*args[:-1], "other"]) == 0  # another prefix in the same folder
+
+
 def test_checking_without_onnx_names_the_extra(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "onnx", None)
     with pytest.raises(RuntimeError, match=r"pip install \.\[engines\]"):

@@ -11,6 +11,7 @@ Both graphs are checked with ``onnx.checker`` (``--no-check`` skips it, e.g. wit
 The network size is fixed at export (multiples of 32): export once per camera resolution, as
 ``Extractor`` does (it runs at the input size rounded down to multiples of 32, or at
 ``max_image_size``). The same files feed ONNX Runtime, OpenVINO and TensorRT's ``trtexec``.
+Files of an earlier export with the same prefix are kept (exit 2) unless ``--overwrite``.
 """
 from __future__ import annotations
 
@@ -43,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     onnx.add_argument("--prefix", default=None,
                       help="file name prefix (default clidd_VARIANT_HxW)")
     onnx.add_argument("--out", required=True, help="output folder (created when missing)")
+    onnx.add_argument("--overwrite", action="store_true",
+                      help="replace the files of an earlier export with the same prefix "
+                           "(without it they are kept and the command exits 2)")
     onnx.add_argument("--no-check", dest="check", action="store_false",
                       help="skip onnx.checker (which needs the onnx package)")
     return parser
@@ -67,6 +71,11 @@ def run_onnx(args: argparse.Namespace) -> int:
     extractor = Extractor(args.variant, weights=args.weights, device="cpu", backend="torch")
     prefix = args.prefix or f"clidd_{extractor.variant}_{net_size[0]}x{net_size[1]}"
     out = Path(args.out)
+    earlier = [path for path in graph_paths(out, prefix).values() if path.exists()]
+    if earlier and not args.overwrite:
+        more = f" and {len(earlier) - 1} more files" if len(earlier) > 1 else ""
+        raise ValueError(f"{earlier[0]}{more} of an earlier export exist: kept; pass "
+                         "--overwrite to replace them, or another --out or --prefix")
     sidecar = export_onnx(extractor.model, net_size, out, prefix,
                           weights=extractor.weights_source,
                           weights_sha256=extractor.weights_sha256(),
@@ -79,8 +88,10 @@ def run_onnx(args: argparse.Namespace) -> int:
     checked = "checked with onnx.checker" if args.check else "not checked"
     inside = (f"top {args.keypoints} keypoints after NMS r={args.nms_radius} inside"
               if args.keypoints else "no keypoint selection inside")
+    replaced = f", replacing {len(earlier)} files of an earlier export" if earlier else ""
     print(f"clidd-export: {extractor.variant} ({extractor.weights_source} weights) at "
-          f"{net_size[1]}x{net_size[0]}, opset {sidecar['opset']}, {inside}, {checked}:")
+          f"{net_size[1]}x{net_size[0]}, opset {sidecar['opset']}, {inside}, {checked}"
+          f"{replaced}:")
     for part in (*DENSE_GRAPHS, "describe", "sidecar"):
         print(f"  {paths[part]}")
     return 0
