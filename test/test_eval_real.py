@@ -78,8 +78,12 @@ def test_pose_eval_on_rendered_scenes(tmp_path, capsys):
     out = tmp_path / "out"
     assert eval_main(["pose", "--root", str(tmp_path / "root"), "--baselines", "SIFT",
                       "--max-keypoints", "1024", "--out", str(out), "--plot"]) == 0
-    printed = capsys.readouterr().out
+    captured = capsys.readouterr()
+    printed = captured.out
     assert "6 pose pairs in 2 scenes" in printed
+    # a progress bar on stderr while it runs (pairs x methods), the table on stdout
+    assert "pose: 100%" in captured.err and "6/6" in captured.err and "SIFT" in captured.err
+    assert "pose:" not in printed
     row = json.loads((out / "results.json").read_text())[0]
     assert row["method"] == "SIFT" and row["pairs"] == 6
     exact = [p for p in row["pairs_detail"] if p["scene"] == "room"]

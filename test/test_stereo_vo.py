@@ -378,8 +378,10 @@ def test_cli_stereo_writes_table_json_and_plot_and_refuses_orb(tmp_path, capsys)
     code = eval_vo.main(["--stereo", "--weights", "random", "--max-frames", "3",
                          "--out", str(tmp_path)])
     assert code == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "stereo_room" in out and "len% med" in out
+    assert "vo: 100%" in captured.err and "3/3" in captured.err  # progress, on stderr
     rows = json.loads((tmp_path / "results.json").read_text())
     assert [(r["method"], r["pairs"], r["metric"]) for r in rows] == [
         ("CLIDD-A48 stereo", 2, True), ("CLIDD-A48 mono", 2, False)]

@@ -55,8 +55,14 @@ def test_cli_on_the_bag_writes_table_json_and_plot(tmp_path, capsys):
     code = eval_vo.main(["--methods", "ORB", "--max-frames", "6", "--no-sequences",
                          "--out", str(tmp_path)])
     assert code == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "textured_room" in out and "ORB" in out
+    # a progress bar on stderr while it runs (frames x methods), none with --no-progress
+    assert "vo: 100%" in captured.err and "6/6" in captured.err and "vo:" not in out
+    assert eval_vo.main(["--methods", "ORB", "--max-frames", "2", "--no-sequences",
+                         "--no-progress", "--out", str(tmp_path / "quiet")]) == 0
+    assert "vo:" not in capsys.readouterr().err
     rows = json.loads((tmp_path / "results.json").read_text())
     assert [(r["source"], r["method"], r["pairs"]) for r in rows] == [("textured_room", "ORB", 5)]
     assert rows[0]["rotation_median"] < 5.0  # a sanity bound; the bars are for CLIDD

@@ -13,6 +13,7 @@ AUC@t is the area under the recall curve of that error up to t degrees, divided 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -155,11 +156,13 @@ class PoseResult:
     inliers: int
 
 
-def evaluate_scenes(method: Method, scenes: list[PoseScene], threshold_px: float = 1.0
+def evaluate_scenes(method: Method, scenes: list[PoseScene], threshold_px: float = 1.0,
+                    on_pair: Callable[[], object] | None = None
                     ) -> tuple[list[PoseResult], float]:
     """Per-pair results of ``method`` and its mean detection time per image (seconds).
 
-    Each image is detected once, however many pairs it is in."""
+    Each image is detected once, however many pairs it is in; ``on_pair`` is called after each
+    pair (a progress bar)."""
     results, detect_times = [], []
     for scene in scenes:
         features = {}
@@ -185,6 +188,8 @@ def evaluate_scenes(method: Method, scenes: list[PoseScene], threshold_px: float
                 error = max(pose_error(estimate[0], estimate[1], r_true, t_true))
                 inliers = estimate[2]
             results.append(PoseResult(scene.name, (name0, name1), error, len(idx0), inliers))
+            if on_pair is not None:
+                on_pair()
     return results, float(np.mean(detect_times)) if detect_times else 0.0
 
 

@@ -22,6 +22,8 @@ import json
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from ..evaluation.methods import MATCHERS, row_keypoints
 from ..evaluation.pose import (
     AUC_THRESHOLDS,
@@ -88,6 +90,8 @@ def build_pose_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threshold-px", type=float, default=1.0,
                         help="essential-matrix RANSAC threshold in pixels (divided by the mean "
                              "focal length; default: %(default)s)")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (on stderr, one step per pair and method)")
     parser.add_argument("--plot", action="store_true",
                         help="with --out: auc_vs_fps.png (AUC@10 against extraction FPS)")
     _add_method_arguments(parser, 2048)
@@ -245,6 +249,20 @@ def gains_against_first(results: list[dict]) -> list[str]:
     return lines
 
 
+def _pose_row(method, pair_results, seconds: float, names: list[str]) -> dict:
+    """One method's results.json row: the overall figures, per scene, per pair."""
+    summary = summarise(pair_results)
+    return {"method": method.name, "matcher": method.matcher,
+            "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
+            **summary["all"],
+            "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
+            "scenes": {n: summary[n] for n in names},
+            LEAVE_ONE_OUT: leave_one_scene_out(pair_results),
+            "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),
+                              "error_deg": r.error_deg, "matches": r.matches,
+                              "inliers": r.inliers} for r in pair_results]}
+
+
 def run_pose(args) -> int:
     _set_threads(args.threads)
     scenes = load_scenes(args.root)
@@ -256,25 +274,24 @@ def run_pose(args) -> int:
           "failure = 180 deg")
     names = [s.name for s in scenes]
     print(f"{'method':<28}" + "".join(f"{f'AUC@{t}':>8}" for t in AUC_THRESHOLDS)
-          + f"{'match':>7}{'inl':>6}{'FPS':>7}  AUC@10 per scene: " + " ".join(names))
+          + f"{'match':>7}{'inl':>6}{'FPS':>7}  AUC@10 per scene: " + " ".join(names),
+          flush=True)
     results = []
-    for method in methods:
-        pair_results, seconds = evaluate_scenes(method, scenes, args.threshold_px)
-        summary = summarise(pair_results)
-        overall = summary["all"]
-        row = {"method": method.name, "matcher": method.matcher,
-               "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
-               **overall,
-               "fps": 1.0 / seconds if seconds else 0.0, "seconds_per_image": seconds,
-               "scenes": {n: summary[n] for n in names},
-               LEAVE_ONE_OUT: leave_one_scene_out(pair_results),
-               "pairs_detail": [{"scene": r.scene, "pair": list(r.pair),
-                                 "error_deg": r.error_deg, "matches": r.matches,
-                                 "inliers": r.inliers} for r in pair_results]}
-        results.append(row)
-        print(f"{row['method']:<28}" + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
-              + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
-              + " ".join(f"{summary[n]['AUC@10']:.1f}" for n in names), flush=True)
+    # The rows go to stdout as each method ends; the bar (stderr) shows the pairs meanwhile.
+    with tqdm(total=pairs * len(methods), unit="pair", desc="pose", file=sys.stderr,
+              disable=args.no_progress) as bar:
+        for method in methods:
+            bar.set_postfix_str(method.name, refresh=False)
+            pair_results, seconds = evaluate_scenes(method, scenes, args.threshold_px,
+                                                    on_pair=bar.update)
+            row = _pose_row(method, pair_results, seconds, names)
+            results.append(row)
+            bar.write(f"{row['method']:<28}"
+                      + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
+                      + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
+                      + " ".join(f"{row['scenes'][n]['AUC@10']:.1f}" for n in names),
+                      file=sys.stdout)
+            sys.stdout.flush()
     gains = gains_against_first(results)
     for line in gains:
         print(line)

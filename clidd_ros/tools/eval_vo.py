@@ -27,12 +27,13 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from msg_adapters import image_to_numpy, matches_to_pointcloud2, to_extractor_input
 
@@ -216,8 +217,10 @@ def read_stereo_bag(path: Path, left: str = "cam0", right: str = "cam1") -> Ster
 
 # ----------------------------------------------------------------------------- evaluation
 
-def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1) -> Row:
-    """Detect, match and run the VO over ``frames``; errors against its ground truth.
+def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1,
+             on_frame: Callable[[], object] | None = None) -> Row:
+    """Detect, match and run the VO over ``frames``; errors against its ground truth;
+    ``on_frame`` is called after each frame's detection (a progress bar).
 
     ``trials`` > 1 runs the VO that many times over the same matches, fed in another seeded
     order each time (the first in match order), so USAC draws other minimal samples; the row
@@ -226,7 +229,11 @@ def evaluate(method, frames: Frames, settings: VOSettings, trials: int = 1) -> R
     """
     if trials < 1:
         raise ValueError(f"trials must be >= 1, got {trials}")
-    features = [method.detect(image) for image in frames.images]
+    features = []
+    for image in frames.images:
+        features.append(method.detect(image))
+        if on_frame is not None:
+            on_frame()
     matches = [method.match(features[k][1], features[k + 1][1])
                for k in range(len(features) - 1)]
     truth = frames.truth
@@ -294,12 +301,14 @@ def score(source: str, method: str, records: Sequence[OdometryRecord],
 
 
 def evaluate_stereo(variant: str, frames: StereoFrames, settings: VOSettings,
-                    weights: str | None = None, max_keypoints: int = 1024) -> tuple[Row, Row]:
+                    weights: str | None = None, max_keypoints: int = 1024,
+                    on_frame: Callable[[], object] | None = None) -> tuple[Row, Row]:
     """(stereo row, monocular row) of one CLIDD variant over a stereo bag, through the nodes'
     objects: the rig extractor's batched pass per instant (FeaturePipeline.process_set,
     sub-pixel keypoints), the matcher's dual-softmax for the left camera's sequential pairs
     and for left:right, then the stereo VO, and beside it the monocular VO on the same
-    sequential matches (step lengths from the ground truth, as ``evaluate``)."""
+    sequential matches (step lengths from the ground truth, as ``evaluate``). ``on_frame``
+    is called after each instant (a progress bar)."""
     from ..pipeline import (  # torch: imported only when a network runs
         ExtractorSettings,
         FeaturePipeline,
@@ -342,6 +351,8 @@ def evaluate_stereo(variant: str, frames: StereoFrames, settings: VOSettings,
             mono_records.append(mono.process(sequential))
         stereo.add_stereo(matched(left, right))
         previous = left
+        if on_frame is not None:
+            on_frame()
     name = f"CLIDD-{variant}"
     return (score(frames.name, f"{name} stereo", stereo_records, frames.truth, metric=True),
             score(frames.name, f"{name} mono", mono_records, frames.truth))
@@ -468,6 +479,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="monocular rows: run the VO this many times over the same "
                              "matches in other orders and pool the errors (default: "
                              "%(default)s)")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bar (on stderr, one step per frame and method)")
     parser.add_argument("--out", type=Path, default=REPO / "runs" / "vo_eval",
                         help="results.json and <bag>_trajectory.png go here")
     return parser
@@ -498,21 +511,32 @@ def run(args) -> tuple[list[Row], list[str]]:
         else:
             notes.append(f"{args.sequences}: absent; KITTI/TUM sequences skipped")
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for source in sources:
-        if args.max_frames:
+    if args.max_frames:
+        for source in sources:
             source.images, source.headers = (source.images[:args.max_frames],
                                              source.headers[:args.max_frames])
             source.truth = source.truth and source.truth[:args.max_frames]
-        source_rows = [evaluate(method, source, settings, args.ransac_trials)
-                       for method in methods]
-        rows += source_rows
-        if source.truth is not None and source_rows:
-            plot = args.out / f"{source.name}_trajectory.png"
-            plot_trajectories(source, source_rows, plot)
-            notes.append(f"trajectory plot: {plot}")
+    rows = []
+    with _progress(args, sum(len(source.images) for source in sources) * len(methods)) as bar:
+        for source in sources:
+            source_rows = []
+            for method in methods:
+                bar.set_postfix_str(f"{source.name} {method.name}", refresh=False)
+                source_rows.append(evaluate(method, source, settings, args.ransac_trials,
+                                            on_frame=bar.update))
+            rows += source_rows
+            if source.truth is not None and source_rows:
+                plot = args.out / f"{source.name}_trajectory.png"
+                plot_trajectories(source, source_rows, plot)
+                notes.append(f"trajectory plot: {plot}")
     _write_results(args.out, rows)
     return rows, notes
+
+
+def _progress(args, total: int) -> tqdm:
+    """The progress bar on stderr (frames x methods), as `clidd-bag process` has."""
+    return tqdm(total=total, unit="frame", desc="vo", file=sys.stderr,
+                disable=args.no_progress)
 
 
 def run_stereo(args, settings: VOSettings) -> tuple[list[Row], list[str]]:
@@ -530,20 +554,25 @@ def run_stereo(args, settings: VOSettings) -> tuple[list[Row], list[str]]:
     sources = [read_stereo_bag(bag, args.left, args.right)
                for bag in (args.bag or [DEFAULT_STEREO_BAG])]
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for source in sources:
-        if args.max_frames:
+    if args.max_frames:
+        for source in sources:
             source.left, source.right, source.truth = (
                 source.left[:args.max_frames], source.right[:args.max_frames],
                 source.truth[:args.max_frames])
-        source_rows = [row for variant in variants for row in evaluate_stereo(
-            variant, source, settings, args.weights, args.max_keypoints)]
-        rows += source_rows
-        if source_rows:
-            plot = args.out / f"{source.name}_stereo_trajectory.png"
-            plot_trajectories(source, source_rows, plot,
-                              "stereo VO (metric), mono VO (true lengths)")
-            notes.append(f"trajectory plot: {plot}")
+    rows = []
+    with _progress(args, sum(len(source.left) for source in sources) * len(variants)) as bar:
+        for source in sources:
+            source_rows = []
+            for variant in variants:
+                bar.set_postfix_str(f"{source.name} CLIDD-{variant}", refresh=False)
+                source_rows += evaluate_stereo(variant, source, settings, args.weights,
+                                               args.max_keypoints, on_frame=bar.update)
+            rows += source_rows
+            if source_rows:
+                plot = args.out / f"{source.name}_stereo_trajectory.png"
+                plot_trajectories(source, source_rows, plot,
+                                  "stereo VO (metric), mono VO (true lengths)")
+                notes.append(f"trajectory plot: {plot}")
     _write_results(args.out, rows)
     return rows, notes
 
