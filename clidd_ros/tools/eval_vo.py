@@ -516,27 +516,33 @@ def run(args) -> tuple[list[Row], list[str]]:
             source.images, source.headers = (source.images[:args.max_frames],
                                              source.headers[:args.max_frames])
             source.truth = source.truth and source.truth[:args.max_frames]
-    rows = []
-    with _progress(args, sum(len(source.images) for source in sources) * len(methods)) as bar:
-        for source in sources:
-            source_rows = []
-            for method in methods:
-                bar.set_postfix_str(f"{source.name} {method.name}", refresh=False)
-                source_rows.append(evaluate(method, source, settings, args.ransac_trials,
-                                            on_frame=bar.update))
-            rows += source_rows
-            if source.truth is not None and source_rows:
-                plot = args.out / f"{source.name}_trajectory.png"
-                plot_trajectories(source, source_rows, plot)
-                notes.append(f"trajectory plot: {plot}")
-    _write_results(args.out, rows)
+    rows = _rows_of_sources(
+        args, sources, sum(len(source.images) for source in sources) * len(methods),
+        lambda source, on_frame: [evaluate(method, source, settings, args.ransac_trials,
+                                           on_frame) for method in methods],
+        "trajectory", notes)
     return rows, notes
 
 
-def _progress(args, total: int) -> tqdm:
-    """The progress bar on stderr (frames x methods), as `clidd-bag process` has."""
-    return tqdm(total=total, unit="frame", desc="vo", file=sys.stderr,
-                disable=args.no_progress)
+def _rows_of_sources(args, sources: Sequence, frames: int,
+                     rows_of: Callable[[object, Callable[[], object]], list[Row]],
+                     plot_name: str, notes: list[str], **plot_options) -> list[Row]:
+    """``rows_of(source, on_frame)`` for each source under one progress bar on stderr (as
+    `clidd-bag process` has; ``frames``: its total, frames x methods), each source's
+    trajectory plot where it has ground truth, and results.json."""
+    rows = []
+    with tqdm(total=frames, unit="frame", desc="vo", file=sys.stderr,
+              disable=args.no_progress) as bar:
+        for source in sources:
+            bar.set_postfix_str(source.name, refresh=False)
+            source_rows = rows_of(source, bar.update)
+            rows += source_rows
+            if source.truth is not None and source_rows:
+                plot = args.out / f"{source.name}_{plot_name}.png"
+                plot_trajectories(source, source_rows, plot, **plot_options)
+                notes.append(f"trajectory plot: {plot}")
+    _write_results(args.out, rows)
+    return rows
 
 
 def run_stereo(args, settings: VOSettings) -> tuple[list[Row], list[str]]:
@@ -559,21 +565,11 @@ def run_stereo(args, settings: VOSettings) -> tuple[list[Row], list[str]]:
             source.left, source.right, source.truth = (
                 source.left[:args.max_frames], source.right[:args.max_frames],
                 source.truth[:args.max_frames])
-    rows = []
-    with _progress(args, sum(len(source.left) for source in sources) * len(variants)) as bar:
-        for source in sources:
-            source_rows = []
-            for variant in variants:
-                bar.set_postfix_str(f"{source.name} CLIDD-{variant}", refresh=False)
-                source_rows += evaluate_stereo(variant, source, settings, args.weights,
-                                               args.max_keypoints, on_frame=bar.update)
-            rows += source_rows
-            if source_rows:
-                plot = args.out / f"{source.name}_stereo_trajectory.png"
-                plot_trajectories(source, source_rows, plot,
-                                  "stereo VO (metric), mono VO (true lengths)")
-                notes.append(f"trajectory plot: {plot}")
-    _write_results(args.out, rows)
+    rows = _rows_of_sources(
+        args, sources, sum(len(source.left) for source in sources) * len(variants),
+        lambda source, on_frame: [row for variant in variants for row in evaluate_stereo(
+            variant, source, settings, args.weights, args.max_keypoints, on_frame)],
+        "stereo_trajectory", notes, title="stereo VO (metric), mono VO (true lengths)")
     return rows, notes
 
 
