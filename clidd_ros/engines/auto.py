@@ -14,7 +14,8 @@ median wins; torch keeps a tie within ``TIE_MARGIN`` (it is the reference).
 An engine that fails there (its graphs do not export, compile or open, or a call raises) is
 dropped with one warning and the choice is made among the others; torch failing is the frame's
 failure. The failure is cached like a timing, so a restart does not try that engine again until
-the key changes (another engine or torch version, other export code).
+the key changes (another engine or torch version, other export code) or the cache file is
+deleted (after a transient failure, e.g. a full disk while exporting).
 
 The timings are cached per machine, variant, network size, input kind, keypoint settings,
 threads, package versions and export code in ``backend_timings.json`` beside ``variant:
