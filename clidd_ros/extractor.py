@@ -166,8 +166,8 @@ class Extractor:
         self.device = resolve_device("cpu" if backend in ENGINES and device == "auto"
                                      else device)
         self.backend = resolve_backend(backend, self.device)
-        # backend auto on the CPU: torch until the first frame of each network size picks
-        # the fastest of torch and the installed engines (engines/auto.py).
+        # backend auto on the CPU: torch until the first frame of each network size and input
+        # kind picks the fastest of torch and the installed engines (engines/auto.py).
         self._auto_cpu = backend == "auto" and self.device.type == "cpu"
         if self._auto_cpu:
             from .engines import auto
