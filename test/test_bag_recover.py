@@ -84,8 +84,11 @@ def killed_writer(tmp_path: Path, count: int) -> Path:
 def test_recover_the_partial_folder_of_a_killed_writer(tmp_path, capsys):
     partial = killed_writer(tmp_path, 12)
     assert not (partial / "out" / "metadata.yaml").exists()
-    with pytest.raises(BagError, match="metadata.yaml is missing.*clidd-bag recover"):
-        BagReader(partial / "out")
+    # the bag folder inside the partial one: recovering it in place would leave the bag in
+    # the hidden folder the next run deletes; the hint names the partial folder instead
+    assert main(["info", str(partial / "out")]) == 2
+    hint = f"`clidd-bag recover {partial}` writes the bag {tmp_path / 'out'} from its MCAP"
+    assert hint in capsys.readouterr().err
     assert main(["recover", str(partial)]) == 0
     out = capsys.readouterr().out
     target = tmp_path / "out"
@@ -98,6 +101,26 @@ def test_recover_the_partial_folder_of_a_killed_writer(tmp_path, capsys):
         assert {t.name: t.msgtype for t in reader.topics().values()} == {
             fixtures.MONO_TOPIC: "sensor_msgs/msg/Image",
             fixtures.POSE_TOPIC: "geometry_msgs/msg/PoseStamped"}
+
+
+def test_info_of_a_folder_without_metadata_suggests_only_a_recover_that_works(tmp_path,
+                                                                            capsys):
+    def info_error(folder: Path) -> str:
+        assert main(["info", str(folder)]) == 2
+        return capsys.readouterr().err
+
+    (tmp_path / "empty").mkdir()
+    assert "clidd-bag recover" not in info_error(tmp_path / "empty")  # it would refuse it
+    mcap = tmp_path / "lost" / "planar_flight.mcap"
+    mcap.parent.mkdir()
+    shutil.copy(PLANAR / "planar_flight.mcap", mcap)
+    assert f"`clidd-bag recover {mcap.parent}` writes the bag {mcap.parent} " in \
+        info_error(mcap.parent)
+    (mcap.parent / "notes.txt").write_text("x")  # in place only where the MCAP is alone
+    assert f"`clidd-bag recover {mcap.parent} --output NEW_BAG`" in info_error(mcap.parent)
+    assert main(["recover", str(mcap.parent), "--output", str(tmp_path / "new")]) == 0
+    shutil.copy(mcap, mcap.with_name("second.mcap"))
+    assert "clidd-bag recover" not in info_error(mcap.parent)
 
 
 def test_a_torn_last_record_is_dropped_and_counted(tmp_path):

@@ -44,8 +44,11 @@ def _check_path(path: Path) -> None:
                        "or a .mcap / .db3 file)")
     if path.is_dir():
         if not (path / "metadata.yaml").is_file():
-            raise BagError(f"{path}: not a rosbag2 folder (metadata.yaml is missing; "
-                           f"`clidd-bag recover {path}` rebuilds it from the folder's MCAP)")
+            from .recover import recover_command  # recover writes bags: it imports this module
+
+            command = recover_command(path)
+            raise BagError(f"{path}: not a rosbag2 folder (metadata.yaml is missing; " + (
+                f"{command})" if command else "and no single .mcap in it to recover a bag from)"))
     elif path.suffix not in (".mcap", ".db3"):
         raise BagError(f"{path}: not a rosbag2 bag (expected a folder with metadata.yaml, "
                        f"or a .mcap / .db3 file; ROS 1 .bag files are not supported)")

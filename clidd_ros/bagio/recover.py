@@ -105,6 +105,23 @@ def _locate(path: Path) -> tuple[Path, Path | None]:
     return mcaps[0], path if list(path.iterdir()) == mcaps else None
 
 
+def recover_command(path: Path) -> str | None:
+    """The ``clidd-bag recover`` command that makes a bag of the folder ``path`` (which has no
+    metadata.yaml), with where it writes; None where recover would refuse it."""
+    inside = PARTIAL_FOLDER.fullmatch(path.parent.name)
+    if inside and inside["name"] == path.name:
+        # the bag folder inside a writer's partial folder: recovered in place it would stay
+        # in the hidden folder the next run deletes, so recover the partial folder itself
+        path = path.parent
+    try:
+        _, output = _locate(path)
+    except BagError:
+        return None
+    if output is None:
+        return f"`clidd-bag recover {path} --output NEW_BAG` writes a bag from its MCAP"
+    return f"`clidd-bag recover {path}` writes the bag {output} from its MCAP"
+
+
 def _add_topic(bag: BagWriter, typestore, channel: Channel, schema: Schema) -> Connection:
     """The connection of a rosbag2 MCAP channel, with the hash of the bag's own definition."""
     try:
