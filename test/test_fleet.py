@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -20,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from bag_helpers import TYPESTORE
+from bag_helpers import REPO, TYPESTORE
 from rosbags.highlevel import AnyReader
 
 from clidd_ros.bagio import BagWriter
@@ -30,7 +32,7 @@ from clidd_ros.model.config import get_config
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
 from clidd_ros.tools import fixtures
 from clidd_ros.tools.bag_cli import main
-from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, run_fleet
+from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, input_digest, run_fleet
 
 ray = pytest.importorskip("ray")
 
@@ -57,6 +59,13 @@ def weights(tmp_path_factory):
 def fast(weights) -> list[str]:
     return ["--weights", str(weights), "--device", "cpu", "--max-keypoints", "128",
             "--method", "mnn", "--threshold", "0", "--threads", "1", "--no-progress"]
+
+
+def fast_settings(weights) -> FleetSettings:
+    """fast() as FleetSettings, for run_fleet called here."""
+    return FleetSettings(
+        ExtractorSettings(weights=str(weights), device="cpu", max_keypoints=128),
+        MatchSettings(method="mnn", threshold=0.0), threads=1)
 
 
 def generate(path: Path, frames: int, *size: str) -> Path:
@@ -285,3 +294,58 @@ def test_without_ray_the_local_engine_runs_and_ray_is_refused(inputs, weights, t
     code, text = process([inputs / "a", "--out", tmp_path / "out2", "--engine", "ray",
                           *fast(weights)], capsys)
     assert code == 2 and "pip install '.[fleet]'" in text
+
+
+def test_an_output_over_an_input_is_refused(inputs, weights, tmp_path, capsys):
+    bag = shutil.copytree(inputs / "a", tmp_path / "in")
+    nested = shutil.copytree(inputs / "a", tmp_path / "x" / "a" / "a")
+    before = input_digest(bag), input_digest(nested)
+    for args in ([bag, "--out", bag],  # the output in/in inside the input bag
+                 [tmp_path, "--out", tmp_path],  # in/ found below tmp_path, written over
+                 [bag, "--out", tmp_path],  # DIR/in is the input
+                 [nested, "--out", tmp_path / "x"]):  # x/a would replace what holds it
+        code, text = process([*args, "--overwrite", "--engine", "local", *fast(weights)],
+                             capsys)
+        assert code == 2 and "would overwrite or lie inside the input" in text, args
+    assert (input_digest(bag), input_digest(nested)) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "x"]
+
+
+def test_the_chunks_of_an_input_run_together_so_an_interruption_keeps_it(weights, tmp_path):
+    """Two inputs of equal length, two chunks each, stopped once two chunks are done: the
+    first input is complete, whereas chunks run a0, b0, a1, b1 would have finished none."""
+    for name in ("a", "b"):
+        generate(tmp_path / "in" / name, 8)  # 16 image frames: mono + compressed
+    jobs, _ = find_inputs([tmp_path / "in"], tmp_path / "out")
+    engines = []
+    summary = run_fleet(jobs, tmp_path / "out", fast_settings(weights), "local",
+                        chunk_frames=8, progress=False, engine_ready=engines.append,
+                        stop=lambda: bool(engines) and engines[0].board.total() >= 16)
+    rows = {row.name: row for row in summary.rows}
+    assert summary.interrupted
+    assert rows["a"].state == "ok" and rows["a"].frames == 16
+    assert rows["b"].state == "interrupted" and not (tmp_path / "out" / "b").exists()
+
+
+def test_an_os_error_fails_its_input_alone_on_the_local_engine(inputs, weights, tmp_path):
+    """A real OSError in the middle of a run: a file size limit (EFBIG, as a full disk gives
+    ENOSPC) that the output of the big bag outgrows and that of the small one does not."""
+    generate(tmp_path / "in" / "big", 10, "--width", "320", "--height", "240")
+    shutil.copytree(inputs / "a", tmp_path / "in" / "small")
+    out = tmp_path / "out"
+    limit = 1 << 20  # the small output has 0.24 MB, the big one 4.9 MB
+
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run(
+        [sys.executable, "-m", "clidd_ros.tools.bag_cli", "process", str(tmp_path / "in"),
+         "--out", str(out), "--engine", "local", *fast(weights), "--max-keypoints", "1024"],
+        env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=REPO, capture_output=True,
+        text=True, timeout=600, preexec_fn=limit_file_size)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    rows = summary_of(out)
+    assert rows["big"]["state"] == "failed" and "OSError" in rows["big"]["error"]
+    assert "File too large" in rows["big"]["error"] and not (out / "big").exists()
+    assert rows["small"]["state"] == "ok" and rows["small"]["frames"] == 10
+    assert not list(out.glob(".*partial-*"))

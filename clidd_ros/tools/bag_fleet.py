@@ -127,7 +127,22 @@ def find_inputs(paths: list[str | Path], out_dir: Path) -> tuple[list[Job], list
             raise FleetError(f"{by_output[job.output].input} and {job.input} would both be "
                              f"written to {job.output}; give them separate runs or --out")
         by_output[job.output] = job
+    _refuse_outputs_over_inputs(jobs, out_dir)
     return jobs, hidden
+
+
+def _refuse_outputs_over_inputs(jobs: list[Job], out_dir: Path) -> None:
+    """FleetError where an output would replace an input or a folder holding one, or lie
+    inside an input bag (``process in --out in --overwrite``)."""
+    inputs = {job.input.resolve(): job.input for job in jobs}
+    holders = {folder: given for path, given in inputs.items() for folder in path.parents}
+    for job in jobs:
+        output = job.output.resolve()
+        hit = holders.get(output) or next(
+            (inputs[p] for p in (output, *output.parents) if p in inputs), None)
+        if hit is not None:
+            raise FleetError(f"--out {out_dir}: the output {job.output} would overwrite or "
+                             f"lie inside the input {hit}; choose an --out outside the inputs")
 
 
 def _is_bag_folder(path: Path) -> bool:
@@ -254,6 +269,14 @@ class TaskResult:
     ends: dict[str, tuple[int, int]] = field(default_factory=dict)  # chunks only
 
 
+def describe_error(exc: Exception) -> str:
+    """An input's failure in one line: our errors' messages name the problem; any other
+    exception is named by its type too."""
+    if isinstance(exc, (BagError, ValueError, RuntimeError)):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"
+
+
 class ProgressBoard:
     """Frames done per task, for the one progress bar. Set, not added, so that a task run
     again after its worker died counts from 0 again rather than twice."""
@@ -309,8 +332,10 @@ class FleetWorker:
         result = TaskResult(self.name)
         try:
             self._run(task, result, board)
-        except (BagError, ValueError, RuntimeError) as exc:
-            result.error = str(exc)
+        except Interrupted:
+            raise
+        except Exception as exc:  # e.g. OSError (disk full): this input fails, the run goes on
+            result.error = describe_error(exc)
         result.seconds = time.perf_counter() - start
         return result
 
@@ -689,6 +714,14 @@ def plan_tasks(job: Job, settings: FleetSettings,
             for k in range(count)], frames
 
 
+def order_tasks(tasks: list[Task], job_frames: dict[Job, int]) -> list[Task]:
+    """Longest inputs first (they decide when the last worker finishes), equal ones in their
+    given order, and the chunks of an input together and in order: each output is complete
+    as early as it can be, so an interruption loses as little as it can."""
+    rank = {job: k for k, job in enumerate(sorted(job_frames, key=lambda j: -job_frames[j]))}
+    return sorted(tasks, key=lambda t: (rank[t.job], t.chunk))
+
+
 def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings | None,
                   chunk_frames: int | None, workers: int | None, overwrite: bool,
                   resume: bool) -> None:
@@ -723,17 +756,16 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
     rows = {job: InputRow(job.name, str(job.input), str(job.output)) for job in jobs}
     tasks, job_frames = [], {}
     for job in jobs:
-        if resume and is_up_to_date(job, settings_digest):
-            rows[job].state = "up to date"
-            continue
         try:
+            if resume and is_up_to_date(job, settings_digest):
+                rows[job].state = "up to date"
+                continue
             planned, job_frames[job] = plan_tasks(job, settings, chunk_frames)
-        except BagError as exc:  # fails this input only
-            rows[job].fail(str(exc))
+        except Exception as exc:  # fails this input only, as on the workers
+            rows[job].fail(describe_error(exc))
             continue
         tasks += planned
-    # longest inputs first: they decide when the last worker finishes
-    tasks.sort(key=lambda t: (-job_frames[t.job], t.chunk))
+    tasks = order_tasks(tasks, job_frames)
     show = _ProgressBar(sum(job_frames.values()), progress)
     runner = (RayEngine(settings, workers, ray_address, show, stop) if engine == "ray"
               else LocalEngine(settings, show, stop))
@@ -750,7 +782,11 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
             torch.set_num_threads(runner.threads)
         engine_ready(runner)
         for task, result in runner.run(tasks):
-            _take(task, result, rows[task.job], chunked, settings, settings_digest, show.bar)
+            try:
+                _take(task, result, rows[task.job], chunked, settings, settings_digest,
+                      show.bar)
+            except Exception as exc:  # writing a chunked output here (OSError, BagError)
+                _fail(task.job, rows[task.job], chunked, describe_error(exc), result.worker)
     except Interrupted:
         summary.interrupted = True
         for row in rows.values():
@@ -790,10 +826,7 @@ def _take(task: Task, result: TaskResult, row: InputRow, chunked: dict[Job, Chun
     if row.state == "failed":
         return  # an earlier chunk failed: its output is gone already
     if result.error is not None:
-        row.fail(result.error, result.worker)
-        output = chunked.pop(task.job, None)
-        if output is not None:
-            output.abort()
+        _fail(task.job, row, chunked, result.error, result.worker)
         return
     if task.chunks == 1:
         row.finish(result.topics, result.seconds, [result.worker], result.stale_partials)
@@ -802,3 +835,11 @@ def _take(task: Task, result: TaskResult, row: InputRow, chunked: dict[Job, Chun
     if output.add(task.chunk, result):
         chunked.pop(task.job)
         row.finish(output.topics, output.seconds, output.workers, output.stale_partials)
+
+
+def _fail(job: Job, row: InputRow, chunked: dict[Job, ChunkedOutput], error: str,
+          worker: str) -> None:
+    row.fail(error, worker)
+    output = chunked.pop(job, None)
+    if output is not None:
+        output.abort()  # the chunks written so far
