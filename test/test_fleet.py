@@ -25,12 +25,15 @@ import torch
 from bag_helpers import REPO, TYPESTORE
 from rosbags.highlevel import AnyReader
 
+import clidd_ros
 from clidd_ros.bagio import BagWriter
 from clidd_ros.bagio import messages as m
 from clidd_ros.model import build_model
+from clidd_ros.model import weights as weights_module
 from clidd_ros.model.config import get_config
+from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
-from clidd_ros.tools import fixtures
+from clidd_ros.tools import bag_fleet, fixtures
 from clidd_ros.tools.bag_cli import main
 from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, input_digest, run_fleet
 
@@ -274,6 +277,7 @@ def test_a_killed_worker_is_restarted_and_the_run_completes(weights, tmp_path, r
     (["{a}", "o", "x"], "give INPUT_BAG OUTPUT_BAG, or the inputs and --out DIR"),
     (["{a}", "o", "--resume"], "--resume"),
     (["{a}", "--out", "o", "--engine", "ray", "--weights", "random"], "--weights random"),
+    (["{a}", "--out", "o", "--resume", "--weights", "random"], "cannot trust outputs of"),
 ])
 def test_bad_arguments_exit_2(inputs, tmp_path, capsys, args, needle, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -349,3 +353,47 @@ def test_an_os_error_fails_its_input_alone_on_the_local_engine(inputs, weights, 
     assert "File too large" in rows["big"]["error"] and not (out / "big").exists()
     assert rows["small"]["state"] == "ok" and rows["small"]["frames"] == 10
     assert not list(out.glob(".*partial-*"))
+
+
+def ship(folder: Path, seed: int) -> str:
+    """A48 'shipped' in ``folder``: a seeded draw and its manifest entry; its sha256."""
+    torch.manual_seed(seed)
+    torch.save(build_model(get_config("A48")).state_dict(), folder / "A48.pt")
+    sha256 = sha256_of(folder / "A48.pt")
+    (folder / "manifest.json").write_text(json.dumps(
+        {"variants": {"A48": {"file": "A48.pt", "sha256": sha256}}}))
+    return sha256
+
+
+def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_path,
+                                                                  monkeypatch):
+    """The shipped weights (weights ''), re-shipped between two runs, and a new version."""
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    monkeypatch.setattr(weights_module, "WEIGHTS_DIR", shipped)
+    monkeypatch.setattr(weights_module, "MANIFEST", shipped / "manifest.json")
+    first = ship(shipped, 0)
+    jobs, _ = find_inputs([inputs / "a"], tmp_path / "out")
+    settings = FleetSettings(ExtractorSettings(device="cpu", max_keypoints=128),
+                             MatchSettings(method="mnn", threshold=0.0), threads=1)
+
+    def resume() -> bag_fleet.InputRow:
+        return run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
+                         progress=False).rows[0]
+
+    assert resume().state == "ok"
+    made = messages(jobs[0].output)
+    assert resume().state == "up to date"
+    second = ship(shipped, 1)
+    row = resume()
+    assert row.state == "ok" and row.redone == (
+        f"it was made with other weights (sha256 {first[:12]}, these are {second[:12]})")
+    assert messages(jobs[0].output) != made  # the new weights' features
+    assert resume().state == "up to date"
+    monkeypatch.setattr(bag_fleet, "__version__", "99.0")
+    summary = run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
+                        progress=False)
+    assert summary.rows[0].redone == (
+        f"it was made by clidd_ros {clidd_ros.__version__}, this is 99.0")
+    assert f"redone: {inputs / 'a'}: it was made by clidd_ros" in "\n".join(summary.lines())
+    assert summary_of(tmp_path / "out")["a"]["redone"] == summary.rows[0].redone

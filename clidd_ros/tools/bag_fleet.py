@@ -50,9 +50,10 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from .. import __version__
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagio.messages import TYPES
-from ..model.weights import sha256_of
+from ..model.weights import load_manifest, sha256_of
 from ..pipeline import (
     AUTO_VARIANT,
     ExtractorSettings,
@@ -76,6 +77,7 @@ from .report import markdown_table
 
 BAG_FILE_SUFFIXES = (".mcap", ".db3")
 INPUT_SHA256_KEY, SETTINGS_SHA256_KEY = "clidd_input_sha256", "clidd_settings_sha256"
+WEIGHTS_SHA256_KEY, VERSION_KEY = "clidd_weights_sha256", "clidd_version"
 SUMMARY_FILE = "summary.json"
 WORKER_RESTARTS = 3  # Ray restarts a dead worker this often, and reruns its task as often
 PROGRESS_PERIOD_S = 0.25
@@ -187,17 +189,28 @@ class FleetSettings:
     vo: VOSettings | None = None
     threads: int | None = None  # torch threads per process; None: torch's default
 
+    def weights_sha256(self) -> str | None:
+        """sha256 of the weights file the workers load: a path's, or for the shipped weights
+        the manifest's (which loading checks the file against); None for random weights or
+        a file that is not there (loading fails then)."""
+        weights = self.extractor.weights
+        if weights == "random":
+            return None
+        if weights:
+            return sha256_of(Path(weights)) if Path(weights).is_file() else None
+        entry = load_manifest().get("variants", {}).get(self.extractor.variant)
+        return entry["sha256"] if entry else None
+
     def digest(self) -> str:
-        """sha256 of what decides an output's content (weights by their file's hash).
+        """sha256 of what decides an output's content: the settings, the weights' sha256 and
+        the package version (the shipped weights and the code change between versions).
         Leaves out the engine, workers, chunking and threads (see the module docstring)."""
         described = {"extractor": dataclasses.asdict(self.extractor),
                      "matching": dataclasses.asdict(self.matching),
                      "descriptor_encoding": self.descriptor_encoding,
                      "topics": self.topics,
-                     "vo": None if self.vo is None else dataclasses.asdict(self.vo)}
-        weights = self.extractor.weights
-        if weights not in ("", "random") and Path(weights).is_file():
-            described["weights_sha256"] = sha256_of(Path(weights))
+                     "vo": None if self.vo is None else dataclasses.asdict(self.vo),
+                     "weights_sha256": self.weights_sha256(), "version": __version__}
         text = json.dumps(described, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()
 
@@ -214,23 +227,36 @@ def input_digest(path: Path) -> str:
 
 
 def fleet_custom_data(job: Job, settings: FleetSettings, settings_digest: str) -> dict:
+    weights = settings.weights_sha256()
     return {**output_custom_data(job.input, settings.extractor),
-            INPUT_SHA256_KEY: input_digest(job.input), SETTINGS_SHA256_KEY: settings_digest}
+            INPUT_SHA256_KEY: input_digest(job.input), SETTINGS_SHA256_KEY: settings_digest,
+            VERSION_KEY: __version__, **({WEIGHTS_SHA256_KEY: weights} if weights else {})}
 
 
-def is_up_to_date(job: Job, settings_digest: str) -> bool:
-    """The output exists (so it was complete: see the module docstring) and was made from
-    this very input with these settings."""
+def why_outdated(job: Job, settings: FleetSettings, settings_digest: str) -> str | None:
+    """None when the output exists (so it was complete: see the module docstring) and was
+    made from this very input with these settings, weights and package version; else why
+    not, for the summary."""
     metadata = job.output / "metadata.yaml"
     if not metadata.is_file():
-        return False
+        return "there is no complete output"
     try:
         info = yaml.safe_load(metadata.read_text())["rosbag2_bagfile_information"]
         custom = info.get("custom_data") or {}
     except (OSError, yaml.YAMLError, KeyError, TypeError):
-        return False  # not one of our outputs: processed again
-    return (custom.get(SETTINGS_SHA256_KEY) == settings_digest
-            and custom.get(INPUT_SHA256_KEY) == input_digest(job.input))
+        return "its metadata.yaml is not one of a processed bag"
+    if custom.get(SETTINGS_SHA256_KEY) != settings_digest:
+        made_with, weights = custom.get(WEIGHTS_SHA256_KEY), settings.weights_sha256()
+        if made_with != weights:
+            return (f"it was made with other weights (sha256 {str(made_with)[:12]}, these "
+                    f"are {str(weights)[:12]})")
+        if custom.get(VERSION_KEY) != __version__:
+            return (f"it was made by clidd_ros {custom.get(VERSION_KEY, 'unknown')}, this is "
+                    f"{__version__}")
+        return "it was made with other settings"
+    if custom.get(INPUT_SHA256_KEY) != input_digest(job.input):
+        return "its input changed"
+    return None
 
 
 def remove_stale_partials(output: Path) -> int:
@@ -625,6 +651,7 @@ class InputRow:
     seconds: float = 0.0
     worker: str = ""
     error: str | None = None
+    redone: str | None = None  # --resume: why the output that was there is made again
     stale_partials_removed: int = 0
     topics: dict[str, dict] = field(default_factory=dict)
 
@@ -682,6 +709,9 @@ class FleetSummary:
                  f"({rate:.1f} frames/s; engine {self.engine}, workers {self.workers} x "
                  f"torch threads {threads}, start-up {self.startup_seconds:.1f} s); "
                  f"summary in {self.out_dir / SUMMARY_FILE}"]
+        for row in self.rows:
+            if row.redone:
+                lines.append(f"redone: {row.input}: {row.redone}")
         for row in self.problems:
             reason = row.error or f"{row.skipped_frames} frames skipped (warnings above)"
             lines.append(f"{row.state}: {row.input}: {reason}")
@@ -736,6 +766,10 @@ def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings 
     if chunk_frames and extractor.variant == AUTO_VARIANT:
         raise FleetError(f"--variant {AUTO_VARIANT} times the variants in each process, so "
                          "chunks could get different ones; choose a variant for --chunk-frames")
+    if resume and extractor.weights == "random":
+        raise FleetError("--resume cannot trust outputs of --weights random (every run draws "
+                         "new weights); save one draw (torch.save of a state dict) and pass "
+                         "its path")
     existing = [job.output for job in jobs if job.output.exists()]
     if existing and not (overwrite or resume):
         shown = ", ".join(map(str, existing[:3])) + (" ..." if len(existing) > 3 else "")
@@ -757,9 +791,13 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
     tasks, job_frames = [], {}
     for job in jobs:
         try:
-            if resume and is_up_to_date(job, settings_digest):
-                rows[job].state = "up to date"
-                continue
+            if resume:
+                outdated = why_outdated(job, settings, settings_digest)
+                if outdated is None:
+                    rows[job].state = "up to date"
+                    continue
+                if job.output.exists():
+                    rows[job].redone = outdated
             planned, job_frames[job] = plan_tasks(job, settings, chunk_frames)
         except Exception as exc:  # fails this input only, as on the workers
             rows[job].fail(describe_error(exc))
