@@ -13,6 +13,7 @@ import os
 import resource
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -35,7 +36,13 @@ from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
 from clidd_ros.tools import bag_fleet, fixtures
 from clidd_ros.tools.bag_cli import main
-from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, input_digest, run_fleet
+from clidd_ros.tools.bag_fleet import (
+    FleetSettings,
+    RayFleetWorker,
+    find_inputs,
+    input_digest,
+    run_fleet,
+)
 
 ray = pytest.importorskip("ray")
 
@@ -46,7 +53,8 @@ TRUNCATED, BAD_ENCODING = "broken/truncated", "odd/encoding"
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # one GPU as Ray counts resources (no CUDA behind it): for the GPU worker count
+    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 
@@ -397,3 +405,39 @@ def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_p
         f"it was made by clidd_ros {clidd_ros.__version__}, this is 99.0")
     assert f"redone: {inputs / 'a'}: it was made by clidd_ros" in "\n".join(summary.lines())
     assert summary_of(tmp_path / "out")["a"]["redone"] == summary.rows[0].redone
+
+
+class PoisonedWorker(RayFleetWorker):
+    """A worker whose process dies on any input named poison*, as a crash in a decoder or
+    the OOM killer would end it."""
+
+    def run(self, task, board):
+        if task.job.name.startswith("poison"):
+            os._exit(1)
+        return super().run(task, board)
+
+
+def test_an_input_that_kills_its_worker_fails_alone(inputs, weights, tmp_path, ray_instance):
+    """One worker, the poison input first: it dies on both attempts (a fresh worker each
+    time), and the two good inputs after it are done."""
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers lack test/
+    folder = tmp_path / "in"
+    generate(folder / "poison", 9)  # the longest input, so the first task
+    for name in ("a", "b"):
+        shutil.copytree(inputs / name, folder / name)
+    jobs, _ = find_inputs([folder], tmp_path / "out")
+    summary = run_fleet(jobs, tmp_path / "out", fast_settings(weights), "ray", workers=1,
+                        progress=False, ray_worker_class=PoisonedWorker)
+    rows = {row.name: row for row in summary.rows}
+    assert [rows[name].state for name in ("poison", "a", "b")] == ["failed", "ok", "ok"]
+    assert "its worker process died 2 times while processing it" in rows["poison"].error
+    assert rows["a"].frames == 10 and rows["b"].frames == 14
+    assert rows["a"].worker == rows["b"].worker == f"w0.2@{socket.gethostname()}"
+
+
+@pytest.mark.timeout(120)  # more GPU workers than GPUs used to wait forever
+def test_more_gpu_workers_than_gpus_are_refused(inputs, tmp_path, capsys, ray_instance):
+    code, text = process([inputs / "a", "--out", tmp_path / "o", "--engine", "ray",
+                          "--device", "cuda", "--workers", "2", "--no-progress"], capsys)
+    assert code == 2 and "--workers 2 on CUDA: the Ray cluster has 1 GPU" in text
+    assert not (tmp_path / "o").exists()

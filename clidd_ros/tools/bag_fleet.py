@@ -79,9 +79,15 @@ BAG_FILE_SUFFIXES = (".mcap", ".db3")
 INPUT_SHA256_KEY, SETTINGS_SHA256_KEY = "clidd_input_sha256", "clidd_settings_sha256"
 WEIGHTS_SHA256_KEY, VERSION_KEY = "clidd_weights_sha256", "clidd_version"
 SUMMARY_FILE = "summary.json"
-WORKER_RESTARTS = 3  # Ray restarts a dead worker this often, and reruns its task as often
+# A task whose worker process died (killed, out of memory, or an input that crashes it) runs
+# again this often, each time on a fresh worker; then only its input fails.
+TASK_RETRIES = 1
 PROGRESS_PERIOD_S = 0.25
 WARNINGS_SHOWN = 3  # per input; the rest are counted
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip() or "no details").splitlines()[0]
 
 
 class FleetError(Exception):
@@ -530,20 +536,33 @@ class RayEngine:
     process is connected to Ray already (tests), a local instance is started sized to the
     machine and shut down by :meth:`close`. ``workers`` defaults to the cluster's GPUs on
     CUDA, else to its CPUs divided by ``settings.threads`` (default 1 thread each, or the
-    CPUs divided by ``workers`` when that is given).
+    CPUs divided by ``workers`` when that is given); on CUDA each worker takes a whole GPU,
+    so more workers than GPUs are refused.
+
+    A worker whose process dies is replaced by a fresh one in its slot, and the task it ran
+    goes back to the front of the queue, up to ``task_retries`` times per task; after that
+    the task's input fails alone. Ray itself restarts nothing (``max_restarts=0``): its
+    restart budget counts over an actor's life, so one input that kills its worker would
+    use it up and fail every task after it. ``worker_class`` is the actor's class (tests
+    pass one that crashes on purpose).
     """
 
     name = "ray"
 
     def __init__(self, settings: FleetSettings, workers: int | None, address: str | None,
-                 on_progress: Callable[[int], None], stop: Callable[[], bool]):
+                 on_progress: Callable[[int], None], stop: Callable[[], bool],
+                 task_retries: int = TASK_RETRIES, worker_class: type | None = None):
         self.settings, self.requested_workers, self.address = settings, workers, address
         self.on_progress, self.stop = on_progress, stop
+        self.task_retries = task_retries
+        self.worker_class = worker_class or RayFleetWorker
         self.actors: list = []
         self.board = None
         self.pids: list[int] = []  # of the workers as first started (tests kill one)
-        self.names: list[str] = []
+        self.names: list[str] = []  # per slot, of its latest worker
         self._started_ray = False
+        self._new_actor: Callable[[str], object] | None = None
+        self._replacements = 0
 
     def start(self) -> None:
         if not ray_available():
@@ -570,6 +589,11 @@ class RayEngine:
         if on_gpu and not gpus:
             raise FleetError(f"device {device!r}: the Ray cluster has no GPU")
         threads, workers = self.settings.threads, self.requested_workers
+        if on_gpu and workers is not None and workers > gpus:
+            # each GPU worker asks Ray for a whole GPU: the others would wait forever
+            raise FleetError(f"--workers {workers} on CUDA: the Ray cluster has {gpus} GPU"
+                             f"{'s' if gpus > 1 else ''} and each worker takes one; pass "
+                             f"--workers {gpus} or fewer")
         if workers is None:
             threads = threads or 1
             workers = gpus if on_gpu else max(1, int(cpus // threads))
@@ -582,13 +606,14 @@ class RayEngine:
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         actor_class = ray.remote(
             num_cpus=min(threads, cpus / workers), num_gpus=1 if on_gpu else 0,
-            max_restarts=WORKER_RESTARTS, max_task_retries=WORKER_RESTARTS,
+            max_restarts=0, max_task_retries=0,  # run() replaces dead workers itself
             runtime_env={"env_vars": {"OMP_NUM_THREADS": str(threads),
                                       "GOMP_SPINCOUNT": os.environ.get("GOMP_SPINCOUNT",
                                                                        SPIN_COUNT)}},
-        )(RayFleetWorker)
+        )(self.worker_class)
         self.board = board
-        self.actors = [actor_class.remote(settings, f"w{i}") for i in range(workers)]
+        self._new_actor = lambda name: actor_class.remote(settings, name)
+        self.actors = [self._new_actor(f"w{i}") for i in range(workers)]
         loaded = ray.get([actor.load.remote() for actor in self.actors])
         errors = [error for error, _, _ in loaded if error]
         if errors:
@@ -600,6 +625,7 @@ class RayEngine:
         import ray
 
         pending, idle, in_flight = deque(tasks), list(range(len(self.actors))), {}
+        deaths: dict[str, int] = {}  # task key -> workers that died running it
         while pending or in_flight:
             while idle and pending:
                 worker, task = idle.pop(), pending.popleft()
@@ -613,13 +639,34 @@ class RayEngine:
                 idle.append(worker)
                 try:
                     result = ray.get(ref)
-                except ray.exceptions.RayError as exc:  # an unexpected error in the task,
-                    # or the worker died more often than it may be restarted
+                except ray.exceptions.RayActorError as exc:  # the worker process died
+                    dead = self.names[worker]
+                    self._replace(worker)
+                    deaths[task.key] = deaths.get(task.key, 0) + 1
+                    if deaths[task.key] <= self.task_retries:
+                        pending.appendleft(task)
+                        continue
+                    result = TaskResult(dead, error=(
+                        f"its worker process died {deaths[task.key]} times while processing "
+                        f"it, each time a fresh one (last {dead}: {_first_line(exc)})"))
+                except ray.exceptions.RayError as exc:  # an error outside the task's own
                     cause = getattr(exc, "cause", None) or exc
-                    text = (str(cause).strip() or "no details").splitlines()[0]
                     result = TaskResult(self.names[worker], error=(
-                        f"worker {self.names[worker]} failed: {type(cause).__name__}: {text}"))
+                        f"worker {self.names[worker]} failed: {type(cause).__name__}: "
+                        f"{_first_line(cause)}"))
+                else:
+                    self.names[worker] = result.worker
                 yield task, result
+
+    def _replace(self, slot: int) -> None:
+        """A fresh worker in ``slot``, whose worker died; it loads the model on its first
+        task."""
+        import ray
+
+        ray.kill(self.actors[slot], no_restart=True)
+        self._replacements += 1
+        self.names[slot] = f"w{slot}.{self._replacements}"
+        self.actors[slot] = self._new_actor(self.names[slot])
 
     def close(self) -> None:
         if self.board is None and not self._started_ray:
@@ -781,10 +828,12 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
               workers: int | None = None, ray_address: str | None = None,
               chunk_frames: int | None = None, resume: bool = False, progress: bool = True,
               stop: Callable[[], bool] = lambda: False,
-              engine_ready: Callable[[object], None] = lambda engine: None) -> FleetSummary:
+              engine_ready: Callable[[object], None] = lambda engine: None,
+              ray_worker_class: type | None = None) -> FleetSummary:
     """Process ``jobs`` (see the module docstring; :func:`check_options` first), replacing
     outputs that exist unless ``resume`` finds them up to date. FleetError for bad settings,
-    before any output is written. ``engine_ready(engine)`` is called once the workers are up."""
+    before any output is written. ``engine_ready(engine)`` is called once the workers are up;
+    ``ray_worker_class``: see :class:`RayEngine`."""
     start = time.perf_counter()
     settings_digest = settings.digest()
     rows = {job: InputRow(job.name, str(job.input), str(job.output)) for job in jobs}
@@ -805,7 +854,8 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
         tasks += planned
     tasks = order_tasks(tasks, job_frames)
     show = _ProgressBar(sum(job_frames.values()), progress)
-    runner = (RayEngine(settings, workers, ray_address, show, stop) if engine == "ray"
+    runner = (RayEngine(settings, workers, ray_address, show, stop,
+                        worker_class=ray_worker_class) if engine == "ray"
               else LocalEngine(settings, show, stop))
     summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()))
     chunked: dict[Job, ChunkedOutput] = {}
