@@ -27,7 +27,7 @@ from bag_helpers import REPO, TYPESTORE
 from rosbags.highlevel import AnyReader
 
 import clidd_ros
-from clidd_ros.bagio import BagWriter
+from clidd_ros.bagio import BagReader, BagWriter
 from clidd_ros.bagio import messages as m
 from clidd_ros.model import build_model
 from clidd_ros.model import weights as weights_module
@@ -38,9 +38,12 @@ from clidd_ros.tools import bag_fleet, fixtures
 from clidd_ros.tools.bag_cli import main
 from clidd_ros.tools.bag_fleet import (
     FleetSettings,
+    FleetWorker,
+    ProgressBoard,
     RayFleetWorker,
     find_inputs,
     input_digest,
+    plan_tasks,
     run_fleet,
 )
 
@@ -441,3 +444,34 @@ def test_more_gpu_workers_than_gpus_are_refused(inputs, tmp_path, capsys, ray_in
                           "--device", "cuda", "--workers", "2", "--no-progress"], capsys)
     assert code == 2 and "--workers 2 on CUDA: the Ray cluster has 1 GPU" in text
     assert not (tmp_path / "o").exists()
+
+
+def test_a_chunk_reads_only_its_frames_and_returns_only_new_messages(weights, tmp_path,
+                                                                    monkeypatch):
+    """Each chunk seeks to its first frame by log time (the chunks of a bag read it about
+    once in all, not K/2 times), and sends back the features and matches it made, not
+    copies of the input: the process writing the output copies the input itself."""
+    jobs, _ = find_inputs([generate(tmp_path / "long", 16)], tmp_path / "out")
+    tasks, frames = plan_tasks(jobs[0], fast_settings(weights), 5)
+    assert frames == 32 and len(tasks) == 7  # mono + compressed per stamp, 5 frames a chunk
+    read: list[str] = []
+    every_message = BagReader.messages
+
+    def counted(reader, *args, **kwargs):
+        for conn, timestamp, raw in every_message(reader, *args, **kwargs):
+            read.append(conn.topic)
+            yield conn, timestamp, raw
+
+    monkeypatch.setattr(BagReader, "messages", counted)
+    worker = FleetWorker(fast_settings(weights), "here")
+    new_topics = {f"{t}/{kind}" for t in (fixtures.MONO_TOPIC, fixtures.COMPRESSED_TOPIC)
+                  for kind in ("features", "matches")}
+    # chunk 1: frames 5-9, from the second image of stamp 2 (frame 4 shares its log time);
+    # the last chunk: frames 30 and 31, the two images of the last stamp
+    for task, expected_reads in ((tasks[1], 1 + 5), (tasks[-1], 2)):
+        read.clear()
+        result = worker.run(task, ProgressBoard())
+        assert result.error is None
+        assert len(read) == expected_reads
+        assert len(result.frames) == expected_reads - task.frames.skip
+        assert {topic for topic, _, _ in result.recorded.messages} <= new_topics

@@ -132,11 +132,12 @@ class BagReader:
             chosen.append(name)
         return chosen
 
-    def messages(self, connections: Iterable[Connection] = ()
+    def messages(self, connections: Iterable[Connection] = (), start: int | None = None
                  ) -> Iterator[tuple[Connection, int, bytes]]:
-        """(connection, log time ns, serialized CDR) in time order; BagError on corrupt data."""
+        """(connection, log time ns, serialized CDR) in time order, from log time ``start``
+        on (MCAP: the chunks before it are not read); BagError on corrupt data."""
         try:
-            yield from self._reader.messages(connections=list(connections))
+            yield from self._reader.messages(connections=list(connections), start=start)
         except Exception as exc:  # truncation/corruption surfaces here
             raise BagError(f"{self.path}: cannot read messages, the bag is truncated or "
                            f"corrupt ({_describe(exc)})") from exc

@@ -70,6 +70,8 @@ from .bag_process import (
     FrameRange,
     RecordedBag,
     TopicStats,
+    declare_topics,
+    features_topic,
     matches_topic,
     output_custom_data,
 )
@@ -297,8 +299,8 @@ class TaskResult:
     warnings: list[str] = field(default_factory=list)
     error: str | None = None
     stale_partials: int = 0
-    recorded: RecordedBag | None = None  # chunks only
-    ends: dict[str, tuple[int, int]] = field(default_factory=dict)  # chunks only
+    recorded: RecordedBag | None = None  # chunks only: the new messages
+    frames: list[tuple[str, int, int]] = field(default_factory=list)  # see RangeOutput
 
 
 def describe_error(exc: Exception) -> str:
@@ -387,16 +389,15 @@ class FleetWorker:
         with BagReader(task.job.input) as reader:
             topics = reader.select_image_topics(self.settings.topics)
             if task.chunks > 1:
-                result.recorded = RecordedBag()
-                done = processor.run(reader, result.recorded, topics, task.frames, on_frame,
-                                     self.stop, result.warnings.append)
-                result.ends = done.ends
+                done = processor.run_range(reader, topics, task.frames, on_frame, self.stop,
+                                           result.warnings.append)
+                result.recorded, result.frames = done.recorded, done.frames
             else:
                 result.stale_partials = remove_stale_partials(task.job.output)
                 custom = fleet_custom_data(task.job, self.settings, self.settings_digest)
                 with BagWriter(task.job.output, overwrite=True, custom_data=custom) as bag:
-                    done = processor.run(reader, bag, topics, task.frames, on_frame,
-                                         self.stop, result.warnings.append)
+                    done = processor.run(reader, bag, topics, on_frame, self.stop,
+                                         result.warnings.append)
                     if done.interrupted:
                         raise Interrupted  # drops the half-written bag
         if done.interrupted:
@@ -419,10 +420,14 @@ class RayFleetWorker(FleetWorker):
 
 
 class ChunkedOutput:
-    """Writes the chunks of one input, as they arrive in any order, into its output bag in
-    chunk order. Each chunk matched its frames among themselves; the first features message
-    of a topic in a chunk is matched here against that topic's last one before the chunk,
-    and the matches message goes right after it, where the unchunked loop writes it."""
+    """Writes the output of one chunked input from its chunks' results, as they arrive in any
+    order, in chunk order. This process copies the input itself, reading it once from start
+    to end, and writes after each image the messages its chunk made for it: a chunk's part
+    of the output is its frames and every other message logged before the next chunk's first
+    frame (the first chunk's also what comes before frame 0). Each chunk matched its frames
+    among themselves; the first features message of a topic in a chunk is matched here
+    against that topic's last one before the chunk, and the matches message goes right after
+    it, where the unchunked loop writes it."""
 
     def __init__(self, task: Task, settings: FleetSettings, settings_digest: str):
         self.job, self.chunks = task.job, task.chunks
@@ -433,10 +438,15 @@ class ChunkedOutput:
         self.stale_partials = 0
         self._waiting: dict[int, TaskResult] = {}
         self._next = 0
+        self._reader: BagReader | None = None
+        self._input: Iterator | None = None  # the input's messages, copied up to here
+        self._held = None  # the message read last: the first frame of the next chunk
         self._bag: BagWriter | None = None
-        self._connections: list = []
+        self._image_topics: set[str] = set()  # those processed
+        self._copies: dict = {}  # input connection id -> its copy
+        self._connections: dict[str, object] = {}  # features / matches topic -> connection
         self._matcher = FrameMatcher(settings.matching, matches_cls=TYPES[POINTCLOUD2])
-        self._last_features: dict = {}  # topic -> FeaturesMessage before the next chunk
+        self._last_features: dict[str, bytes] = {}  # topic -> its last features message
 
     def add(self, chunk: int, result: TaskResult) -> bool:
         """Take one chunk's result; True once the output is complete and in place."""
@@ -449,42 +459,76 @@ class ChunkedOutput:
         if self._next < self.chunks:
             return False
         self._bag.commit()
+        self._reader.close()
         return True
 
     def abort(self) -> None:
         if self._bag is not None:
             self._bag.abort()
+        if self._reader is not None:
+            self._reader.close()
+
+    def _open(self) -> None:
+        self.stale_partials = remove_stale_partials(self.job.output)
+        self._reader = BagReader(self.job.input)
+        topics = self._reader.select_image_topics(self.settings.topics)
+        self._bag = BagWriter(self.job.output, overwrite=True, custom_data=fleet_custom_data(
+            self.job, self.settings, self.settings_digest))
+        self._image_topics = set(topics)
+        self._copies, outputs = declare_topics(self._reader, self._bag, topics)
+        for topic, (features, matches) in outputs.items():
+            self._connections[features_topic(topic)] = features
+            self._connections[matches_topic(topic)] = matches
+        self._input = self._reader.messages()
 
     def _write(self, result: TaskResult) -> None:
-        recorded = result.recorded
+        """Copy the input up to the next chunk's first frame, with this chunk's messages."""
         if self._bag is None:
-            self.stale_partials = remove_stale_partials(self.job.output)
-            self._bag = BagWriter(self.job.output, overwrite=True, custom_data=fleet_custom_data(
-                self.job, self.settings, self.settings_digest))
-            self._connections = recorded.declare_into(self._bag)
-        first_frames = {first: topic for topic, (first, _) in result.ends.items()}
-        for position, (index, timestamp, data) in enumerate(recorded.messages):
-            self._bag.write(self._connections[index], timestamp, data)
-            if position in first_frames:
-                self._match_across(first_frames[position], data, timestamp, recorded, result)
-        for topic, (_, last) in result.ends.items():
-            self._last_features[topic] = self._decode(recorded.messages[last][2])
+            self._open()
+        last_chunk = self._next == self.chunks - 1
+        frames, new = result.frames, result.recorded.messages
+        ends = [position for _, _, position in frames[1:]] + [len(new)]
+        matched_across: set[str] = set()
+        done = 0  # frames of this chunk copied
+        while (item := self._held or next(self._input, None)) is not None:
+            self._held = None
+            conn, timestamp, raw = item
+            if conn.topic in self._image_topics and done == len(frames) and not last_chunk:
+                self._held = item
+                break
+            self._bag.write(self._copies[conn.id], timestamp, raw)
+            if conn.topic not in self._image_topics:
+                continue
+            if done == len(frames) or frames[done][:2] != (conn.topic, timestamp):
+                raise BagError(f"{self.job.input}: chunk {self._next} processed other frames "
+                               "than this process reads there; process it without "
+                               "--chunk-frames")
+            for topic, stamp, data in new[frames[done][2]:ends[done]]:
+                self._bag.write(self._connections[topic], stamp, data)
+                if topic == features_topic(conn.topic):
+                    if conn.topic not in matched_across:
+                        matched_across.add(conn.topic)
+                        self._match_across(conn.topic, data, stamp, result)
+                    self._last_features[conn.topic] = data
+            done += 1
+        if done != len(frames):
+            raise BagError(f"{self.job.input}: chunk {self._next} processed {len(frames)} "
+                           f"frames, this process read {done} there")
         for topic, stats in result.topics.items():
             self.topics.setdefault(topic, TopicStats()).add(stats)
 
-    def _match_across(self, topic, data, timestamp, recorded, result) -> None:
-        first = self._decode(data)
+    def _match_across(self, topic: str, data: bytes, timestamp: int,
+                      result: TaskResult) -> None:
         previous = self._last_features.get(topic)
         if previous is None:
             return
-        matched = self._matcher.match(previous, first)
+        matched = self._matcher.match(self._decode(previous), self._decode(data))
         if isinstance(matched, Incompatible):
             if matched.warn:
                 result.warnings.append(f"warning: {topic}: {matched.reason}")
             return
-        index = next(i for i, (name, _, _) in enumerate(recorded.declarations)
-                     if name == matches_topic(topic))
-        self._bag.write_message(self._connections[index], timestamp, matched.message)
+        self._bag.write_message(self._connections[matches_topic(topic)], timestamp,
+                                matched.message)
         result.topics[topic].match_counts.append(len(matched.idx0))
 
     def _decode(self, data: bytes):
@@ -783,11 +827,19 @@ def plan_tasks(job: Job, settings: FleetSettings,
     with BagReader(job.input) as reader:
         topics = reader.select_image_topics(settings.topics)
         frames = sum(reader.topics()[t].count for t in topics)
-    if not chunk_frames or frames <= chunk_frames:
-        return [Task(job)], frames
-    count = -(-frames // chunk_frames)
+        if not chunk_frames or frames <= chunk_frames:
+            return [Task(job)], frames
+        starts = []  # (log time, frames before it at that time) of each chunk's first frame
+        previous, same_time = None, 0
+        for index, (_, timestamp, _) in enumerate(reader.messages(
+                reader.connections_for(topics))):
+            same_time = same_time + 1 if timestamp == previous else 0
+            previous = timestamp
+            if index % chunk_frames == 0:
+                starts.append((timestamp, same_time))
+    count = len(starts)
     return [Task(job, FrameRange(k * chunk_frames, None if k == count - 1
-                                 else (k + 1) * chunk_frames), k, count)
+                                 else (k + 1) * chunk_frames, *starts[k]), k, count)
             for k in range(count)], frames
 
 

@@ -8,9 +8,10 @@ matcher nodes run, so offline and live results agree. With ``vo=True`` it also g
 CameraInfo beside T). Every input message is copied unchanged, at its original log time; the
 new messages take the log time of their image.
 
-:class:`BagProcessor` is the bag loop itself, over one :class:`FrameRange` of a bag: the whole
-bag here, a chunk of it on a Ray worker (:mod:`clidd_ros.tools.bag_fleet`), whose messages a
-:class:`RecordedBag` keeps for the process that writes the output.
+:class:`BagProcessor` is the bag loop itself: over a whole bag here, or over one
+:class:`FrameRange` of its images on a fleet worker (:mod:`clidd_ros.tools.bag_fleet`), which
+seeks to the range and keeps only the new messages (:class:`RecordedBag`) for the process that
+copies the input and writes the output.
 """
 from __future__ import annotations
 
@@ -124,52 +125,47 @@ class ProcessSummary:
 @dataclass(frozen=True)
 class FrameRange:
     """Image frames ``start`` up to ``stop`` (None: the end) of a bag, counted over the
-    processed image topics together, in message order.
-
-    A range owns its frames and every other message logged before its next frame: the first
-    range also what comes before frame 0, the last one what follows the last frame. So the
-    ranges 0-K, K-2K, ..., (n-1)K-None cover every message once, in order.
-    """
+    processed image topics together, in message order. ``start_ns`` is the log time of frame
+    ``start`` and ``skip`` how many frames before it share that log time: a reader seeks
+    there rather than reading the bag from its beginning."""
 
     start: int = 0
     stop: int | None = None
-
-    def owns(self, frame_index: int) -> bool:
-        return self.start <= frame_index and (self.stop is None or frame_index < self.stop)
+    start_ns: int | None = None
+    skip: int = 0
 
 
 @dataclass
 class RangeOutput:
-    """What :meth:`BagProcessor.run` did: per image topic its stats and the positions (among
-    the messages written by this run, from 0) of its first and last features message."""
+    """What :meth:`BagProcessor.run` or :meth:`~BagProcessor.run_range` did: per image topic
+    its stats; for a range also every frame's (topic, log time, position of its first new
+    message in ``recorded``), its frames with no new message (skipped ones) included."""
 
     topics: dict[str, TopicStats]
-    ends: dict[str, tuple[int, int]] = field(default_factory=dict)
+    frames: list[tuple[str, int, int]] = field(default_factory=list)
+    recorded: RecordedBag | None = None
     interrupted: bool = False
 
 
 @dataclass(frozen=True)
 class RecordedTopic:
-    index: int
     topic: str
     msgtype: str
 
 
 class RecordedBag:
-    """Stands in for a :class:`BagWriter`: keeps the topic declarations and serialized messages
-    in the order they came, for another process to write into the real bag (``replay``)."""
+    """Stands in for a :class:`BagWriter`: keeps the messages written, (topic, log time,
+    CDR) in their order, for another process to write into the real bag."""
 
     def __init__(self):
-        self.declarations: list[tuple[str, str, dict]] = []
-        self.messages: list[tuple[int, int, bytes]] = []  # (declaration index, log ns, CDR)
+        self.messages: list[tuple[str, int, bytes]] = []
         self._typestore = None
 
-    def add_topic(self, topic: str, msgtype: str, **options) -> RecordedTopic:
-        self.declarations.append((topic, msgtype, options))
-        return RecordedTopic(len(self.declarations) - 1, topic, msgtype)
+    def add_topic(self, topic: str, msgtype: str) -> RecordedTopic:
+        return RecordedTopic(topic, msgtype)
 
     def write(self, connection: RecordedTopic, timestamp_ns: int, data) -> None:
-        self.messages.append((connection.index, int(timestamp_ns), bytes(data)))
+        self.messages.append((connection.topic, int(timestamp_ns), bytes(data)))
 
     def write_message(self, connection: RecordedTopic, timestamp_ns: int, message) -> None:
         if self._typestore is None:
@@ -177,13 +173,24 @@ class RecordedBag:
         self.write(connection, timestamp_ns,
                    self._typestore.serialize_cdr(message, connection.msgtype))
 
-    def declare_into(self, bag: BagWriter) -> list:
-        """The same topics on ``bag``, in the same order: its connections by index."""
-        return [bag.add_topic(topic, msgtype, **options)
-                for topic, msgtype, options in self.declarations]
-
     def __getstate__(self):  # the typestore is rebuilt where needed, not shipped between hosts
         return {**self.__dict__, "_typestore": None}
+
+
+def declare_topics(reader: BagReader, bag, image_topics: list[str]) -> tuple[dict, dict]:
+    """Every topic of ``reader`` on ``bag``, then features and matches per image topic:
+    ({input connection id: its copy}, {image topic: (features, matches) connections})."""
+    copies = {}
+    for conn in reader.connections:
+        msgdef, digest = reader.definition(conn)
+        copies[conn.id] = bag.add_topic(conn.topic, conn.msgtype, msgdef=msgdef,
+                                        rihs01=digest, qos=conn.ext.offered_qos_profiles)
+    return copies, _declare_outputs(bag, image_topics)
+
+
+def _declare_outputs(bag, image_topics: list[str]) -> dict:
+    return {t: (bag.add_topic(features_topic(t), POINTCLOUD2),
+                bag.add_topic(matches_topic(t), POINTCLOUD2)) for t in image_topics}
 
 
 class BagProcessor:
@@ -201,21 +208,13 @@ class BagProcessor:
         FrameMatcher(matching)  # refuses bad settings now, before any bag is touched
         self.vo = vo
 
-    def run(self, reader: BagReader, bag, image_topics: list[str],
-            frames: FrameRange = FrameRange(), on_frame: Callable[[], None] = lambda: None,
+    def run(self, reader: BagReader, bag: BagWriter, image_topics: list[str],
+            on_frame: Callable[[], None] = lambda: None,
             stop: Callable[[], bool] = lambda: False,
             warn: Callable[[str], None] = print) -> RangeOutput:
-        """Copy the messages ``frames`` owns into ``bag`` (a BagWriter or RecordedBag) and add
-        features, matches (and odometry) for its frames. Frames are matched within the range
-        only: the first frame of a topic in a later range is matched by whoever joins the
-        ranges (see RangeOutput.ends). ``stop()`` is polled between messages."""
-        copies = {}
-        for conn in reader.connections:
-            msgdef, digest = reader.definition(conn)
-            copies[conn.id] = bag.add_topic(conn.topic, conn.msgtype, msgdef=msgdef,
-                                            rihs01=digest, qos=conn.ext.offered_qos_profiles)
-        outputs = {t: (bag.add_topic(features_topic(t), POINTCLOUD2),
-                       bag.add_topic(matches_topic(t), POINTCLOUD2)) for t in image_topics}
+        """Copy every message of the bag into ``bag`` and add features, matches (and
+        odometry) for its frames. ``stop()`` is polled between messages."""
+        copies, outputs = declare_topics(reader, bag, image_topics)
         odometry = {} if self.vo is None else {
             t: TopicOdometry(MatchesOdometry(self.vo), camera_info_topic(t),
                              bag.add_topic(odom_topic(t), ODOMETRY))
@@ -223,26 +222,16 @@ class BagProcessor:
         calibrations = {o.camera_info_topic: o for o in odometry.values()}
         result = RangeOutput({t: TopicStats() for t in image_topics})
         sink = _CountingSink(bag)
-        frame = _FrameContext(self.pipeline, FrameMatcher(self.matching,
-                                                          matches_cls=TYPES[POINTCLOUD2]),
-                              SequentialPairs(), sink, warn)
-        frame_index = 0  # image frames seen before the current message
+        frame = self._frame_context(sink, warn)
         for conn, timestamp, raw in reader.messages():
-            if frames.stop is not None and frame_index >= frames.stop:
-                break
-            is_frame = conn.topic in outputs
-            if not frames.owns(frame_index):
-                frame_index += is_frame
-                continue
             if stop():
                 result.interrupted = True
                 break
             sink.write(copies[conn.id], timestamp, raw)
             if conn.topic in calibrations:
                 calibrations[conn.topic].camera_info = reader.deserialize(raw, conn.msgtype)
-            if not is_frame:
+            if conn.topic not in outputs:
                 continue
-            frame_index += 1
             matched = frame.process(reader.deserialize(raw, conn.msgtype), conn.topic,
                                     timestamp, outputs[conn.topic], result)
             if matched is not None and conn.topic in odometry:
@@ -250,6 +239,44 @@ class BagProcessor:
                                 result.topics[conn.topic])
             on_frame()
         return result
+
+    def run_range(self, reader: BagReader, image_topics: list[str], frames: FrameRange,
+                  on_frame: Callable[[], None] = lambda: None,
+                  stop: Callable[[], bool] = lambda: False,
+                  warn: Callable[[str], None] = print) -> RangeOutput:
+        """Features and matches of the image frames in ``frames`` only, read from the range's
+        start time on, into ``RangeOutput.recorded``; no input message is copied (whoever
+        joins the ranges copies the input). Frames are matched within the range: the first
+        frame of a topic in a later range is matched by whoever joins them. ``stop()`` is
+        polled between frames."""
+        recorded = RecordedBag()
+        outputs = _declare_outputs(recorded, image_topics)
+        result = RangeOutput({t: TopicStats() for t in image_topics}, recorded=recorded)
+        sink = _CountingSink(recorded)
+        frame = self._frame_context(sink, warn)
+        wanted = None if frames.stop is None else frames.stop - frames.start
+        skip = frames.skip
+        for conn, timestamp, raw in reader.messages(reader.connections_for(image_topics),
+                                                    start=frames.start_ns):
+            if skip:  # frames of the range before, logged at this range's start time
+                skip -= 1
+                continue
+            if stop():
+                result.interrupted = True
+                break
+            result.frames.append((conn.topic, timestamp, sink.written))
+            frame.process(reader.deserialize(raw, conn.msgtype), conn.topic, timestamp,
+                          outputs[conn.topic], result)
+            on_frame()
+            if len(result.frames) == wanted:
+                break
+        return result
+
+    def _frame_context(self, sink: _CountingSink, warn: Callable[[str], None]) -> _FrameContext:
+        """The per-frame objects of one run: matches only within it."""
+        return _FrameContext(self.pipeline,
+                             FrameMatcher(self.matching, matches_cls=TYPES[POINTCLOUD2]),
+                             SequentialPairs(), sink, warn)
 
 
 def process_bag(input_path: str | Path, output_path: str | Path, topics: list[str] | None,
@@ -286,7 +313,7 @@ def output_custom_data(input_path: str | Path, extractor: ExtractorSettings) -> 
 
 
 class _CountingSink:
-    """The output bag, counting the messages written (RangeOutput.ends positions)."""
+    """The output bag, counting the messages written (RangeOutput.frames positions)."""
 
     def __init__(self, bag):
         self.bag = bag
@@ -330,10 +357,7 @@ class _FrameContext:
             stats.skipped += 1
             self.warn(f"warning: {topic}: skipped the frame at {timestamp} ns: {exc}")
             return None
-        position = self.sink.written
         self.sink.write_message(features_conn, timestamp, frame.message)
-        first = result.ends[topic][0] if topic in result.ends else position
-        result.ends[topic] = (first, position)
         stats.keypoint_counts.append(len(frame.features))
         pair = self.pairs.push(decode_features(frame.message), source=topic)
         if pair is None:
