@@ -31,7 +31,7 @@ from clidd_ros.bagio import BagReader, BagWriter
 from clidd_ros.bagio import messages as m
 from clidd_ros.model import build_model
 from clidd_ros.model import weights as weights_module
-from clidd_ros.model.config import get_config
+from clidd_ros.model.config import VARIANTS, get_config
 from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
 from clidd_ros.tools import bag_fleet, fixtures
@@ -46,6 +46,7 @@ from clidd_ros.tools.bag_fleet import (
     plan_tasks,
     run_fleet,
 )
+from msg_adapters import pointcloud2_to_features
 
 ray = pytest.importorskip("ray")
 
@@ -475,3 +476,31 @@ def test_a_chunk_reads_only_its_frames_and_returns_only_new_messages(weights, tm
         assert len(read) == expected_reads
         assert len(result.frames) == expected_reads - task.frames.skip
         assert {topic for topic, _, _ in result.recorded.messages} <= new_topics
+
+
+def test_variant_auto_is_chosen_once_per_run_and_recorded(inputs, tmp_path, monkeypatch,
+                                                        ray_instance):
+    """Chosen here at the first image's size, with the shipped weights, and loaded by both
+    workers; the outputs record the variant chosen, not 'auto'."""
+    monkeypatch.setenv("CLIDD_VARIANT_CACHE", str(tmp_path / "variant_timings.json"))
+    out, params = tmp_path / "out", tmp_path / "auto.yaml"
+    params.write_text("clidd_extractor:\n  ros__parameters:\n    variant: auto\n"
+                      "    target_fps: 5.0\n")
+    code = main(["process", str(inputs / "a"), str(inputs / "b"), "--out", str(out),
+                 "--engine", "ray", "--workers", "2", "--params-file", str(params),
+                 "--device", "cpu", "--max-keypoints", "128", "--method", "mnn",
+                 "--threshold", "0", "--threads", "1", "--no-progress"])
+    assert code == 0
+    rows = summary_of(out)
+    chosen = rows["_run"]["variant_choice"].split(",")[0]
+    assert chosen in VARIANTS, rows["_run"]["variant_choice"]
+    assert "chosen at 96x72" in rows["_run"]["variant_choice"]
+    assert {rows[name]["worker"].split("@")[0] for name in ("a", "b")} == {"w0", "w1"}
+    for name in ("a", "b"):
+        with BagReader(out / name) as reader:
+            features = [pointcloud2_to_features(reader.deserialize(raw, c.msgtype))
+                        for c, _, raw in reader.messages()
+                        if c.topic == f"{fixtures.MONO_TOPIC}/features"]
+        metadata = (out / name / "metadata.yaml").read_text()
+        assert f"clidd_variant: {chosen}" in metadata
+        assert {f.variant for f in features} == {chosen}

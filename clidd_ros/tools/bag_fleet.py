@@ -57,8 +57,10 @@ from ..model.weights import load_manifest, sha256_of
 from ..pipeline import (
     AUTO_VARIANT,
     ExtractorSettings,
+    FeaturePipeline,
     FrameMatcher,
     Incompatible,
+    MalformedInput,
     MatchSettings,
     decode_features,
 )
@@ -776,7 +778,8 @@ class FleetSummary:
     rows: list[InputRow]
     seconds: float = 0.0
     interrupted: bool = False
-    startup_seconds: float = 0.0  # engine start: Ray and every worker's model load
+    startup_seconds: float = 0.0  # the variant choice, Ray and every worker's model load
+    variant_choice: str | None = None  # variant auto: what was chosen for the run, and why
 
     @property
     def problems(self) -> list[InputRow]:
@@ -800,6 +803,8 @@ class FleetSummary:
                  f"({rate:.1f} frames/s; engine {self.engine}, workers {self.workers} x "
                  f"torch threads {threads}, start-up {self.startup_seconds:.1f} s); "
                  f"summary in {self.out_dir / SUMMARY_FILE}"]
+        if self.variant_choice:
+            lines.append(f"variant {AUTO_VARIANT}: {self.variant_choice}")
         for row in self.rows:
             if row.redone:
                 lines.append(f"redone: {row.input}: {row.redone}")
@@ -815,6 +820,7 @@ class FleetSummary:
             "engine": self.engine, "workers": self.workers, "threads": self.threads,
             "seconds": self.seconds, "startup_seconds": self.startup_seconds,
             "frames": self.frames, "interrupted": self.interrupted,
+            "variant_choice": self.variant_choice,
             "failed": [r.input for r in self.rows if r.state == "failed"],
             "frames_skipped": [r.input for r in self.rows if r.state == "frames skipped"],
             "inputs": [dataclasses.asdict(r) for r in self.rows]}, indent=2) + "\n")
@@ -843,6 +849,34 @@ def plan_tasks(job: Job, settings: FleetSettings,
             for k in range(count)], frames
 
 
+def choose_variant(jobs: list[Job], settings: FleetSettings) -> tuple[FleetSettings, str | None]:
+    """``variant: auto`` decided once for the whole run, here (with ``threads`` torch threads
+    when set), at the size of the first image of the first input that has a usable one: the
+    settings with the chosen variant, which every worker then loads, and the choice in
+    words. Other settings come back as they are, with None."""
+    if settings.extractor.variant != AUTO_VARIANT:
+        return settings, None
+    if settings.threads:
+        import torch
+
+        torch.set_num_threads(settings.threads)
+    pipeline = FeaturePipeline(settings.extractor, features_cls=TYPES[POINTCLOUD2])
+    for job in jobs:
+        try:
+            with BagReader(job.input) as reader:
+                images = reader.messages(reader.connections_for(
+                    reader.select_image_topics(settings.topics)))
+                conn, _, raw = next(images)
+                frame = pipeline.process(reader.deserialize(raw, conn.msgtype))
+        except (BagError, MalformedInput, StopIteration):
+            continue  # that input fails on its own later, or has no image to time with
+        extractor = dataclasses.replace(settings.extractor, variant=frame.variant)
+        height, width = frame.image.shape[:2]
+        return (dataclasses.replace(settings, extractor=extractor),
+                f"{frame.variant}, chosen at {width}x{height} ({frame.decision.reason})")
+    return settings, None
+
+
 def order_tasks(tasks: list[Task], job_frames: dict[Job, int]) -> list[Task]:
     """Longest inputs first (they decide when the last worker finishes), equal ones in their
     given order, and the chunks of an input together and in order: each output is complete
@@ -862,9 +896,6 @@ def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings 
     if chunk_frames and vo is not None:
         raise FleetError("--vo cannot be chunked: each pose chains every frame before it; "
                          "drop --chunk-frames")
-    if chunk_frames and extractor.variant == AUTO_VARIANT:
-        raise FleetError(f"--variant {AUTO_VARIANT} times the variants in each process, so "
-                         "chunks could get different ones; choose a variant for --chunk-frames")
     if resume and extractor.weights == "random":
         raise FleetError("--resume cannot trust outputs of --weights random (every run draws "
                          "new weights); save one draw (torch.save of a state dict) and pass "
@@ -887,6 +918,7 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
     before any output is written. ``engine_ready(engine)`` is called once the workers are up;
     ``ray_worker_class``: see :class:`RayEngine`."""
     start = time.perf_counter()
+    settings, variant_choice = choose_variant(jobs, settings)
     settings_digest = settings.digest()
     rows = {job: InputRow(job.name, str(job.input), str(job.output)) for job in jobs}
     tasks, job_frames = [], {}
@@ -909,7 +941,8 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
     runner = (RayEngine(settings, workers, ray_address, show, stop,
                         worker_class=ray_worker_class) if engine == "ray"
               else LocalEngine(settings, show, stop))
-    summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()))
+    summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()),
+                           variant_choice=variant_choice)
     chunked: dict[Job, ChunkedOutput] = {}
     try:
         runner.start()
