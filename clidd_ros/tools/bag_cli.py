@@ -116,8 +116,8 @@ def _add_process(sub) -> None:
                        "to the unchunked one")
     fleet.add_argument("--resume", action="store_true",
                        help="skip inputs whose output is complete and was made from the same "
-                       "input (sha256) with the same settings; process the rest, replacing "
-                       "outdated outputs")
+                       "input (sha256) with the same settings, weights and package version; "
+                       "process the rest, replacing outdated outputs (the summary says why)")
 
 
 def _add_record(sub) -> None:
