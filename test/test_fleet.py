@@ -439,7 +439,7 @@ def test_an_input_that_kills_its_worker_fails_alone(inputs, weights, tmp_path, r
     assert rows["a"].worker == rows["b"].worker == f"w0.2@{socket.gethostname()}"
 
 
-@pytest.mark.timeout(120)  # more GPU workers than GPUs used to wait forever
+@pytest.mark.timeout(120, method="thread")  # more GPU workers than GPUs waited forever
 def test_more_gpu_workers_than_gpus_are_refused(inputs, tmp_path, capsys, ray_instance):
     code, text = process([inputs / "a", "--out", tmp_path / "o", "--engine", "ray",
                           "--device", "cuda", "--workers", "2", "--no-progress"], capsys)
