@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import shutil
 import signal
+import socket
+import subprocess
 import sys
 import threading
 import time
@@ -20,17 +23,30 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from bag_helpers import TYPESTORE
+from bag_helpers import REPO, TYPESTORE
 from rosbags.highlevel import AnyReader
 
-from clidd_ros.bagio import BagWriter
+import clidd_ros
+from clidd_ros.bagio import BagReader, BagWriter
 from clidd_ros.bagio import messages as m
 from clidd_ros.model import build_model
-from clidd_ros.model.config import get_config
+from clidd_ros.model import weights as weights_module
+from clidd_ros.model.config import VARIANTS, get_config
+from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
-from clidd_ros.tools import fixtures
+from clidd_ros.tools import bag_fleet, fixtures
 from clidd_ros.tools.bag_cli import main
-from clidd_ros.tools.bag_fleet import FleetSettings, find_inputs, run_fleet
+from clidd_ros.tools.bag_fleet import (
+    FleetSettings,
+    FleetWorker,
+    ProgressBoard,
+    RayFleetWorker,
+    find_inputs,
+    input_digest,
+    plan_tasks,
+    run_fleet,
+)
+from msg_adapters import pointcloud2_to_features
 
 ray = pytest.importorskip("ray")
 
@@ -41,7 +57,8 @@ TRUNCATED, BAD_ENCODING = "broken/truncated", "odd/encoding"
 
 @pytest.fixture(scope="module")
 def ray_instance():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # one GPU as Ray counts resources (no CUDA behind it): for the GPU worker count
+    ray.init(num_cpus=2, num_gpus=1, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
 
@@ -57,6 +74,13 @@ def weights(tmp_path_factory):
 def fast(weights) -> list[str]:
     return ["--weights", str(weights), "--device", "cpu", "--max-keypoints", "128",
             "--method", "mnn", "--threshold", "0", "--threads", "1", "--no-progress"]
+
+
+def fast_settings(weights) -> FleetSettings:
+    """fast() as FleetSettings, for run_fleet called here."""
+    return FleetSettings(
+        ExtractorSettings(weights=str(weights), device="cpu", max_keypoints=128),
+        MatchSettings(method="mnn", threshold=0.0), threads=1)
 
 
 def generate(path: Path, frames: int, *size: str) -> Path:
@@ -265,6 +289,7 @@ def test_a_killed_worker_is_restarted_and_the_run_completes(weights, tmp_path, r
     (["{a}", "o", "x"], "give INPUT_BAG OUTPUT_BAG, or the inputs and --out DIR"),
     (["{a}", "o", "--resume"], "--resume"),
     (["{a}", "--out", "o", "--engine", "ray", "--weights", "random"], "--weights random"),
+    (["{a}", "--out", "o", "--resume", "--weights", "random"], "cannot trust outputs of"),
 ])
 def test_bad_arguments_exit_2(inputs, tmp_path, capsys, args, needle, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -285,3 +310,197 @@ def test_without_ray_the_local_engine_runs_and_ray_is_refused(inputs, weights, t
     code, text = process([inputs / "a", "--out", tmp_path / "out2", "--engine", "ray",
                           *fast(weights)], capsys)
     assert code == 2 and "pip install '.[fleet]'" in text
+
+
+def test_an_output_over_an_input_is_refused(inputs, weights, tmp_path, capsys):
+    bag = shutil.copytree(inputs / "a", tmp_path / "in")
+    nested = shutil.copytree(inputs / "a", tmp_path / "x" / "a" / "a")
+    before = input_digest(bag), input_digest(nested)
+    for args in ([bag, "--out", bag],  # the output in/in inside the input bag
+                 [tmp_path, "--out", tmp_path],  # in/ found below tmp_path, written over
+                 [bag, "--out", tmp_path],  # DIR/in is the input
+                 [nested, "--out", tmp_path / "x"]):  # x/a would replace what holds it
+        code, text = process([*args, "--overwrite", "--engine", "local", *fast(weights)],
+                             capsys)
+        assert code == 2 and "would overwrite or lie inside the input" in text, args
+    assert (input_digest(bag), input_digest(nested)) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["in", "x"]
+
+
+def test_the_chunks_of_an_input_run_together_so_an_interruption_keeps_it(weights, tmp_path):
+    """Two inputs of equal length, two chunks each, stopped once two chunks are done: the
+    first input is complete, whereas chunks run a0, b0, a1, b1 would have finished none."""
+    for name in ("a", "b"):
+        generate(tmp_path / "in" / name, 8)  # 16 image frames: mono + compressed
+    jobs, _ = find_inputs([tmp_path / "in"], tmp_path / "out")
+    engines = []
+    summary = run_fleet(jobs, tmp_path / "out", fast_settings(weights), "local",
+                        chunk_frames=8, progress=False, engine_ready=engines.append,
+                        stop=lambda: bool(engines) and engines[0].board.total() >= 16)
+    rows = {row.name: row for row in summary.rows}
+    assert summary.interrupted
+    assert rows["a"].state == "ok" and rows["a"].frames == 16
+    assert rows["b"].state == "interrupted" and not (tmp_path / "out" / "b").exists()
+
+
+def test_an_os_error_fails_its_input_alone_on_the_local_engine(inputs, weights, tmp_path):
+    """A real OSError in the middle of a run: a file size limit (EFBIG, as a full disk gives
+    ENOSPC) that the output of the big bag outgrows and that of the small one does not."""
+    generate(tmp_path / "in" / "big", 10, "--width", "320", "--height", "240")
+    shutil.copytree(inputs / "a", tmp_path / "in" / "small")
+    out = tmp_path / "out"
+    limit = 1 << 20  # the small output has 0.24 MB, the big one 4.9 MB
+
+    def limit_file_size():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    done = subprocess.run(
+        [sys.executable, "-m", "clidd_ros.tools.bag_cli", "process", str(tmp_path / "in"),
+         "--out", str(out), "--engine", "local", *fast(weights), "--max-keypoints", "1024"],
+        env=dict(os.environ, PYTHONPATH=str(REPO)), cwd=REPO, capture_output=True,
+        text=True, timeout=600, preexec_fn=limit_file_size)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    rows = summary_of(out)
+    assert rows["big"]["state"] == "failed" and "OSError" in rows["big"]["error"]
+    assert "File too large" in rows["big"]["error"] and not (out / "big").exists()
+    assert rows["small"]["state"] == "ok" and rows["small"]["frames"] == 10
+    assert not list(out.glob(".*partial-*"))
+
+
+def ship(folder: Path, seed: int) -> str:
+    """A48 'shipped' in ``folder``: a seeded draw and its manifest entry; its sha256."""
+    torch.manual_seed(seed)
+    torch.save(build_model(get_config("A48")).state_dict(), folder / "A48.pt")
+    sha256 = sha256_of(folder / "A48.pt")
+    (folder / "manifest.json").write_text(json.dumps(
+        {"variants": {"A48": {"file": "A48.pt", "sha256": sha256}}}))
+    return sha256
+
+
+def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_path,
+                                                                  monkeypatch):
+    """The shipped weights (weights ''), re-shipped between two runs, and a new version."""
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    monkeypatch.setattr(weights_module, "WEIGHTS_DIR", shipped)
+    monkeypatch.setattr(weights_module, "MANIFEST", shipped / "manifest.json")
+    first = ship(shipped, 0)
+    jobs, _ = find_inputs([inputs / "a"], tmp_path / "out")
+    settings = FleetSettings(ExtractorSettings(device="cpu", max_keypoints=128),
+                             MatchSettings(method="mnn", threshold=0.0), threads=1)
+
+    def resume() -> bag_fleet.InputRow:
+        return run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
+                         progress=False).rows[0]
+
+    assert resume().state == "ok"
+    made = messages(jobs[0].output)
+    assert resume().state == "up to date"
+    second = ship(shipped, 1)
+    row = resume()
+    assert row.state == "ok" and row.redone == (
+        f"it was made with other weights (sha256 {first[:12]}, these are {second[:12]})")
+    assert messages(jobs[0].output) != made  # the new weights' features
+    assert resume().state == "up to date"
+    monkeypatch.setattr(bag_fleet, "__version__", "99.0")
+    summary = run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
+                        progress=False)
+    assert summary.rows[0].redone == (
+        f"it was made by clidd_ros {clidd_ros.__version__}, this is 99.0")
+    assert f"redone: {inputs / 'a'}: it was made by clidd_ros" in "\n".join(summary.lines())
+    assert summary_of(tmp_path / "out")["a"]["redone"] == summary.rows[0].redone
+
+
+class PoisonedWorker(RayFleetWorker):
+    """A worker whose process dies on any input named poison*, as a crash in a decoder or
+    the OOM killer would end it."""
+
+    def run(self, task, board):
+        if task.job.name.startswith("poison"):
+            os._exit(1)
+        return super().run(task, board)
+
+
+def test_an_input_that_kills_its_worker_fails_alone(inputs, weights, tmp_path, ray_instance):
+    """One worker, the poison input first: it dies on both attempts (a fresh worker each
+    time), and the two good inputs after it are done."""
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers lack test/
+    folder = tmp_path / "in"
+    generate(folder / "poison", 9)  # the longest input, so the first task
+    for name in ("a", "b"):
+        shutil.copytree(inputs / name, folder / name)
+    jobs, _ = find_inputs([folder], tmp_path / "out")
+    summary = run_fleet(jobs, tmp_path / "out", fast_settings(weights), "ray", workers=1,
+                        progress=False, ray_worker_class=PoisonedWorker)
+    rows = {row.name: row for row in summary.rows}
+    assert [rows[name].state for name in ("poison", "a", "b")] == ["failed", "ok", "ok"]
+    assert "its worker process died 2 times while processing it" in rows["poison"].error
+    assert rows["a"].frames == 10 and rows["b"].frames == 14
+    assert rows["a"].worker == rows["b"].worker == f"w0.2@{socket.gethostname()}"
+
+
+@pytest.mark.timeout(120, method="thread")  # more GPU workers than GPUs waited forever
+def test_more_gpu_workers_than_gpus_are_refused(inputs, tmp_path, capsys, ray_instance):
+    code, text = process([inputs / "a", "--out", tmp_path / "o", "--engine", "ray",
+                          "--device", "cuda", "--workers", "2", "--no-progress"], capsys)
+    assert code == 2 and "--workers 2 on CUDA: the Ray cluster has 1 GPU" in text
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_chunk_reads_only_its_frames_and_returns_only_new_messages(weights, tmp_path,
+                                                                    monkeypatch):
+    """Each chunk seeks to its first frame by log time (the chunks of a bag read it about
+    once in all, not K/2 times), and sends back the features and matches it made, not
+    copies of the input: the process writing the output copies the input itself."""
+    jobs, _ = find_inputs([generate(tmp_path / "long", 16)], tmp_path / "out")
+    tasks, frames = plan_tasks(jobs[0], fast_settings(weights), 5)
+    assert frames == 32 and len(tasks) == 7  # mono + compressed per stamp, 5 frames a chunk
+    read: list[str] = []
+    every_message = BagReader.messages
+
+    def counted(reader, *args, **kwargs):
+        for conn, timestamp, raw in every_message(reader, *args, **kwargs):
+            read.append(conn.topic)
+            yield conn, timestamp, raw
+
+    monkeypatch.setattr(BagReader, "messages", counted)
+    worker = FleetWorker(fast_settings(weights), "here")
+    new_topics = {f"{t}/{kind}" for t in (fixtures.MONO_TOPIC, fixtures.COMPRESSED_TOPIC)
+                  for kind in ("features", "matches")}
+    # chunk 1: frames 5-9, from the second image of stamp 2 (frame 4 shares its log time);
+    # the last chunk: frames 30 and 31, the two images of the last stamp
+    for task, expected_reads in ((tasks[1], 1 + 5), (tasks[-1], 2)):
+        read.clear()
+        result = worker.run(task, ProgressBoard())
+        assert result.error is None
+        assert len(read) == expected_reads
+        assert len(result.frames) == expected_reads - task.frames.skip
+        assert {topic for topic, _, _ in result.recorded.messages} <= new_topics
+
+
+def test_variant_auto_is_chosen_once_per_run_and_recorded(inputs, tmp_path, monkeypatch,
+                                                        ray_instance):
+    """Chosen here at the first image's size, with the shipped weights, and loaded by both
+    workers; the outputs record the variant chosen, not 'auto'."""
+    monkeypatch.setenv("CLIDD_VARIANT_CACHE", str(tmp_path / "variant_timings.json"))
+    out, params = tmp_path / "out", tmp_path / "auto.yaml"
+    params.write_text("clidd_extractor:\n  ros__parameters:\n    variant: auto\n"
+                      "    target_fps: 5.0\n")
+    code = main(["process", str(inputs / "a"), str(inputs / "b"), "--out", str(out),
+                 "--engine", "ray", "--workers", "2", "--params-file", str(params),
+                 "--device", "cpu", "--max-keypoints", "128", "--method", "mnn",
+                 "--threshold", "0", "--threads", "1", "--no-progress"])
+    assert code == 0
+    rows = summary_of(out)
+    chosen = rows["_run"]["variant_choice"].split(",")[0]
+    assert chosen in VARIANTS, rows["_run"]["variant_choice"]
+    assert "chosen at 96x72" in rows["_run"]["variant_choice"]
+    assert {rows[name]["worker"].split("@")[0] for name in ("a", "b")} == {"w0", "w1"}
+    for name in ("a", "b"):
+        with BagReader(out / name) as reader:
+            features = [pointcloud2_to_features(reader.deserialize(raw, c.msgtype))
+                        for c, _, raw in reader.messages()
+                        if c.topic == f"{fixtures.MONO_TOPIC}/features"]
+        metadata = (out / name / "metadata.yaml").read_text()
+        assert f"clidd_variant: {chosen}" in metadata
+        assert {f.variant for f in features} == {chosen}

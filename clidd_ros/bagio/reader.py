@@ -44,8 +44,11 @@ def _check_path(path: Path) -> None:
                        "or a .mcap / .db3 file)")
     if path.is_dir():
         if not (path / "metadata.yaml").is_file():
-            raise BagError(f"{path}: not a rosbag2 folder (metadata.yaml is missing; "
-                           f"`clidd-bag recover {path}` rebuilds it from the folder's MCAP)")
+            from .recover import recover_command  # recover writes bags: it imports this module
+
+            command = recover_command(path)
+            raise BagError(f"{path}: not a rosbag2 folder (metadata.yaml is missing; " + (
+                f"{command})" if command else "and no single .mcap in it to recover a bag from)"))
     elif path.suffix not in (".mcap", ".db3"):
         raise BagError(f"{path}: not a rosbag2 bag (expected a folder with metadata.yaml, "
                        f"or a .mcap / .db3 file; ROS 1 .bag files are not supported)")
@@ -129,11 +132,12 @@ class BagReader:
             chosen.append(name)
         return chosen
 
-    def messages(self, connections: Iterable[Connection] = ()
+    def messages(self, connections: Iterable[Connection] = (), start: int | None = None
                  ) -> Iterator[tuple[Connection, int, bytes]]:
-        """(connection, log time ns, serialized CDR) in time order; BagError on corrupt data."""
+        """(connection, log time ns, serialized CDR) in time order, from log time ``start``
+        on (MCAP: the chunks before it are not read); BagError on corrupt data."""
         try:
-            yield from self._reader.messages(connections=list(connections))
+            yield from self._reader.messages(connections=list(connections), start=start)
         except Exception as exc:  # truncation/corruption surfaces here
             raise BagError(f"{self.path}: cannot read messages, the bag is truncated or "
                            f"corrupt ({_describe(exc)})") from exc

@@ -6,25 +6,32 @@ single-bag command, scheduled here:
 
 * **Inputs** (:func:`find_inputs`): bag folders, ``.mcap`` / ``.db3`` files, and folders searched
   recursively for both; the output of each is ``DIR/<its name>``, ``DIR/<its path below the
-  searched folder>`` for what a search found (``fleet/day1/a.mcap`` -> ``DIR/day1/a``).
+  searched folder>`` for what a search found (``fleet/day1/a.mcap`` -> ``DIR/day1/a``). No
+  output may be, hold or lie inside an input.
 * **Tasks**: a whole bag, or with ``chunk_frames`` K a range of K image frames of it
-  (:class:`~clidd_ros.tools.bag_process.FrameRange`). A whole-bag task writes its output bag
-  itself, where it runs (so a cluster needs inputs and outputs on shared storage); a chunk
-  returns its messages, and this process writes the chunks of a bag in order into its output
+  (:class:`~clidd_ros.tools.bag_process.FrameRange`), queued longest input first, the chunks
+  of an input together and in order (:func:`order_tasks`). A whole-bag task writes its
+  output bag itself, where it runs (so a cluster needs inputs and outputs on shared storage);
+  a chunk seeks to its first frame by log time and returns only the messages it made, and
+  this process copies the input and writes the chunks in order into its output
   (:class:`ChunkedOutput`), matching the first frame of each chunk against the last one
   before it: the output equals the unchunked one, message for message.
+* **Variant**: ``variant: auto`` is decided once per run, here (:func:`choose_variant`); the
+  workers load the chosen variant, which the outputs record.
 * **Engines**: ``local`` runs every task here, one after the other; ``ray`` runs them on
   ``workers`` Ray actors (:class:`FleetWorker`), each a process that loads the Extractor once
   and runs many tasks, pinned to ``threads`` torch threads and asking Ray for that many CPUs
-  (one GPU each on CUDA). Ray restarts a killed actor and runs its task again
-  (``max_restarts``, ``max_task_retries``).
+  (one GPU each on CUDA). A worker that dies is replaced and its task run again, up to
+  ``TASK_RETRIES`` times (:class:`RayEngine`).
 * **Outputs** are written under a temporary name and renamed when complete
   (:class:`~clidd_ros.bagio.BagWriter`); an interrupted or failed input leaves none. Their
-  metadata.yaml ``custom_data`` holds the sha256 of the input and of the settings, which
-  ``resume`` compares before trusting an output.
-* **Faults**: a bag that cannot be read fails its own input, with the reader's message; the
-  others go on. :class:`FleetSummary` lists every input: its state, frames, keypoints and
-  matches p50, seconds and worker, and is written to ``DIR/summary.json``.
+  metadata.yaml ``custom_data`` holds the sha256 of the input and of the settings (weights'
+  sha256 and package version included), which ``resume`` compares before trusting an
+  output (:func:`why_outdated`).
+* **Faults**: any exception while planning, processing or writing an input fails that input
+  alone, on both engines, with the reader's message for a bad bag; the others go on.
+  :class:`FleetSummary` lists every input: its state, frames, keypoints and matches p50,
+  seconds and worker (and why ``resume`` redid it), and is written to ``DIR/summary.json``.
 
 Torch CPU results can depend on the thread count (the order of float reductions): outputs of
 two runs are bit-identical when their processes ran the same number of torch threads (e.g.
@@ -50,14 +57,17 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from .. import __version__
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagio.messages import TYPES
-from ..model.weights import sha256_of
+from ..model.weights import load_manifest, sha256_of
 from ..pipeline import (
     AUTO_VARIANT,
     ExtractorSettings,
+    FeaturePipeline,
     FrameMatcher,
     Incompatible,
+    MalformedInput,
     MatchSettings,
     decode_features,
 )
@@ -69,6 +79,8 @@ from .bag_process import (
     FrameRange,
     RecordedBag,
     TopicStats,
+    declare_topics,
+    features_topic,
     matches_topic,
     output_custom_data,
 )
@@ -76,10 +88,17 @@ from .report import markdown_table
 
 BAG_FILE_SUFFIXES = (".mcap", ".db3")
 INPUT_SHA256_KEY, SETTINGS_SHA256_KEY = "clidd_input_sha256", "clidd_settings_sha256"
+WEIGHTS_SHA256_KEY, VERSION_KEY = "clidd_weights_sha256", "clidd_version"
 SUMMARY_FILE = "summary.json"
-WORKER_RESTARTS = 3  # Ray restarts a dead worker this often, and reruns its task as often
+# A task whose worker process died (killed, out of memory, or an input that crashes it) runs
+# again this often, each time on a fresh worker; then only its input fails.
+TASK_RETRIES = 1
 PROGRESS_PERIOD_S = 0.25
 WARNINGS_SHOWN = 3  # per input; the rest are counted
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip() or "no details").splitlines()[0]
 
 
 class FleetError(Exception):
@@ -127,7 +146,22 @@ def find_inputs(paths: list[str | Path], out_dir: Path) -> tuple[list[Job], list
             raise FleetError(f"{by_output[job.output].input} and {job.input} would both be "
                              f"written to {job.output}; give them separate runs or --out")
         by_output[job.output] = job
+    _refuse_outputs_over_inputs(jobs, out_dir)
     return jobs, hidden
+
+
+def _refuse_outputs_over_inputs(jobs: list[Job], out_dir: Path) -> None:
+    """FleetError where an output would replace an input or a folder holding one, or lie
+    inside an input bag (``process in --out in --overwrite``)."""
+    inputs = {job.input.resolve(): job.input for job in jobs}
+    holders = {folder: given for path, given in inputs.items() for folder in path.parents}
+    for job in jobs:
+        output = job.output.resolve()
+        hit = holders.get(output) or next(
+            (inputs[p] for p in (output, *output.parents) if p in inputs), None)
+        if hit is not None:
+            raise FleetError(f"--out {out_dir}: the output {job.output} would overwrite or "
+                             f"lie inside the input {hit}; choose an --out outside the inputs")
 
 
 def _is_bag_folder(path: Path) -> bool:
@@ -172,17 +206,28 @@ class FleetSettings:
     vo: VOSettings | None = None
     threads: int | None = None  # torch threads per process; None: torch's default
 
+    def weights_sha256(self) -> str | None:
+        """sha256 of the weights file the workers load: a path's, or for the shipped weights
+        the manifest's (which loading checks the file against); None for random weights or
+        a file that is not there (loading fails then)."""
+        weights = self.extractor.weights
+        if weights == "random":
+            return None
+        if weights:
+            return sha256_of(Path(weights)) if Path(weights).is_file() else None
+        entry = load_manifest().get("variants", {}).get(self.extractor.variant)
+        return entry["sha256"] if entry else None
+
     def digest(self) -> str:
-        """sha256 of what decides an output's content (weights by their file's hash).
+        """sha256 of what decides an output's content: the settings, the weights' sha256 and
+        the package version (the shipped weights and the code change between versions).
         Leaves out the engine, workers, chunking and threads (see the module docstring)."""
         described = {"extractor": dataclasses.asdict(self.extractor),
                      "matching": dataclasses.asdict(self.matching),
                      "descriptor_encoding": self.descriptor_encoding,
                      "topics": self.topics,
-                     "vo": None if self.vo is None else dataclasses.asdict(self.vo)}
-        weights = self.extractor.weights
-        if weights not in ("", "random") and Path(weights).is_file():
-            described["weights_sha256"] = sha256_of(Path(weights))
+                     "vo": None if self.vo is None else dataclasses.asdict(self.vo),
+                     "weights_sha256": self.weights_sha256(), "version": __version__}
         text = json.dumps(described, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()
 
@@ -199,23 +244,36 @@ def input_digest(path: Path) -> str:
 
 
 def fleet_custom_data(job: Job, settings: FleetSettings, settings_digest: str) -> dict:
+    weights = settings.weights_sha256()
     return {**output_custom_data(job.input, settings.extractor),
-            INPUT_SHA256_KEY: input_digest(job.input), SETTINGS_SHA256_KEY: settings_digest}
+            INPUT_SHA256_KEY: input_digest(job.input), SETTINGS_SHA256_KEY: settings_digest,
+            VERSION_KEY: __version__, **({WEIGHTS_SHA256_KEY: weights} if weights else {})}
 
 
-def is_up_to_date(job: Job, settings_digest: str) -> bool:
-    """The output exists (so it was complete: see the module docstring) and was made from
-    this very input with these settings."""
+def why_outdated(job: Job, settings: FleetSettings, settings_digest: str) -> str | None:
+    """None when the output exists (so it was complete: see the module docstring) and was
+    made from this very input with these settings, weights and package version; else why
+    not, for the summary."""
     metadata = job.output / "metadata.yaml"
     if not metadata.is_file():
-        return False
+        return "there is no complete output"
     try:
         info = yaml.safe_load(metadata.read_text())["rosbag2_bagfile_information"]
         custom = info.get("custom_data") or {}
     except (OSError, yaml.YAMLError, KeyError, TypeError):
-        return False  # not one of our outputs: processed again
-    return (custom.get(SETTINGS_SHA256_KEY) == settings_digest
-            and custom.get(INPUT_SHA256_KEY) == input_digest(job.input))
+        return "its metadata.yaml is not one of a processed bag"
+    if custom.get(SETTINGS_SHA256_KEY) != settings_digest:
+        made_with, weights = custom.get(WEIGHTS_SHA256_KEY), settings.weights_sha256()
+        if made_with != weights:
+            return (f"it was made with other weights (sha256 {str(made_with)[:12]}, these "
+                    f"are {str(weights)[:12]})")
+        if custom.get(VERSION_KEY) != __version__:
+            return (f"it was made by clidd_ros {custom.get(VERSION_KEY, 'unknown')}, this is "
+                    f"{__version__}")
+        return "it was made with other settings"
+    if custom.get(INPUT_SHA256_KEY) != input_digest(job.input):
+        return "its input changed"
+    return None
 
 
 def remove_stale_partials(output: Path) -> int:
@@ -250,8 +308,16 @@ class TaskResult:
     warnings: list[str] = field(default_factory=list)
     error: str | None = None
     stale_partials: int = 0
-    recorded: RecordedBag | None = None  # chunks only
-    ends: dict[str, tuple[int, int]] = field(default_factory=dict)  # chunks only
+    recorded: RecordedBag | None = None  # chunks only: the new messages
+    frames: list[tuple[str, int, int]] = field(default_factory=list)  # see RangeOutput
+
+
+def describe_error(exc: Exception) -> str:
+    """An input's failure in one line: our errors' messages name the problem; any other
+    exception is named by its type too."""
+    if isinstance(exc, (BagError, ValueError, RuntimeError)):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}"
 
 
 class ProgressBoard:
@@ -309,8 +375,10 @@ class FleetWorker:
         result = TaskResult(self.name)
         try:
             self._run(task, result, board)
-        except (BagError, ValueError, RuntimeError) as exc:
-            result.error = str(exc)
+        except Interrupted:
+            raise
+        except Exception as exc:  # e.g. OSError (disk full): this input fails, the run goes on
+            result.error = describe_error(exc)
         result.seconds = time.perf_counter() - start
         return result
 
@@ -330,16 +398,15 @@ class FleetWorker:
         with BagReader(task.job.input) as reader:
             topics = reader.select_image_topics(self.settings.topics)
             if task.chunks > 1:
-                result.recorded = RecordedBag()
-                done = processor.run(reader, result.recorded, topics, task.frames, on_frame,
-                                     self.stop, result.warnings.append)
-                result.ends = done.ends
+                done = processor.run_range(reader, topics, task.frames, on_frame, self.stop,
+                                           result.warnings.append)
+                result.recorded, result.frames = done.recorded, done.frames
             else:
                 result.stale_partials = remove_stale_partials(task.job.output)
                 custom = fleet_custom_data(task.job, self.settings, self.settings_digest)
                 with BagWriter(task.job.output, overwrite=True, custom_data=custom) as bag:
-                    done = processor.run(reader, bag, topics, task.frames, on_frame,
-                                         self.stop, result.warnings.append)
+                    done = processor.run(reader, bag, topics, on_frame, self.stop,
+                                         result.warnings.append)
                     if done.interrupted:
                         raise Interrupted  # drops the half-written bag
         if done.interrupted:
@@ -362,10 +429,14 @@ class RayFleetWorker(FleetWorker):
 
 
 class ChunkedOutput:
-    """Writes the chunks of one input, as they arrive in any order, into its output bag in
-    chunk order. Each chunk matched its frames among themselves; the first features message
-    of a topic in a chunk is matched here against that topic's last one before the chunk,
-    and the matches message goes right after it, where the unchunked loop writes it."""
+    """Writes the output of one chunked input from its chunks' results, as they arrive in any
+    order, in chunk order. This process copies the input itself, reading it once from start
+    to end, and writes after each image the messages its chunk made for it: a chunk's part
+    of the output is its frames and every other message logged before the next chunk's first
+    frame (the first chunk's also what comes before frame 0). Each chunk matched its frames
+    among themselves; the first features message of a topic in a chunk is matched here
+    against that topic's last one before the chunk, and the matches message goes right after
+    it, where the unchunked loop writes it."""
 
     def __init__(self, task: Task, settings: FleetSettings, settings_digest: str):
         self.job, self.chunks = task.job, task.chunks
@@ -376,10 +447,15 @@ class ChunkedOutput:
         self.stale_partials = 0
         self._waiting: dict[int, TaskResult] = {}
         self._next = 0
+        self._reader: BagReader | None = None
+        self._input: Iterator | None = None  # the input's messages, copied up to here
+        self._held = None  # the message read last: the first frame of the next chunk
         self._bag: BagWriter | None = None
-        self._connections: list = []
+        self._image_topics: set[str] = set()  # those processed
+        self._copies: dict = {}  # input connection id -> its copy
+        self._connections: dict[str, object] = {}  # features / matches topic -> connection
         self._matcher = FrameMatcher(settings.matching, matches_cls=TYPES[POINTCLOUD2])
-        self._last_features: dict = {}  # topic -> FeaturesMessage before the next chunk
+        self._last_features: dict[str, bytes] = {}  # topic -> its last features message
 
     def add(self, chunk: int, result: TaskResult) -> bool:
         """Take one chunk's result; True once the output is complete and in place."""
@@ -392,42 +468,76 @@ class ChunkedOutput:
         if self._next < self.chunks:
             return False
         self._bag.commit()
+        self._reader.close()
         return True
 
     def abort(self) -> None:
         if self._bag is not None:
             self._bag.abort()
+        if self._reader is not None:
+            self._reader.close()
+
+    def _open(self) -> None:
+        self.stale_partials = remove_stale_partials(self.job.output)
+        self._reader = BagReader(self.job.input)
+        topics = self._reader.select_image_topics(self.settings.topics)
+        self._bag = BagWriter(self.job.output, overwrite=True, custom_data=fleet_custom_data(
+            self.job, self.settings, self.settings_digest))
+        self._image_topics = set(topics)
+        self._copies, outputs = declare_topics(self._reader, self._bag, topics)
+        for topic, (features, matches) in outputs.items():
+            self._connections[features_topic(topic)] = features
+            self._connections[matches_topic(topic)] = matches
+        self._input = self._reader.messages()
 
     def _write(self, result: TaskResult) -> None:
-        recorded = result.recorded
+        """Copy the input up to the next chunk's first frame, with this chunk's messages."""
         if self._bag is None:
-            self.stale_partials = remove_stale_partials(self.job.output)
-            self._bag = BagWriter(self.job.output, overwrite=True, custom_data=fleet_custom_data(
-                self.job, self.settings, self.settings_digest))
-            self._connections = recorded.declare_into(self._bag)
-        first_frames = {first: topic for topic, (first, _) in result.ends.items()}
-        for position, (index, timestamp, data) in enumerate(recorded.messages):
-            self._bag.write(self._connections[index], timestamp, data)
-            if position in first_frames:
-                self._match_across(first_frames[position], data, timestamp, recorded, result)
-        for topic, (_, last) in result.ends.items():
-            self._last_features[topic] = self._decode(recorded.messages[last][2])
+            self._open()
+        last_chunk = self._next == self.chunks - 1
+        frames, new = result.frames, result.recorded.messages
+        ends = [position for _, _, position in frames[1:]] + [len(new)]
+        matched_across: set[str] = set()
+        done = 0  # frames of this chunk copied
+        while (item := self._held or next(self._input, None)) is not None:
+            self._held = None
+            conn, timestamp, raw = item
+            if conn.topic in self._image_topics and done == len(frames) and not last_chunk:
+                self._held = item
+                break
+            self._bag.write(self._copies[conn.id], timestamp, raw)
+            if conn.topic not in self._image_topics:
+                continue
+            if done == len(frames) or frames[done][:2] != (conn.topic, timestamp):
+                raise BagError(f"{self.job.input}: chunk {self._next} processed other frames "
+                               "than this process reads there; process it without "
+                               "--chunk-frames")
+            for topic, stamp, data in new[frames[done][2]:ends[done]]:
+                self._bag.write(self._connections[topic], stamp, data)
+                if topic == features_topic(conn.topic):
+                    if conn.topic not in matched_across:
+                        matched_across.add(conn.topic)
+                        self._match_across(conn.topic, data, stamp, result)
+                    self._last_features[conn.topic] = data
+            done += 1
+        if done != len(frames):
+            raise BagError(f"{self.job.input}: chunk {self._next} processed {len(frames)} "
+                           f"frames, this process read {done} there")
         for topic, stats in result.topics.items():
             self.topics.setdefault(topic, TopicStats()).add(stats)
 
-    def _match_across(self, topic, data, timestamp, recorded, result) -> None:
-        first = self._decode(data)
+    def _match_across(self, topic: str, data: bytes, timestamp: int,
+                      result: TaskResult) -> None:
         previous = self._last_features.get(topic)
         if previous is None:
             return
-        matched = self._matcher.match(previous, first)
+        matched = self._matcher.match(self._decode(previous), self._decode(data))
         if isinstance(matched, Incompatible):
             if matched.warn:
                 result.warnings.append(f"warning: {topic}: {matched.reason}")
             return
-        index = next(i for i, (name, _, _) in enumerate(recorded.declarations)
-                     if name == matches_topic(topic))
-        self._bag.write_message(self._connections[index], timestamp, matched.message)
+        self._bag.write_message(self._connections[matches_topic(topic)], timestamp,
+                                matched.message)
         result.topics[topic].match_counts.append(len(matched.idx0))
 
     def _decode(self, data: bytes):
@@ -479,20 +589,33 @@ class RayEngine:
     process is connected to Ray already (tests), a local instance is started sized to the
     machine and shut down by :meth:`close`. ``workers`` defaults to the cluster's GPUs on
     CUDA, else to its CPUs divided by ``settings.threads`` (default 1 thread each, or the
-    CPUs divided by ``workers`` when that is given).
+    CPUs divided by ``workers`` when that is given); on CUDA each worker takes a whole GPU,
+    so more workers than GPUs are refused.
+
+    A worker whose process dies is replaced by a fresh one in its slot, and the task it ran
+    goes back to the front of the queue, up to ``task_retries`` times per task; after that
+    the task's input fails alone. Ray itself restarts nothing (``max_restarts=0``): its
+    restart budget counts over an actor's life, so one input that kills its worker would
+    use it up and fail every task after it. ``worker_class`` is the actor's class (tests
+    pass one that crashes on purpose).
     """
 
     name = "ray"
 
     def __init__(self, settings: FleetSettings, workers: int | None, address: str | None,
-                 on_progress: Callable[[int], None], stop: Callable[[], bool]):
+                 on_progress: Callable[[int], None], stop: Callable[[], bool],
+                 task_retries: int = TASK_RETRIES, worker_class: type | None = None):
         self.settings, self.requested_workers, self.address = settings, workers, address
         self.on_progress, self.stop = on_progress, stop
+        self.task_retries = task_retries
+        self.worker_class = worker_class or RayFleetWorker
         self.actors: list = []
         self.board = None
         self.pids: list[int] = []  # of the workers as first started (tests kill one)
-        self.names: list[str] = []
+        self.names: list[str] = []  # per slot, of its latest worker
         self._started_ray = False
+        self._new_actor: Callable[[str], object] | None = None
+        self._replacements = 0
 
     def start(self) -> None:
         if not ray_available():
@@ -519,6 +642,11 @@ class RayEngine:
         if on_gpu and not gpus:
             raise FleetError(f"device {device!r}: the Ray cluster has no GPU")
         threads, workers = self.settings.threads, self.requested_workers
+        if on_gpu and workers is not None and workers > gpus:
+            # each GPU worker asks Ray for a whole GPU: the others would wait forever
+            raise FleetError(f"--workers {workers} on CUDA: the Ray cluster has {gpus} GPU"
+                             f"{'s' if gpus > 1 else ''} and each worker takes one; pass "
+                             f"--workers {gpus} or fewer")
         if workers is None:
             threads = threads or 1
             workers = gpus if on_gpu else max(1, int(cpus // threads))
@@ -531,13 +659,14 @@ class RayEngine:
         board = ray.remote(num_cpus=0)(ProgressBoard).remote()
         actor_class = ray.remote(
             num_cpus=min(threads, cpus / workers), num_gpus=1 if on_gpu else 0,
-            max_restarts=WORKER_RESTARTS, max_task_retries=WORKER_RESTARTS,
+            max_restarts=0, max_task_retries=0,  # run() replaces dead workers itself
             runtime_env={"env_vars": {"OMP_NUM_THREADS": str(threads),
                                       "GOMP_SPINCOUNT": os.environ.get("GOMP_SPINCOUNT",
                                                                        SPIN_COUNT)}},
-        )(RayFleetWorker)
+        )(self.worker_class)
         self.board = board
-        self.actors = [actor_class.remote(settings, f"w{i}") for i in range(workers)]
+        self._new_actor = lambda name: actor_class.remote(settings, name)
+        self.actors = [self._new_actor(f"w{i}") for i in range(workers)]
         loaded = ray.get([actor.load.remote() for actor in self.actors])
         errors = [error for error, _, _ in loaded if error]
         if errors:
@@ -549,6 +678,7 @@ class RayEngine:
         import ray
 
         pending, idle, in_flight = deque(tasks), list(range(len(self.actors))), {}
+        deaths: dict[str, int] = {}  # task key -> workers that died running it
         while pending or in_flight:
             while idle and pending:
                 worker, task = idle.pop(), pending.popleft()
@@ -562,13 +692,34 @@ class RayEngine:
                 idle.append(worker)
                 try:
                     result = ray.get(ref)
-                except ray.exceptions.RayError as exc:  # an unexpected error in the task,
-                    # or the worker died more often than it may be restarted
+                except ray.exceptions.RayActorError as exc:  # the worker process died
+                    dead = self.names[worker]
+                    self._replace(worker)
+                    deaths[task.key] = deaths.get(task.key, 0) + 1
+                    if deaths[task.key] <= self.task_retries:
+                        pending.appendleft(task)
+                        continue
+                    result = TaskResult(dead, error=(
+                        f"its worker process died {deaths[task.key]} times while processing "
+                        f"it, each time a fresh one (last {dead}: {_first_line(exc)})"))
+                except ray.exceptions.RayError as exc:  # an error outside the task's own
                     cause = getattr(exc, "cause", None) or exc
-                    text = (str(cause).strip() or "no details").splitlines()[0]
                     result = TaskResult(self.names[worker], error=(
-                        f"worker {self.names[worker]} failed: {type(cause).__name__}: {text}"))
+                        f"worker {self.names[worker]} failed: {type(cause).__name__}: "
+                        f"{_first_line(cause)}"))
+                else:
+                    self.names[worker] = result.worker
                 yield task, result
+
+    def _replace(self, slot: int) -> None:
+        """A fresh worker in ``slot``, whose worker died; it loads the model on its first
+        task."""
+        import ray
+
+        ray.kill(self.actors[slot], no_restart=True)
+        self._replacements += 1
+        self.names[slot] = f"w{slot}.{self._replacements}"
+        self.actors[slot] = self._new_actor(self.names[slot])
 
     def close(self) -> None:
         if self.board is None and not self._started_ray:
@@ -600,6 +751,7 @@ class InputRow:
     seconds: float = 0.0
     worker: str = ""
     error: str | None = None
+    redone: str | None = None  # --resume: why the output that was there is made again
     stale_partials_removed: int = 0
     topics: dict[str, dict] = field(default_factory=dict)
 
@@ -633,7 +785,8 @@ class FleetSummary:
     rows: list[InputRow]
     seconds: float = 0.0
     interrupted: bool = False
-    startup_seconds: float = 0.0  # engine start: Ray and every worker's model load
+    startup_seconds: float = 0.0  # the variant choice, Ray and every worker's model load
+    variant_choice: str | None = None  # variant auto: what was chosen for the run, and why
 
     @property
     def problems(self) -> list[InputRow]:
@@ -657,6 +810,11 @@ class FleetSummary:
                  f"({rate:.1f} frames/s; engine {self.engine}, workers {self.workers} x "
                  f"torch threads {threads}, start-up {self.startup_seconds:.1f} s); "
                  f"summary in {self.out_dir / SUMMARY_FILE}"]
+        if self.variant_choice:
+            lines.append(f"variant {AUTO_VARIANT}: {self.variant_choice}")
+        for row in self.rows:
+            if row.redone:
+                lines.append(f"redone: {row.input}: {row.redone}")
         for row in self.problems:
             reason = row.error or f"{row.skipped_frames} frames skipped (warnings above)"
             lines.append(f"{row.state}: {row.input}: {reason}")
@@ -669,6 +827,7 @@ class FleetSummary:
             "engine": self.engine, "workers": self.workers, "threads": self.threads,
             "seconds": self.seconds, "startup_seconds": self.startup_seconds,
             "frames": self.frames, "interrupted": self.interrupted,
+            "variant_choice": self.variant_choice,
             "failed": [r.input for r in self.rows if r.state == "failed"],
             "frames_skipped": [r.input for r in self.rows if r.state == "frames skipped"],
             "inputs": [dataclasses.asdict(r) for r in self.rows]}, indent=2) + "\n")
@@ -681,12 +840,56 @@ def plan_tasks(job: Job, settings: FleetSettings,
     with BagReader(job.input) as reader:
         topics = reader.select_image_topics(settings.topics)
         frames = sum(reader.topics()[t].count for t in topics)
-    if not chunk_frames or frames <= chunk_frames:
-        return [Task(job)], frames
-    count = -(-frames // chunk_frames)
+        if not chunk_frames or frames <= chunk_frames:
+            return [Task(job)], frames
+        starts = []  # (log time, frames before it at that time) of each chunk's first frame
+        previous, same_time = None, 0
+        for index, (_, timestamp, _) in enumerate(reader.messages(
+                reader.connections_for(topics))):
+            same_time = same_time + 1 if timestamp == previous else 0
+            previous = timestamp
+            if index % chunk_frames == 0:
+                starts.append((timestamp, same_time))
+    count = len(starts)
     return [Task(job, FrameRange(k * chunk_frames, None if k == count - 1
-                                 else (k + 1) * chunk_frames), k, count)
+                                 else (k + 1) * chunk_frames, *starts[k]), k, count)
             for k in range(count)], frames
+
+
+def choose_variant(jobs: list[Job], settings: FleetSettings) -> tuple[FleetSettings, str | None]:
+    """``variant: auto`` decided once for the whole run, here (with ``threads`` torch threads
+    when set), at the size of the first image of the first input that has a usable one: the
+    settings with the chosen variant, which every worker then loads, and the choice in
+    words. Other settings come back as they are, with None."""
+    if settings.extractor.variant != AUTO_VARIANT:
+        return settings, None
+    if settings.threads:
+        import torch
+
+        torch.set_num_threads(settings.threads)
+    pipeline = FeaturePipeline(settings.extractor, features_cls=TYPES[POINTCLOUD2])
+    for job in jobs:
+        try:
+            with BagReader(job.input) as reader:
+                images = reader.messages(reader.connections_for(
+                    reader.select_image_topics(settings.topics)))
+                conn, _, raw = next(images)
+                frame = pipeline.process(reader.deserialize(raw, conn.msgtype))
+        except (BagError, MalformedInput, StopIteration):
+            continue  # that input fails on its own later, or has no image to time with
+        extractor = dataclasses.replace(settings.extractor, variant=frame.variant)
+        height, width = frame.image.shape[:2]
+        return (dataclasses.replace(settings, extractor=extractor),
+                f"{frame.variant}, chosen at {width}x{height} ({frame.decision.reason})")
+    return settings, None
+
+
+def order_tasks(tasks: list[Task], job_frames: dict[Job, int]) -> list[Task]:
+    """Longest inputs first (they decide when the last worker finishes), equal ones in their
+    given order, and the chunks of an input together and in order: each output is complete
+    as early as it can be, so an interruption loses as little as it can."""
+    rank = {job: k for k, job in enumerate(sorted(job_frames, key=lambda j: -job_frames[j]))}
+    return sorted(tasks, key=lambda t: (rank[t.job], t.chunk))
 
 
 def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings | None,
@@ -700,9 +903,10 @@ def check_options(jobs: list[Job], extractor: ExtractorSettings, vo: VOSettings 
     if chunk_frames and vo is not None:
         raise FleetError("--vo cannot be chunked: each pose chains every frame before it; "
                          "drop --chunk-frames")
-    if chunk_frames and extractor.variant == AUTO_VARIANT:
-        raise FleetError(f"--variant {AUTO_VARIANT} times the variants in each process, so "
-                         "chunks could get different ones; choose a variant for --chunk-frames")
+    if resume and extractor.weights == "random":
+        raise FleetError("--resume cannot trust outputs of --weights random (every run draws "
+                         "new weights); save one draw (torch.save of a state dict) and pass "
+                         "its path")
     existing = [job.output for job in jobs if job.output.exists()]
     if existing and not (overwrite or resume):
         shown = ", ".join(map(str, existing[:3])) + (" ..." if len(existing) > 3 else "")
@@ -714,30 +918,38 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
               workers: int | None = None, ray_address: str | None = None,
               chunk_frames: int | None = None, resume: bool = False, progress: bool = True,
               stop: Callable[[], bool] = lambda: False,
-              engine_ready: Callable[[object], None] = lambda engine: None) -> FleetSummary:
+              engine_ready: Callable[[object], None] = lambda engine: None,
+              ray_worker_class: type | None = None) -> FleetSummary:
     """Process ``jobs`` (see the module docstring; :func:`check_options` first), replacing
     outputs that exist unless ``resume`` finds them up to date. FleetError for bad settings,
-    before any output is written. ``engine_ready(engine)`` is called once the workers are up."""
+    before any output is written. ``engine_ready(engine)`` is called once the workers are up;
+    ``ray_worker_class``: see :class:`RayEngine`."""
     start = time.perf_counter()
+    settings, variant_choice = choose_variant(jobs, settings)
     settings_digest = settings.digest()
     rows = {job: InputRow(job.name, str(job.input), str(job.output)) for job in jobs}
     tasks, job_frames = [], {}
     for job in jobs:
-        if resume and is_up_to_date(job, settings_digest):
-            rows[job].state = "up to date"
-            continue
         try:
+            if resume:
+                outdated = why_outdated(job, settings, settings_digest)
+                if outdated is None:
+                    rows[job].state = "up to date"
+                    continue
+                if job.output.exists():
+                    rows[job].redone = outdated
             planned, job_frames[job] = plan_tasks(job, settings, chunk_frames)
-        except BagError as exc:  # fails this input only
-            rows[job].fail(str(exc))
+        except Exception as exc:  # fails this input only, as on the workers
+            rows[job].fail(describe_error(exc))
             continue
         tasks += planned
-    # longest inputs first: they decide when the last worker finishes
-    tasks.sort(key=lambda t: (-job_frames[t.job], t.chunk))
+    tasks = order_tasks(tasks, job_frames)
     show = _ProgressBar(sum(job_frames.values()), progress)
-    runner = (RayEngine(settings, workers, ray_address, show, stop) if engine == "ray"
+    runner = (RayEngine(settings, workers, ray_address, show, stop,
+                        worker_class=ray_worker_class) if engine == "ray"
               else LocalEngine(settings, show, stop))
-    summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()))
+    summary = FleetSummary(Path(out_dir), engine, 1, settings.threads, list(rows.values()),
+                           variant_choice=variant_choice)
     chunked: dict[Job, ChunkedOutput] = {}
     try:
         runner.start()
@@ -750,7 +962,11 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
             torch.set_num_threads(runner.threads)
         engine_ready(runner)
         for task, result in runner.run(tasks):
-            _take(task, result, rows[task.job], chunked, settings, settings_digest, show.bar)
+            try:
+                _take(task, result, rows[task.job], chunked, settings, settings_digest,
+                      show.bar)
+            except Exception as exc:  # writing a chunked output here (OSError, BagError)
+                _fail(task.job, rows[task.job], chunked, describe_error(exc), result.worker)
     except Interrupted:
         summary.interrupted = True
         for row in rows.values():
@@ -790,10 +1006,7 @@ def _take(task: Task, result: TaskResult, row: InputRow, chunked: dict[Job, Chun
     if row.state == "failed":
         return  # an earlier chunk failed: its output is gone already
     if result.error is not None:
-        row.fail(result.error, result.worker)
-        output = chunked.pop(task.job, None)
-        if output is not None:
-            output.abort()
+        _fail(task.job, row, chunked, result.error, result.worker)
         return
     if task.chunks == 1:
         row.finish(result.topics, result.seconds, [result.worker], result.stale_partials)
@@ -802,3 +1015,11 @@ def _take(task: Task, result: TaskResult, row: InputRow, chunked: dict[Job, Chun
     if output.add(task.chunk, result):
         chunked.pop(task.job)
         row.finish(output.topics, output.seconds, output.workers, output.stale_partials)
+
+
+def _fail(job: Job, row: InputRow, chunked: dict[Job, ChunkedOutput], error: str,
+          worker: str) -> None:
+    row.fail(error, worker)
+    output = chunked.pop(job, None)
+    if output is not None:
+        output.abort()  # the chunks written so far
