@@ -10,8 +10,11 @@ first, only so that the time limit cuts the slow ones), and the choice is made f
 speed/accuracy Pareto front of what was timed. Timing a variant stops as soon as
 ``MISSES_TO_STOP`` of its calls exceeded the budget: its p90 over at most
 ``RUNS_PER_VARIANT`` calls can then no longer meet it, so a slow variant costs a warm-up and
-two calls. A variant is not started when its warm-up and one call (extrapolated from the
-previous variant by the paper's GFLOPs ratio) would end past the time limit.
+two calls. A variant is not started when its set-up (building it and the untimed warm-up
+call) and two calls, extrapolated from the previous variant's by the paper's GFLOPs ratio,
+would end past the time limit. ``progress`` gets a line when the timing starts and one per
+variant; ``interrupted`` is asked between calls, and True ends the timing with
+:class:`TimingInterrupted` (a node shutting down).
 
 The choice: the most accurate timed variant whose p90 meets the budget; when none does, the
 fastest timed one, with ``met=False`` and a reason saying so.
@@ -53,6 +56,10 @@ MISSES_TO_STOP = 2  # of <= 11 calls: p90 then lies between two calls over the b
 CACHE_VERSION = 1
 
 Runner = Callable[[], object]  # one extraction of the timing image
+
+
+class TimingInterrupted(RuntimeError):
+    """``select_variant`` was asked to stop (its ``interrupted`` said so) before it chose."""
 
 
 @dataclass
@@ -182,11 +189,13 @@ def _entries(cache: dict, key: str) -> dict[str, dict]:
             and all(isinstance(e.get(f), (int, float)) for f in fields)}
 
 
-def _call_estimate_s(previous: VariantTiming, variant: str) -> float:
-    """One call of ``variant``, extrapolated from the previous row by the paper's GFLOPs ratio
-    (an over-estimate: fixed per-call costs do not grow with the network)."""
+def _start_estimate_s(previous: VariantTiming, setup_s: float, variant: str) -> float:
+    """What starting ``variant`` costs before its timing can stop: its set-up (build and
+    warm-up call, ``setup_s`` for the previous variant) and two calls, extrapolated from the
+    previous row by the paper's GFLOPs ratio (an over-estimate: fixed costs do not grow with
+    the network)."""
     growth = max(1.0, PAPER_GFLOPS[variant] / PAPER_GFLOPS[previous.variant])
-    return previous.p90_ms / 1e3 * growth
+    return (setup_s + 2 * previous.p90_ms / 1e3) * growth
 
 
 def cache_key(device: str, backend: str, net_size: tuple[int, int], max_keypoints: int,
@@ -247,6 +256,8 @@ def select_variant(
     make_runner: Callable[[str], Runner] | None = None,
     clock: Clock = time.monotonic,
     key: str | None = None,
+    progress: Callable[[str], None] | None = None,
+    interrupted: Callable[[], bool] | None = None,
 ) -> Decision:
     """Time the candidates (or read their cached timings) and choose; see the module doc.
 
@@ -254,7 +265,8 @@ def select_variant(
     ``max_image_size`` its cap (the cache key holds the network size). ``make_runner`` and
     ``clock`` are injectable (tests); by default real extractors are timed. ``key``
     overrides the cache key (tests); by default it names host, CPU/GPU, device, backend,
-    size, keypoints, NMS radius and torch version.
+    size, keypoints, NMS radius and torch version. ``progress`` and ``interrupted``: see the
+    module docstring (TimingInterrupted keeps what was timed in the cache).
     """
     started = clock()
     budget = budget_ms(target_fps, latency_budget_ms)
@@ -285,27 +297,43 @@ def select_variant(
     table: list[VariantTiming] = []
     untimed: list[str] = []
     measured_any = False
-    for variant in sorted(order, key=lambda v: (PAPER_GFLOPS[v], PAPER_ORDER.index(v))):
+    setup_s = 0.0  # the last timed variant's build and warm-up call
+    stopped = interrupted or (lambda: False)
+    misses = _misses_budget(budget)
+    report = progress or (lambda line: None)
+    report(f"variant auto: timing {len(order)} variants at {image_size[1]}x{image_size[0]} "
+           f"for p90 <= {budget:.1f} ms (at most {time_limit_s:g} s; cached for the next start)")
+    for number, variant in enumerate(
+            sorted(order, key=lambda v: (PAPER_GFLOPS[v], PAPER_ORDER.index(v))), 1):
+        if stopped():
+            break
         if _usable(cached.get(variant), budget):
             row = VariantTiming(variant, **cached[variant], cached=True)
-        elif table and clock() + 2 * _call_estimate_s(table[-1], variant) > deadline:
+        elif table and clock() + _start_estimate_s(table[-1], setup_s, variant) > deadline:
             untimed.append(f"{variant}: not timed (time limit {time_limit_s:g} s)")
             continue
         else:
+            begun = clock()
             latencies = time_calls(make_runner(variant), RUNS_PER_VARIANT, deadline=deadline,
-                                   clock=clock, stop=_misses_budget(budget))
+                                   clock=clock, stop=lambda lat: misses(lat) or stopped())
+            setup_s = max(0.0, clock() - begun - sum(latencies) / 1e3)
             row = VariantTiming(variant, percentile(latencies, 50), percentile(latencies, 90),
                                 len(latencies))
             cached[variant] = {"p50_ms": row.p50_ms, "p90_ms": row.p90_ms, "runs": row.runs}
             measured_any = True
         table.append(row)
-    variant, met, reason = choose(table, order, budget)
+        report(f"variant auto: {variant} p90 {row.p90_ms:.1f} ms "
+               f"({'cache' if row.cached else 'timed'}; {number} of {len(order)})")
     if use_cache and measured_any:
         cache = {"version": CACHE_VERSION, "entries": {**cache.get("entries", {}), key: cached}}
         write_json_cache(path, cache)
+    if stopped():
+        raise TimingInterrupted(f"variant auto: timing interrupted after {len(table)} of "
+                                f"{len(order)} variants")
+    variant, met, reason = choose(table, order, budget)
     return Decision(variant, budget, met, reason, table, order, order_source, key,
                     clock() - started, untimed)
 
 
-__all__ = ["Decision", "VariantTiming", "PAPER_ORDER", "accuracy_order", "budget_ms",
-           "cache_file", "choose", "default_candidates", "select_variant"]
+__all__ = ["Decision", "TimingInterrupted", "VariantTiming", "PAPER_ORDER", "accuracy_order",
+           "budget_ms", "cache_file", "choose", "default_candidates", "select_variant"]

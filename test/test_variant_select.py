@@ -252,3 +252,62 @@ def test_presets_are_extractor_params_files(name):
     if params["variant"] == "auto":
         assert budget_ms(params.get("target_fps"), params.get("latency_budget_ms")) > 0
     assert math.isinf(params["score_threshold"])
+
+
+class SlowStartMachine(FakeMachine):
+    """A FakeMachine whose variants also cost ``build_s`` to build and a first (warm-up) call
+    ``first_factor`` times a call: the lazy set-up a real new extractor pays."""
+
+    def __init__(self, seconds, build_s: float, first_factor: float):
+        super().__init__(seconds)
+        self.build_s, self.first_factor = build_s, first_factor
+
+    def make_runner(self, variant: str):
+        self.now += self.build_s
+        run = super().make_runner(variant)
+        first = [True]
+
+        def call():
+            if first[0]:
+                first[0] = False
+                self.now += self.seconds[variant] * (self.first_factor - 1)
+            run()
+        return call
+
+
+@pytest.mark.parametrize("gflops_per_s,build_s,first_factor", [(2, 0.3, 5.0), (4, 1.5, 3.0)])
+def test_time_limit_holds_with_set_up_costs(tmp_path, gflops_per_s, build_s, first_factor):
+    """Building a variant and its warm-up call count too: the rule that extrapolated two calls
+    alone ended these at 11.4 s and 11.6 s."""
+    machine = SlowStartMachine({v: PAPER_GFLOPS[v] / gflops_per_s for v in PAPER_ORDER},
+                               build_s=build_s, first_factor=first_factor)
+    decision = select(machine, tmp_path, latency_budget_ms=1e9, time_limit_s=10.0)
+    assert machine.now <= 10.0, [(row.variant, row.runs) for row in decision.table]
+    assert decision.elapsed_s <= 10.0
+    assert any("time limit" in note for note in decision.untimed)
+
+
+def test_progress_lines_say_when_timing_starts_and_each_variant(tmp_path):
+    machine = FakeMachine(linear_latencies())
+    lines: list[str] = []
+    decision = select(machine, tmp_path, latency_budget_ms=35.0, image_size=(240, 320),
+                      progress=lines.append)
+    assert lines[0].startswith("variant auto: timing 9 variants at 320x240")
+    assert "at most 10 s" in lines[0]
+    assert [line.split()[2] for line in lines[1:]] == [row.variant for row in decision.table]
+    assert lines[-1].endswith("(timed; 9 of 9)")
+    lines.clear()
+    select(machine, tmp_path, latency_budget_ms=35.0, image_size=(240, 320),
+           progress=lines.append)  # the second start reads the cache
+    assert all("(cache;" in line for line in lines[1:]), lines
+
+
+def test_interrupted_timing_stops_between_calls_and_keeps_what_was_timed(tmp_path):
+    machine = FakeMachine(linear_latencies())
+    # Interrupted during N64's timing (after 12 of A48's 11 calls and 2 of N64's).
+    with pytest.raises(variant_select.TimingInterrupted, match="after 2 of 9 variants"):
+        select(machine, tmp_path, latency_budget_ms=1e9,
+               interrupted=lambda: machine.calls.get("N64", 0) >= 3)
+    assert machine.calls == {"A48": 1 + variant_select.RUNS_PER_VARIANT, "N64": 3}
+    cache = json.loads((tmp_path / "timings.json").read_text())
+    assert set(cache["entries"][KEY]) == {"A48", "N64"}
