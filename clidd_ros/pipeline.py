@@ -44,7 +44,7 @@ from .kernels import BACKENDS
 from .matching import METHODS, match
 from .model.config import VARIANTS
 from .rig import BatchInput, batch_input, extract_batch
-from .variant_select import PAPER_ORDER, Decision, select_variant
+from .variant_select import PAPER_ORDER, Decision, select_variant, timing_image
 
 AUTO_VARIANT = "auto"  # the variant chosen by clidd_ros.variant_select on the first image
 DEVICES = ("auto", "cpu", "cuda")
@@ -161,12 +161,18 @@ class FeaturePipeline:
     variant in and returns the decision with that frame; ``decision`` keeps it until the next
     ``swap``.
 
+    ``warm_up`` makes those choices and the first extraction at a given size before any
+    image comes (a node about to subscribe). ``progress`` gets the selection's progress
+    lines; ``interrupted`` (e.g. a node's context shut down) ends a selection in progress
+    with :class:`~clidd_ros.variant_select.TimingInterrupted`.
+
     ``serialized=True`` returns each features message as its CDR bytes (what a publisher
     sends as is), ``features_cls`` (rosbags classes for bags) the message of that class.
     """
 
     def __init__(self, settings: ExtractorSettings, descriptor_encoding: str = "float32",
-                 features_cls=None, select=None, serialized: bool = False):
+                 features_cls=None, select=None, serialized: bool = False,
+                 progress=None, interrupted=None):
         if descriptor_encoding not in DESCRIPTOR_ENCODINGS:
             raise ValueError(f"descriptor_encoding must be one of {DESCRIPTOR_ENCODINGS}, "
                              f"got {descriptor_encoding!r}")
@@ -174,6 +180,8 @@ class FeaturePipeline:
         self._features_cls = features_cls
         self._serialized = serialized
         self._select = select or select_variant
+        self._progress = progress
+        self._interrupted = interrupted
         self._lock = threading.Lock()
         self._state: tuple[ExtractorSettings, Extractor, Decision | None] = (
             settings, self._load(settings), None)
@@ -222,7 +230,8 @@ class FeaturePipeline:
             max_image_size=settings.max_image_size, max_keypoints=settings.max_keypoints,
             nms_radius=settings.nms_radius,
             # random weights load for every variant; shipped ones only where shipped
-            candidates=list(VARIANTS) if settings.weights == "random" else None)
+            candidates=list(VARIANTS) if settings.weights == "random" else None,
+            progress=self._progress, interrupted=self._interrupted)
         if decision.variant != extractor.variant:
             extractor = self._load(settings, decision.variant)
         with self._lock:
@@ -230,6 +239,29 @@ class FeaturePipeline:
                 return self._state[1], None
             self._state = (settings, extractor, decision)
         return extractor, decision
+
+    def warm_up(self, image_size: tuple[int, int], images: int = 1) -> WarmUp:
+        """Get ready for images of ``image_size`` (height, width) before they come: the
+        variant auto choice (when pending), backend auto's choice, and one extraction each of
+        a textured gray and RGB image, ``images`` of each in one batch (a camera rig), so the
+        first frames of that size cost what every frame costs. ValueError for a size the
+        network cannot take."""
+        started = time.perf_counter()
+        state = self._state
+        settings, extractor, decision = state
+        network_size(*image_size, settings.max_image_size or None)
+        made = None
+        if settings.variant == AUTO_VARIANT and decision is None:
+            extractor, made = self._resolve_auto(state, image_size)
+        decided = len(extractor.backend_decisions)
+        rgb = timing_image(image_size)
+        for image in (cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), rgb):
+            if images == 1:
+                extractor(image)
+            else:
+                extract_batch(extractor, [batch_input(extractor, image)] * images)
+        return WarmUp(made, list(extractor.backend_decisions.values())[decided:],
+                      time.perf_counter() - started)
 
     def set_descriptor_encoding(self, encoding: str) -> None:
         if encoding not in DESCRIPTOR_ENCODINGS:
@@ -323,6 +355,15 @@ def _new_decision(extractor: Extractor, decided: int) -> BackendDecision | None:
     if len(extractor.backend_decisions) > decided:
         return list(extractor.backend_decisions.values())[-1]
     return None
+
+
+@dataclass
+class WarmUp:
+    """What FeaturePipeline.warm_up decided, and how long it took."""
+
+    decision: Decision | None  # variant auto's choice, when it was pending
+    backend_decisions: list[BackendDecision]  # backend auto's new choices
+    seconds: float
 
 
 @dataclass

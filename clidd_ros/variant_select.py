@@ -321,6 +321,8 @@ def select_variant(
                                 len(latencies))
             cached[variant] = {"p50_ms": row.p50_ms, "p90_ms": row.p90_ms, "runs": row.runs}
             measured_any = True
+            if stopped():  # cut short: cached (timed again unless it already misses), no row
+                break
         table.append(row)
         report(f"variant auto: {variant} p90 {row.p90_ms:.1f} ms "
                f"({'cache' if row.cached else 'timed'}; {number} of {len(order)})")

@@ -55,6 +55,12 @@
     # (its frames counted as unsynced). Read-only: set it at start-up (--ros-args -p /
     # --params-file).
     sync_timeout: 0.05
+    # [width, height] of the camera's images: at start-up the node makes variant auto's and
+    # backend auto's choices and a first extraction at this size, and subscribes only then
+    # (logged: ready), so no frame of a replay or camera is lost to them. [0, 0] = on the first
+    # image: subscribed at once, but that image takes seconds on a new machine and frames
+    # meanwhile are dropped. Read-only: set it at start-up (--ros-args -p / --params-file).
+    warmup_size: [0, 0]
     # Subscription history depth (keep last N). The default 1 with best_effort is ROS's
     # sensor-data QoS. Read-only: set it at start-up (--ros-args -p / --params-file).
     qos_depth: 1

@@ -74,9 +74,9 @@ def wait_for_text(path, text, proc, timeout):
     pytest.fail(f"{path.name}: no '{text}' within {timeout} s:\n{path.read_text()[-2000:]}")
 
 
-def warm_throughput(weights) -> float:
-    """Frames per second of the extractor with the live settings, after warm-up."""
-    extractor = ExtractorSettings(weights=str(weights), **EXTRACTOR).build()
+def warm_throughput(settings: ExtractorSettings) -> float:
+    """Frames per second of an extractor with ``settings`` on the bag's images, after warm-up."""
+    extractor = settings.build()
     images = [image_to_numpy(m).copy() for _, m in read_topic(BAGS / "planar_flight",
                                                               fixtures.MONO_TOPIC)]
     for image in images[:2]:
@@ -100,7 +100,7 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
     weights = tmp_path / "A48_test.pt"  # random weights, but the same in every process
     torch.manual_seed(0)
     torch.save(build_model(get_config("A48")).state_dict(), weights)
-    offline_fps = warm_throughput(weights)
+    offline_fps = warm_throughput(ExtractorSettings(weights=str(weights), **EXTRACTOR))
     rate = replay_rate(offline_fps)
     period_s = 1.0 / (RATE_HZ * rate)
     idle_s = max(5.0, 3 * period_s)  # the recorder stops this long after the last message
@@ -209,3 +209,47 @@ def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain
     images = [m for _, m in read_topic(out, fixtures.MONO_TOPIC)]
     original = [m for _, m in read_topic(BAGS / "planar_flight", fixtures.MONO_TOPIC)]
     assert all(np.array_equal(a.data, b.data) for a, b in zip(images, original))
+
+
+def exit_counts(log_text: str, prog: str) -> dict[str, int]:
+    """The counters of a node's exit line (`<prog>: stopped; counted received 20, ...`)."""
+    line = next(line for line in log_text.splitlines() if line.startswith(f"{prog}: stopped"))
+    return {name: int(value) for name, value in
+            (item.rsplit(" ", 1) for item in line.split("counted ", 1)[1].split(", "))}
+
+
+def test_replay_on_a_new_machine_loses_no_frame(tmp_path, ros_domain_id):
+    """A fresh HOME (no backend or variant timings, no engine graphs) and backend auto free to
+    time the installed engines, as on a new machine: with warmup_size the extractor makes its
+    choices and warms up before it subscribes, the player waits for that subscription, and
+    every frame of the bag is received and processed."""
+    home = tmp_path / "home"
+    home.mkdir()
+    caches = ("CLIDD_CPU_BACKEND", "XDG_CACHE_HOME", "CLIDD_BACKEND_CACHE",
+              "CLIDD_VARIANT_CACHE", "ROS_HOME", "ROS_LOG_DIR")
+    env = {key: value for key, value in os.environ.items() if key not in caches}
+    env.update(HOME=str(home), PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    rate = replay_rate(warm_throughput(ExtractorSettings(**EXTRACTOR)))  # shipped A48
+    mono = fixtures.MONO_TOPIC
+    extractor = start([sys.executable, "-m", "clidd_ros.nodes.extractor_node",
+                       *ros_params({**EXTRACTOR, "warmup_size": "[320, 240]"}),
+                       "-r", f"image:={mono}"], env, tmp_path / "extractor.log")
+    try:
+        player = subprocess.run(
+            [sys.executable, "-m", "clidd_ros.tools.bag_cli", "play", str(BAGS / "planar_flight"),
+             "--topics", mono, "--wait-for-subscribers", "300", "--start-delay", "2",
+             "--rate", str(rate)],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=400)
+        assert player.returncode == 0 and f"{mono} 20" in player.stdout, player.stderr
+        assert "no subscriber" not in player.stdout + player.stderr
+        time.sleep(3)  # the last frame's extraction
+    finally:
+        stop_all([extractor])
+    log = (tmp_path / "extractor.log").read_text()
+    assert extractor.returncode == 0, log
+    assert log.index("ready: A48") < log.index(f"{mono}: matched with 1 publisher"), log
+    assert "backend auto at" in log  # the engines were timed: nothing was cached
+    counts = exit_counts(log, "clidd-extractor")
+    assert counts == {"received": 20, "processed": 20, "lost_in_transport": 0, "malformed": 0,
+                      "dropped": 0, "failed": 0}, f"at rate {rate:.2f}:\n{log[-3000:]}"
+

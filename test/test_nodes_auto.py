@@ -202,3 +202,26 @@ def test_preset_params_file_runs_auto(ros):
     assert decoded.variant == "T64" and 0 < len(decoded.keypoints) <= 512
     assert decoded.descriptors.shape[1] == 64 and decoded.descriptor_encoding == "int8"
     assert select.calls[0]["max_image_size"] == 640
+
+
+def test_warmup_size_chooses_at_start_up_before_any_image(ros, capfd):
+    select = FakeSelect()
+    node = auto_extractor(ros, select, Parameter("variant", value="auto"),
+                          Parameter("latency_budget_ms", value=65.0),
+                          Parameter("warmup_size", value=[160, 120]))
+    # Chosen while the node was made, at the camera's size, and reported before any image.
+    assert len(select.calls) == 1 and select.calls[0]["image_size"] == (120, 160)
+    assert node.get_parameter("variant_selected").value == "L64"
+    log = capfd.readouterr().err
+    assert log.index("warming up at 160x120") < log.index("variant auto: timing 9 variants")
+    assert log.index("<- chosen") < log.index("ready: L64, backend torch, warmed up at 160x120")
+    _, _, decoded = first_features(ros, image_msg(scene(120, 160), "mono8"))
+    assert decoded.variant == "L64" and len(select.calls) == 1  # the first frame is L64
+
+
+@pytest.mark.parametrize("size,words", [([320], "expected [WIDTH, HEIGHT]"),
+                                        ([320, -1], "expected [WIDTH, HEIGHT]"),
+                                        ([8, 8], "8x8")])
+def test_warmup_size_that_cannot_work_does_not_start(ros, size, words):
+    with pytest.raises(StartupError, match=words.replace("[", r"\[")):
+        auto_extractor(ros, FakeSelect(), Parameter("warmup_size", value=size))

@@ -279,3 +279,122 @@ def test_demo_refuses_without_shipped_weights(tmp_path, ros_domain_id):
     done = run_without_shipped_weights(tmp_path, "clidd_ros.tools.demo")
     assert done.returncode == 2, done.stderr
     assert str(tmp_path / "no_weights" / "A48.pt") in done.stderr
+
+
+@pytest.mark.parametrize("script", ["clidd-extractor", "clidd-matcher", "clidd-vo"])
+@pytest.mark.parametrize("fault", ["missing", "broken", "rcl_refuses", "directory"])
+def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ros_domain_id):
+    path = {"missing": tmp_path / "nope.yaml", "broken": tmp_path / "broken.yaml",
+            "rcl_refuses": tmp_path / "mixed.yaml", "directory": tmp_path}[fault]
+    if fault == "broken":
+        path.write_text("/**:\n  ros__parameters:\n    max_keypoints: [1, 2\n")
+    if fault == "rcl_refuses":  # YAML, but rcl takes no array of mixed types
+        path.write_text("/**:\n  ros__parameters:\n    max_keypoints: [1, \"x\"]\n")
+    done = subprocess.run([str(BIN / script), "--ros-args", "--params-file", str(path)],
+                          capture_output=True, text=True, env=os.environ.copy(), timeout=120)
+    output = (done.stdout + done.stderr).strip()
+    assert done.returncode == 2, output
+    assert len(output.splitlines()) == 1, output
+    assert output.startswith(f"{script}: cannot start: --params-file {path}: "), output
+    reason = {"missing": "no such file", "broken": "not valid YAML at line 4",
+              "rcl_refuses": "not a valid parameters file (Sequence should be of same type",
+              "directory": "is a directory"}[fault]
+    assert reason in output
+
+
+def wait_for_output(node: NodeProcess, text: str, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while text not in node.output():
+        assert node.proc.poll() is None, f"exited {node.proc.returncode}:\n{node.output()}"
+        assert time.monotonic() < deadline, f"no {text!r} within {timeout} s:\n{node.output()}"
+        time.sleep(0.1)
+
+
+# Every variant is timed (the budget is met by all of them): the longest timing there is.
+AUTO_ALL = (*RANDOM_CPU, "-p", "variant:=auto", "-p", "latency_budget_ms:=100000.0",
+            "-p", "max_keypoints:=256")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_during_start_up_timing_stops_it_cleanly(spawn, ros_domain_id, tmp_path,
+                                                        monkeypatch, sig):
+    monkeypatch.setenv("CLIDD_VARIANT_CACHE", str(tmp_path / "timings.json"))  # time afresh
+    node = spawn("clidd-extractor", *AUTO_ALL, "-p", "warmup_size:=[320, 240]")
+    wait_for_output(node, "variant auto: timing 9 variants at 320x240")
+    assert node.stop(sig) == 0, node.output()
+    output = node.output()
+    assert f"clidd-extractor: stopped by {sig.name} while starting" in output, output
+    assert "<- chosen" not in output and "ready:" not in output  # the timing was cut short
+    assert "Traceback" not in output and "context is invalid" not in output, output
+
+
+def test_sigint_during_first_image_timing_counts_a_drop_not_a_failure(ros, spawn, tmp_path,
+                                                                      monkeypatch):
+    """No warmup_size: the first image starts the timing; Ctrl-C then ends it between two
+    calls, and that frame is a drop (it was published to nobody: the context is gone)."""
+    monkeypatch.setenv("CLIDD_VARIANT_CACHE", str(tmp_path / "timings.json"))
+    node = spawn("clidd-extractor", *AUTO_ALL)
+    wait_for_output(node, "but not ready")  # said loudly at start-up
+    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    ros.wait_for_publisher("features")
+    deadline = time.monotonic() + 60
+    while "variant auto: timing 9 variants" not in node.output():
+        assert time.monotonic() < deadline, node.output()
+        pub.publish(image_msg(scene(240, 320), "mono8"))
+        time.sleep(0.3)
+    assert node.stop(signal.SIGINT) == 0, node.output()
+    output = node.output()
+    summary = re.search(r"clidd-extractor: stopped; counted received (\d+), processed (\d+), "
+                        r"lost_in_transport (\d+), malformed 0, dropped (\d+), failed 0",
+                        output)
+    assert summary, output
+    received, processed, lost, dropped = map(int, summary.groups())
+    assert processed == 0 and received == dropped >= 1
+    assert "<- chosen" not in output
+    assert "Traceback" not in output and "context is invalid" not in output, output
+
+
+HANGING_TEARDOWN = """
+import sys, threading
+import rclpy.node
+from clidd_ros.nodes.common import NodeBody
+from clidd_ros.nodes.vo_node import main
+
+real_destroy = rclpy.node.Node.destroy_node
+
+
+def destroy_node(self):  # the node's own teardown never returns (the start-up probe's does)
+    if isinstance(self, NodeBody):
+        threading.Event().wait()
+    return real_destroy(self)
+
+
+rclpy.node.Node.destroy_node = destroy_node
+sys.exit(main())
+"""
+
+
+def test_a_teardown_that_hangs_ends_in_a_bounded_hard_exit(tmp_path, ros_domain_id):
+    """DDS that never finishes tearing down (Fast DDS once spun in destroy_participant for
+    10+ minutes, ignoring signals; simulated by a destroy_node that never returns): after the
+    exit line the node waits EXIT_GRACE_S, says so, and exits with its status."""
+    script = tmp_path / "hanging_vo.py"
+    script.write_text(HANGING_TEARDOWN)
+    log = tmp_path / "vo.log"
+    with open(log, "w") as out:
+        proc = subprocess.Popen([sys.executable, str(script), "--ros-args"], stdout=out,
+                                stderr=subprocess.STDOUT, env=os.environ.copy())
+        try:
+            deadline = time.monotonic() + 120
+            while "GIL switch interval" not in log.read_text():  # logged once it spins
+                assert proc.poll() is None and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.1)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(60) == 0, log.read_text()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    output = log.read_text()
+    assert "clidd-vo: stopped; counted received 0" in output, output
+    assert "clidd-vo: DDS did not shut down within 5 s; exiting anyway" in output, output

@@ -305,7 +305,7 @@ def test_progress_lines_say_when_timing_starts_and_each_variant(tmp_path):
 def test_interrupted_timing_stops_between_calls_and_keeps_what_was_timed(tmp_path):
     machine = FakeMachine(linear_latencies())
     # Interrupted during N64's timing (after 12 of A48's 11 calls and 2 of N64's).
-    with pytest.raises(variant_select.TimingInterrupted, match="after 2 of 9 variants"):
+    with pytest.raises(variant_select.TimingInterrupted, match="after 1 of 9 variants"):
         select(machine, tmp_path, latency_budget_ms=1e9,
                interrupted=lambda: machine.calls.get("N64", 0) >= 3)
     assert machine.calls == {"A48": 1 + variant_select.RUNS_PER_VARIANT, "N64": 3}

@@ -6,9 +6,17 @@ thread: when images come faster than they can be processed the newest wins and t
 replaced are counted as dropped, so latency never builds up. The worker is the only thread
 that touches torch: models are built, warmed up and swapped there too (``worker.call``).
 
+Ready before subscribing: with ``warmup_size`` (the camera's [width, height]) the node makes
+its start-up choices at that size while it starts (``FeaturePipeline.warm_up``: variant auto's
+timing, backend auto's, a first extraction) and creates its subscriptions only then, logging
+one ``ready:`` line; a replay that waits for the subscription loses no frame to them. With
+``[0, 0]`` it subscribes at once and says loudly that the first image makes those choices.
+SIGINT/SIGTERM interrupt a timing in progress (the frame is counted as dropped).
+
 ``variant: auto`` runs the fastest variant until the first image (after start-up, or after
-``variant`` or another extractor setting was set while it is auto); the worker then times the
-candidates at that image's size (``FeaturePipeline``, up to ~10 s, before that frame),
+``variant`` or another extractor setting was set while it is auto), unless ``warmup_size``
+chose at start-up; the worker then times the candidates at that image's size
+(``FeaturePipeline``, up to ~10 s, before that frame, with a progress line per variant),
 swaps the chosen one in, logs the table and reports the choice in ``variant_selected`` and
 /diagnostics. Without ``target_fps`` or ``latency_budget_ms`` it is a start-up error.
 
@@ -119,6 +127,12 @@ PARAMS = (
     Param("sync_timeout", 0.05, "Camera rig: seconds a set waits for its missing cameras "
           "before it is processed without them (its frames counted as unsynced).",
           float_range=(0.001, 60.0), read_only=True),
+    Param("warmup_size", [0, 0], "[width, height] of the camera's images: at start-up the "
+          "node makes variant auto's and backend auto's choices and a first extraction at "
+          "this size, and subscribes only then (logged: ready), so no frame of a replay or "
+          "camera is lost to them. [0, 0] = on the first image: subscribed at once, but that "
+          "image takes seconds on a new machine and frames meanwhile are dropped.",
+          read_only=True),
     *QOS_PARAMS,
     *DIAGNOSTICS_PARAMS,
     *MANAGED_PARAMS,
@@ -155,6 +169,7 @@ def _node_class():
             except RigError as exc:
                 raise StartupError(str(exc)) from exc
             self._rig = None if cameras == DEFAULT_CAMERAS else cameras
+            self._warmup_size = _warmup_size(values["warmup_size"])
             if self._rig is None:
                 self.health = Health(self.get_logger(), ("received", "processed",
                                                          "lost_in_transport", "malformed"),
@@ -169,17 +184,21 @@ def _node_class():
             worker = NewestWorker(
                 self._process if self._rig is None else self._process_set,
                 self.health.dropped if self._rig is None else self._dropped_set,
-                self.health.failed, name="clidd-extractor", drop_with_item=bool(self._rig))
+                self._frame_failed, name="clidd-extractor", drop_with_item=bool(self._rig))
             try:
                 # Serialized here: publishing bytes skips rclpy's conversion of the message.
                 self.pipeline = worker.call(lambda: FeaturePipeline(
                     settings, values["descriptor_encoding"], select=self._select,
-                    serialized=True))
+                    serialized=True, progress=self._progress,
+                    interrupted=lambda: not self.context.ok()))
+                self._log_extractor("started with")
+                if self._warmup_size is not None:
+                    self._warm_up(worker)
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
                 worker.stop()
+                self.pipeline = None
                 raise StartupError(str(exc)) from exc
             self.worker = worker
-            self._log_extractor("started with")
             self._publish_debug = values["publish_debug_image"]
             self._extract_ms = LatencyWindow()  # the Extractor's own time, within latency
             self._own_ms = LatencyWindow()  # latency minus that: this node's own cost
@@ -222,6 +241,45 @@ def _node_class():
                 self._diagnostic_values, values["diagnostics_period"],
                 rate_key="processed" if self._rig is None else "sets", parts=parts)
             self.worker.resume()
+            self._log_ready([self.resolve_topic_name(_topic(camera, "image/compressed"
+                                                            if compressed else "image"))
+                             for camera in cameras])
+
+        def _warm_up(self, worker) -> None:
+            """Decide and run at warmup_size on the worker, before anything subscribes."""
+            width, height = self._warmup_size
+            self.get_logger().info(
+                f"warming up at {width}x{height} before subscribing (variant auto and backend "
+                "auto time their candidates here: seconds on a machine that has not timed "
+                "them)")
+            try:
+                done = worker.call(lambda: self.pipeline.warm_up(
+                    (height, width), len(self._rig) if self._rig else 1))
+            except ValueError as exc:  # a size the network cannot take
+                raise StartupError(f"warmup_size=[{width}, {height}]: {exc}") from exc
+            self._log_decision(done.decision)
+            for choice in done.backend_decisions:
+                self.get_logger().info("\n".join(choice.table_lines()))
+            self._warmup_seconds = done.seconds
+
+        def _progress(self, line: str) -> None:
+            if self.context.ok():  # after shutdown /rosout is gone: the exit line follows
+                self.get_logger().info(line)
+
+        def _log_ready(self, topics) -> None:
+            extractor = self.pipeline.extractor
+            if self._warmup_size is None:
+                self.get_logger().warning(
+                    f"subscribed to {', '.join(topics)} but not ready: the first image "
+                    "decides variant auto / backend auto and sets up its size (seconds on a "
+                    "new machine), and frames that arrive meanwhile are dropped; set "
+                    "warmup_size:=[WIDTH, HEIGHT] to get ready before subscribing")
+                return
+            width, height = self._warmup_size
+            self.get_logger().info(
+                f"ready: {extractor.variant}, backend {extractor.backend}, warmed up at "
+                f"{width}x{height} in {self._warmup_seconds:.1f} s; subscribed to "
+                f"{', '.join(topics)}")
 
         def _stop(self) -> None:
             self.worker.pause()  # the frame in progress is published, the waiting one dropped
@@ -264,6 +322,9 @@ def _node_class():
             try:
                 result = self.pipeline.process_set([frame.item for frame in frames])
             except Exception as exc:  # the whole set failed (each camera's frame with it)
+                if not self.context.ok():  # cut off by shutdown (see _frame_failed)
+                    self._dropped_set(frame_set)
+                    return
                 for frame in frames:
                     self._cameras[frame.camera].counters.add("failed")
                 self.health.failed(exc)
@@ -346,14 +407,17 @@ def _node_class():
 
         def _log_decisions(self, result) -> None:
             """Log what variant auto and backend auto chose on this frame, if anything."""
-            decision = result.decision
+            self._log_decision(result.decision)
+            if result.backend_decision is not None:
+                self.get_logger().info("\n".join(result.backend_decision.table_lines()))
+
+        def _log_decision(self, decision) -> None:
+            """Log variant auto's choice (if any) and report it."""
             if decision is not None:
                 log = self.get_logger().info if decision.met else self.get_logger().warning
                 log("\n".join(decision.table_lines()))
                 self._report_selected()
                 self._log_extractor("variant auto: running")
-            if result.backend_decision is not None:
-                self.get_logger().info("\n".join(result.backend_decision.table_lines()))
 
         def _log_extractor(self, verb: str) -> None:
             settings, extractor = self.pipeline.settings, self.pipeline.extractor
@@ -408,6 +472,18 @@ def _node_class():
             return level, message, values
 
     return ExtractorNode
+
+
+def _warmup_size(value) -> tuple[int, int] | None:
+    """warmup_size as (width, height), or None for [0, 0] (the first image); StartupError
+    for anything else that is not two positive sizes."""
+    size = tuple(int(v) for v in value)
+    if size in ((0, 0), ()):
+        return None
+    if len(size) != 2 or min(size) < 1:
+        raise StartupError(f"warmup_size={list(size)}: expected [WIDTH, HEIGHT] of the camera "
+                           "images, or [0, 0] for the first image")
+    return size
 
 
 def _topic(camera: str, name: str) -> str:

@@ -150,7 +150,7 @@ def _node_class():
                                  warn_on=("malformed", "incompatible"))
             self._sync = ApproximateSync(values["slop"], values["sync_queue_size"])
             self.matcher = matcher
-            self.worker = NewestWorker(self._process, self.health.dropped, self.health.failed,
+            self.worker = NewestWorker(self._process, self.health.dropped, self._frame_failed,
                                        name="clidd-matcher")
 
         def _start(self, values) -> None:
@@ -298,7 +298,7 @@ def _node_class():
             self._sync = RigSync(cameras, values["slop"], values["sync_timeout"],
                                  values["sync_queue_size"])
             self.matcher = matcher
-            self.worker = NewestWorker(self._process_set, self._dropped_set, self.health.failed,
+            self.worker = NewestWorker(self._process_set, self._dropped_set, self._frame_failed,
                                        name="clidd-matcher", drop_with_item=True)
 
         def _start_rig(self, values) -> None:
