@@ -247,9 +247,9 @@ def test_replay_on_a_new_machine_loses_no_frame(tmp_path, ros_domain_id):
         stop_all([extractor])
     log = (tmp_path / "extractor.log").read_text()
     assert extractor.returncode == 0, log
-    assert log.index("ready: A48") < log.index(f"{mono}: matched with 1 publisher"), log
-    assert "backend auto at" in log  # the engines were timed: nothing was cached
     counts = exit_counts(log, "clidd-extractor")
     assert counts == {"received": 20, "processed": 20, "lost_in_transport": 0, "malformed": 0,
                       "dropped": 0, "failed": 0}, f"at rate {rate:.2f}:\n{log[-3000:]}"
+    assert "backend auto at" in log  # the engines were timed: nothing was cached
+    assert log.index("ready: A48") < log.index(f"{mono}: matched with 1 publisher"), log
 
