@@ -260,8 +260,10 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     assert done.returncode == 0, done.stdout + done.stderr
     assert "summary" in done.stdout and "frames in 6" in done.stdout
     assert str(out.resolve()) in done.stdout
-    # The backend choice is made before the nodes start (pinned to torch in the suite).
-    assert re.search(r"^backend auto at \d+x\d+: torch$", done.stdout, re.MULTILINE), done.stdout
+    # The extractor chose its backend (pinned to torch in the suite) and warmed up at the bag's
+    # size before it subscribed.
+    assert re.search(r"^extractor ready: A48, backend torch, warmed up at 320x240 in ",
+                     done.stdout, re.MULTILINE), done.stdout
     # A live line per frame that came out (the first may be dropped while discovery settles:
     # the summary counts it).
     assert re.search(r"^frame +\d+: +\d+ keypoints", done.stdout, re.MULTILINE), done.stdout

@@ -112,20 +112,6 @@ def first_image(bag: Path, topic: str) -> np.ndarray | None:
     return None
 
 
-def choose_backend(image: np.ndarray, weights: str) -> str:
-    """The extractor node's ``backend: auto`` choice for ``image``, made here first.
-
-    auto times torch and the installed engines on the first frame of each size (seconds on a
-    machine that has not timed them; cached per machine, variant, size, settings and threads).
-    Made here with the node's settings and environment before the nodes start, the node finds
-    it in the cache, instead of timing while a short bag plays past it."""
-    from ..pipeline import ExtractorSettings  # torch: only when the demo runs
-
-    extractor = ExtractorSettings(variant="A48", weights=weights, device="cpu").build()
-    extractor(image)
-    return extractor.backend
-
-
 def gt_fraction(ground_truth, stamp0: int, stamp1: int, points0, points1) -> float | None:
     """Fraction of matches whose frame-1 point maps within GT_PIXELS of its frame-0 point."""
     if stamp0 not in ground_truth or stamp1 not in ground_truth or len(points0) == 0:
@@ -252,6 +238,13 @@ def writers_matched(out: Path) -> bool:
             and f"{MATCHES}: matched with 1 subscriber" in (out / "matcher.log").read_text())
 
 
+def ready_line(log: Path) -> str:
+    """The extractor's "ready: ..." log line (what it chose and how long it took), without
+    the logger's prefix."""
+    return next((line.split("]: ", 1)[1] for line in log.read_text().splitlines()
+                 if "]: ready: " in line), "ready")
+
+
 def start_node(module: str, ros_args: list[str], log: Path) -> subprocess.Popen:
     handle = open(log, "w")
     return subprocess.Popen([sys.executable, "-m", f"clidd_ros.nodes.{module}", "--ros-args",
@@ -312,13 +305,16 @@ def run(args) -> int:
     print(f"clidd demo: replaying {args.bag} ({args.topic}) into extractor + matcher; "
           f"output folder {out.resolve()}", flush=True)
     image = first_image(args.bag, args.topic)
+    # The extractor gets ready for the bag's size before it subscribes (backend auto times
+    # torch and the installed engines there: seconds on a new machine), so no frame is lost.
+    warmup = [] if image is None else ["-p", f"warmup_size:=[{image.shape[1]}, {image.shape[0]}]"]
     if image is not None:
-        print(f"backend auto at {image.shape[1]}x{image.shape[0]}: "
-              f"{choose_backend(image, args.weights or '')}", flush=True)
+        print(f"extractor: getting ready for {image.shape[1]}x{image.shape[0]} images",
+              flush=True)
     # rcl cannot parse an empty `-p weights:=`; the node's default "" means shipped weights.
     weights = ["-p", f"weights:={args.weights}"] if args.weights else []
     nodes = [start_node("extractor_node", ["-r", f"image:={args.topic}", "-p", "variant:=A48",
-                                           *weights, "-p", "device:=cpu"],
+                                           *weights, "-p", "device:=cpu", *warmup],
                         out / "extractor.log"),
              start_node("matcher_node", [], out / "matcher.log")]
     played, start, interrupted = None, time.perf_counter(), False
@@ -334,6 +330,7 @@ def run(args) -> int:
                           f"{out}/matcher.log", file=sys.stderr)
                     return 2
                 time.sleep(0.1)
+            print(f"extractor {ready_line(out / 'extractor.log')}", flush=True)
             start = time.perf_counter()
             # Bounded (a player that never exits must not hang the demo): the subscriber wait,
             # the start delay, 2 s per frame at the replay speed factor, and a margin.

@@ -1,6 +1,7 @@
 # Preset: the fastest useful extractor for a small CPU / embedded board at camera rate.
 #   clidd-extractor --ros-args --params-file config/presets/embedded_fast.yaml
-# variant "auto" times the variants on the first image (<= 10 s, cached per device and image
+# variant "auto" times the variants on the first image, or at start-up with
+# -p "warmup_size:=[WIDTH, HEIGHT]" (<= 10 s, cached per device and image
 # size in ~/.cache/clidd_ros/variant_timings.json) and keeps the most accurate one whose p90
 # latency meets 1000 / target_fps ms; when none does it takes the fastest and says so in the
 # log and diagnostics. Network input capped at 640 px (longer side) and 512 keypoints to stay light.
