@@ -254,3 +254,28 @@ def test_debug_drawings():
     side = draw_matches(gray, gray.astype(np.uint16) * 257, np.array([[5.0, 5.0]]),
                         np.array([[6.0, 6.0]]))
     assert side.shape == (120, 320, 3)
+
+
+@pytest.mark.parametrize("images", [1, 2])  # one camera, or a rig's batch
+def test_warm_up_chooses_at_the_given_size_before_any_image(images):
+    auto = RANDOM.updated({"variant": "auto", "latency_budget_ms": 30.0,
+                           "max_image_size": 128})
+    calls = []
+
+    def select(**kwargs):
+        calls.append(kwargs)
+        return Decision("N64", 30.0, True, "fake", [], [], "paper", "fake", 0.0)
+
+    pipeline = FeaturePipeline(auto, select=select, features_cls=CLOUD)
+    done = pipeline.warm_up((120, 160), images)
+    assert [call["image_size"] for call in calls] == [(120, 160)]
+    assert done.decision is pipeline.decision and pipeline.extractor.variant == "N64"
+    # backend auto (pinned to torch in the suite) chose for the network size, 128x96
+    assert [choice.net_size for choice in done.backend_decisions] == [(96, 128)]
+    frame = rosbags_image(scene(120, 160), "mono8")
+    result = pipeline.process(frame) if images == 1 else pipeline.process_set([frame] * 2
+                                                                              ).outcomes[0]
+    assert result.variant == "N64" and result.decision is None  # nothing left to choose
+    assert result.backend_decision is None and len(calls) == 1
+    with pytest.raises(ValueError, match="less than 32 px"):
+        pipeline.warm_up((16, 16))
