@@ -126,7 +126,7 @@ def usage(prog: str, summary: str, params: Sequence[Param], topics: Sequence[str
     lines += ["", "Standard ROS arguments work: --ros-args -r image:=/camera/image_raw "
               "-r __ns:=/robot -p variant:=N64 --params-file config.yaml",
               "Exit status: 0 after SIGINT/SIGTERM or shutdown, 2 when the node cannot start "
-              "(bad parameter, missing weights, unavailable device)."]
+              "(bad parameter or --params-file, missing weights, unavailable device)."]
     return "\n".join(lines)
 
 
@@ -715,8 +715,9 @@ def build_node(body: type, context=None, body_kwargs: dict[str, Any] | None = No
 EXIT_GRACE_S = 5.0  # after the exit line: the most DDS may take to tear down
 
 
-class _StopWhileStarting(Exception):
-    """SIGINT/SIGTERM came while the node was being made (a warm-up can take seconds)."""
+class _StopWhileStarting(BaseException):
+    """SIGINT/SIGTERM came while the node was being made (a warm-up can take seconds); a
+    BaseException, as KeyboardInterrupt, so that no ``except Exception`` on the way keeps it."""
 
 
 class _Signals:
@@ -834,7 +835,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
             signals.starting = False
         except _StopWhileStarting:
             print(f"{prog}: stopped by {signals.received} while starting", file=sys.stderr)
-            return _exit(code, prog, context, None)
+            return _end_process(code, prog, context, None)
         except (StartupError, ValueError, ParameterException,
                 rclpy_implementation.RCLError) as exc:
             signals.starting = False
@@ -843,7 +844,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
             else:
                 code = 2
                 print(f"{prog}: cannot start: {rcl_reason(exc)}", file=sys.stderr)
-            return _exit(code, prog, context, None)
+            return _end_process(code, prog, context, None)
         node.get_logger().info(f"{allocator}; {gil}")
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
         # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
@@ -870,15 +871,15 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
             counts = node.counted()
             print(f"{prog}: stopped; counted " + ", ".join(
                 f"{name} {value}" for name, value in counts.items()), file=sys.stderr)
-        return _exit(code, prog, context, node)
+        return _end_process(code, prog, context, node)
     except BaseException:  # a bug: its traceback, then the same bounded exit
         import traceback
 
         traceback.print_exc()
-        return _exit(1, prog, context, node)
+        return _end_process(1, prog, context, node)
 
 
-def _exit(code: int, prog: str, context, node) -> int:
+def _end_process(code: int, prog: str, context, node) -> int:
     """Destroy ``node`` and ``context`` on a helper thread, wait for it at most EXIT_GRACE_S,
     then end the process with ``code`` (``os._exit``: interpreter shutdown would tear DDS down
     once more, without a bound)."""
