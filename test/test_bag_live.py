@@ -242,6 +242,7 @@ def test_replay_on_a_new_machine_loses_no_frame(tmp_path, ros_domain_id):
             env=env, cwd=REPO, capture_output=True, text=True, timeout=400)
         assert player.returncode == 0 and f"{mono} 20" in player.stdout, player.stderr
         assert "no subscriber" not in player.stdout + player.stderr
+        assert "subscribed after" in player.stdout  # it waited for the warm-up
         time.sleep(3)  # the last frame's extraction
     finally:
         stop_all([extractor])

@@ -92,14 +92,20 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
             image_pubs = [publishers[c.id] for c in connections
                           if c.msgtype in SENSOR_TYPES[:2]]
             if wait_for_subscribers > 0:
-                deadline = time.monotonic() + wait_for_subscribers
-                while not stop() and time.monotonic() < deadline and \
+                # A clidd extractor with warmup_size subscribes once it is ready: seconds.
+                log(f"waiting up to {wait_for_subscribers:g} s for a subscriber on "
+                    f"{', '.join(p.topic_name for p in image_pubs)}")
+                started = time.monotonic()
+                while not stop() and time.monotonic() < started + wait_for_subscribers and \
                         not all(p.get_subscription_count() for p in image_pubs):
                     time.sleep(0.05)
                 missing = [p.topic_name for p in image_pubs if not p.get_subscription_count()]
                 if missing:
                     log(f"warning: no subscriber after {wait_for_subscribers:.1f} s on "
                         f"{', '.join(missing)}; playing anyway")
+                else:
+                    log(f"subscribed after {time.monotonic() - started:.1f} s; playing in "
+                        f"{start_delay:g} s")
             time.sleep(start_delay)
             counts = {p.topic_name: 0 for p in publishers.values()}
             while not stop():
