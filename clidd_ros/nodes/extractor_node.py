@@ -191,7 +191,8 @@ def _node_class():
                     settings, values["descriptor_encoding"], select=self._select,
                     serialized=True, progress=self._progress,
                     interrupted=lambda: not self.context.ok()))
-                self._log_extractor("started with")
+                self._log_extractor("started with", "at warmup_size" if self._warmup_size
+                                    else "on the first image")
                 if self._warmup_size is not None:
                     self._warm_up(worker)
             except (ValueError, RuntimeError) as exc:  # WeightsError is a RuntimeError
@@ -419,11 +420,11 @@ def _node_class():
                 self._report_selected()
                 self._log_extractor("variant auto: running")
 
-        def _log_extractor(self, verb: str) -> None:
+        def _log_extractor(self, verb: str, timed_when: str = "on the next image") -> None:
             settings, extractor = self.pipeline.settings, self.pipeline.extractor
             fallback = (" (device auto: no CUDA GPU found, falling back to CPU)"
                         if settings.device == "auto" and extractor.device.type == "cpu" else "")
-            pending = (" until variant auto has timed the candidates on the next image"
+            pending = (f" until variant auto has timed the candidates {timed_when}"
                        if settings.variant == AUTO_VARIANT and self.pipeline.decision is None
                        else "")
             backend = ("auto (the fastest of torch and the installed engines, timed on the "
