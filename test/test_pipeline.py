@@ -270,8 +270,10 @@ def test_warm_up_chooses_at_the_given_size_before_any_image(images):
     done = pipeline.warm_up((120, 160), images)
     assert [call["image_size"] for call in calls] == [(120, 160)]
     assert done.decision is pipeline.decision and pipeline.extractor.variant == "N64"
-    # backend auto (pinned to torch in the suite) chose for the network size, 128x96
-    assert [choice.net_size for choice in done.backend_decisions] == [(96, 128)]
+    # backend auto (pinned to torch in the suite) chose for the network size, 128x96 (once,
+    # or once per input kind: gray and RGB)
+    assert done.backend_decisions
+    assert {choice.net_size for choice in done.backend_decisions} == {(96, 128)}
     frame = rosbags_image(scene(120, 160), "mono8")
     result = pipeline.process(frame) if images == 1 else pipeline.process_set([frame] * 2
                                                                               ).outcomes[0]
