@@ -1,4 +1,4 @@
-"""`variant: auto`: the most accurate CLIDD variant that meets a latency budget on this machine.
+"""`variant: auto`: which CLIDD variant to run within a latency budget on this machine.
 
 ROS-free. ``select_variant`` times candidate variants on the actual device, backend and image
 size (random weights: speed does not depend on their values), at most ``time_limit_s``
