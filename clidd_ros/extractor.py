@@ -17,9 +17,15 @@ conversion and resize, as with torch), and ``postprocess`` is NMS + border + thr
 with OpenVINO as with torch, but only the threshold and the pixel coordinates with ONNX Runtime
 (both: the sub-pixel refinement when asked). A gray image goes into the engine's gray graph as
 one channel.
+
+With ``triton``, the first description (normally the warm-up) first runs the fused kernels'
+self-test (:func:`clidd_ros.kernels.triton_ops.self_test`: on a GPU it also tunes them for
+``max_keypoints``); when it fails the extractor logs the reason once, keeps it in
+``kernel_fallback`` (the node's /diagnostics) and describes with torch from then on.
 """
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -47,6 +53,7 @@ if TYPE_CHECKING:
     from .engines.auto import BackendDecision
 
 MIN_SIDE = 32
+_LOG = logging.getLogger(__name__)
 
 
 @dataclass
@@ -176,6 +183,9 @@ class Extractor:
         self.subpixel = subpixel
         self._fuse = fuse
         self.weights_source = "random" if weights == "random" else str(weights or "shipped")
+        # Why the fused kernels are not used (their self-test failed), None while they are.
+        self.kernel_fallback: str | None = None
+        self._kernel_tested = False
         self._engine = None  # the EngineNetwork of the current backend (None for torch/triton)
         self._engines: dict[str, object] = {}  # engines.network.EngineNetwork per engine
         network = build_model(self.config)
@@ -388,7 +398,23 @@ class Extractor:
         if self._engine is not None:
             return self._engine.describe(levels, keypoints, net_size, self.max_keypoints,
                                          self.nms_radius)
+        if self.backend == "triton" and not self._kernel_tested:
+            self._self_test_kernel()
         return self.model.describe(levels, keypoints, net_size, backend=self.backend)
+
+    def _self_test_kernel(self) -> None:
+        """Before the fused kernels first serve: their self-test, and torch if it fails."""
+        from .kernels.triton_ops import self_test
+        self._kernel_tested = True
+        reason = self_test(
+            lambda backend, levels, keypoints, size: self.model.describe(
+                levels, keypoints, size, backend=backend),
+            self.config.channels, self.device, self.max_keypoints)
+        if reason is not None:
+            self.kernel_fallback = f"{reason}; describing with torch instead"
+            _LOG.warning("clidd_ros: backend triton on %s: %s", self.device,
+                         self.kernel_fallback)
+            self._use("torch")
 
 
 def _lap(start: float, device: torch.device) -> float:

@@ -9,6 +9,7 @@ With CUDA (benchmarks/gpu.sh) the same tests run the compiled kernels on the GPU
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ if not ON_GPU:
     os.environ["TRITON_INTERPRET"] = "1"
 
 triton = pytest.importorskip("triton")
+tl = triton.language
 
 from kernel_inputs import MAX_OFFSET, make_inputs  # noqa: E402
 from triton.runtime.interpreter import InterpretedFunction  # noqa: E402
@@ -138,14 +140,78 @@ def test_samples_outside_every_map_give_the_bias():
     assert max_diff(fused, agg_b.expand_as(fused)) <= 1e-6
 
 
-def test_fp16_maps():
-    cfg = get_config("T64")
+@pytest.mark.parametrize("variant", ["T64", "L64", "U128"])
+def test_fp16_maps(variant):
+    cfg = get_config(variant)
     inputs = list(make_inputs(cfg, 2, 70, dtype=torch.float16, device=DEVICE))
     fused = kernels.describe_triton(*inputs, max_offset=MAX_OFFSET)
     assert fused.dtype == torch.float32
     inputs[0] = [f.float() for f in inputs[0]]
     reference = describe_torch(*inputs, max_offset=MAX_OFFSET)
     assert max_diff(fused, reference) <= 5e-3
+
+
+@pytest.mark.parametrize("variant", ["A48", "L64", "U128"])
+def test_480x640_maps(variant):
+    """The camera size the nodes run at (levels 240x320, 60x80, 15x20), border keypoints
+    included: the row and column arithmetic of maps far larger than 64x64."""
+    cfg = get_config(variant)
+    inputs = make_inputs(cfg, 2, 70, image=(480, 640), device=DEVICE)
+    fused = kernels.describe_triton(*inputs, max_offset=MAX_OFFSET)
+    assert max_diff(fused, describe_torch(*inputs, max_offset=MAX_OFFSET)) <= TOL
+
+
+def test_channels_last_maps():
+    """Maps already NHWC in memory (what a channels-last backbone gives) are read in place."""
+    cfg = get_config("T64")
+    features, *rest = make_inputs(cfg, 2, 70, device=DEVICE)
+    nhwc = [f.contiguous(memory_format=torch.channels_last) for f in features]
+    assert all(not f.is_contiguous() for f in nhwc)
+    fused = kernels.describe_triton(nhwc, *rest, max_offset=MAX_OFFSET)
+    assert max_diff(fused, describe_torch(features, *rest, max_offset=MAX_OFFSET)) <= TOL
+
+
+def test_large_batch_by_keypoints():
+    """2 x 16,384 keypoints (row offsets computed in int64) on a synthetic head with 4
+    channels a level and M = 2; under the interpreter in blocks of 1,024 keypoints (its cost
+    is per program, so the run stays short), on a GPU as the autotuner chooses."""
+    cfg = replace(get_config("A48"), m=2, c_desc=16)
+    fused, reference = run_both(cfg, 2, 16384, blocks=None if ON_GPU else (1024, 2, 16, 4, 1))
+    assert fused.shape == (2, 16384, 16)
+    assert max_diff(fused, reference) <= TOL
+
+
+def test_weights_changed_in_place_are_laid_out_again():
+    """The kernels' weight layouts are cached per parameter version: a second call reuses
+    them, a weight changed in place (an optimiser step) is laid out again."""
+    cfg = get_config("A48")
+    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 20,
+                                                                           device=DEVICE)
+    first = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    cached = dict(kernels._LAYOUTS)
+    assert torch.equal(kernels.describe_triton(features, keypoints, image, pred_w, pred_b,
+                                               agg_w, agg_b), first)
+    assert kernels._LAYOUTS.keys() == cached.keys()
+    with torch.no_grad():
+        agg_w.mul_(-1.0)
+        pred_b.add_(3.0)
+    moved = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    assert max_diff(moved, describe_torch(features, keypoints, image, pred_w, pred_b, agg_w,
+                                          agg_b)) <= TOL
+    assert max_diff(moved, first) > 0.1
+
+
+def test_backward_is_marked_once_differentiable():
+    """The backward is a torch recompute whose own graph is not kept: a second derivative is
+    a clear error, not a silent zero."""
+    cfg = get_config("A48")
+    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 8,
+                                                                           device=DEVICE)
+    agg_w.requires_grad_(True)
+    out = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    (grad,) = torch.autograd.grad(out.square().sum(), [agg_w], create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        grad.sum().backward()
 
 
 def test_dispatch_and_model():
@@ -217,30 +283,30 @@ def test_backward_is_the_derivative_of_the_fused_forward():
         assert numeric == pytest.approx(predicted, rel=5e-2, abs=5e-2), index
 
 
-def _chunks(variant: str, blocks: dict[str, int]) -> tuple[int, int]:
+def _chunks(variant: str, blocks: kernels.Blocks) -> tuple[int, int]:
     """(channel chunks of the widest level, sample groups) the descriptor loops run for a
     configuration of the autotuner once clipped to the variant's shapes."""
     cfg = get_config(variant)
-    clipped = kernels._descriptor_blocks(cfg.channels, cfg.m, blocks["BLOCK_K"],
-                                         blocks["BLOCK_M"], blocks["BLOCK_C"])
+    clipped = kernels._descriptor_blocks(cfg.channels, cfg.m, blocks.block_k, blocks.block_m,
+                                         blocks.block_c, blocks.num_warps)
     widest = max(range(3), key=lambda level: cfg.channels[level])
     return (triton.cdiv(cfg.channels[widest], clipped[f"BLOCK_C{widest + 1}"]),
             triton.cdiv(cfg.m, clipped["BLOCK_M"]))
 
 
-GPU_CONFIGS = [c.kwargs for c in kernels._descriptor_tuned.configs]
+GPU_CONFIGS = list(dict.fromkeys(kernels.DESCRIPTOR_CONFIGS + kernels.OFFSETS_CONFIGS))
 
 
-@pytest.mark.parametrize("blocks", GPU_CONFIGS,
-                         ids=["k{BLOCK_K}-m{BLOCK_M}-c{BLOCK_C}".format(**c) for c in GPU_CONFIGS])
+@pytest.mark.parametrize("blocks", GPU_CONFIGS, ids=[
+    "k{}-m{}-c{}-w{}-s{}".format(*blocks) for blocks in GPU_CONFIGS])
 def test_gpu_block_configurations_and_precision_match_torch(blocks, tensor_core_dots):
-    """Every configuration the GPU autotuner may pick, with the GPU's tf32x3 products: L64's
+    """Every configuration the GPU autotuner may pick, its warps and stages included (they
+    reach the launch; the interpreter ignores them), with the GPU's tf32x3 products: L64's
     widest level (96 channels) takes several channel chunks and its 16 samples several groups,
     and 150 keypoints span several keypoint blocks with a partial last one."""
-    assert _chunks("L64", blocks) >= (2, 4)
-    cfg = get_config("L64")
-    block = (blocks["BLOCK_K"], blocks["BLOCK_M"], blocks["BLOCK_C"])
-    fused, reference = run_both(cfg, 2, 150, blocks=block, precision="tf32x3")
+    chunks, groups = _chunks("L64", blocks)
+    assert chunks >= 2 and groups >= 2, (chunks, groups)
+    fused, reference = run_both(get_config("L64"), 2, 150, blocks=blocks, precision="tf32x3")
     assert max_diff(fused, reference) <= TOL
 
 
@@ -283,3 +349,120 @@ def test_shape_errors():
     with pytest.raises(TypeError, match="float32 or float16"):
         kernels.describe_triton([f.double() for f in features], keypoints, image, pred_w,
                                 pred_b, agg_w, agg_b)
+    # A bias shorter than its weight's rows would be read out of bounds by the kernels.
+    with pytest.raises(ValueError, match=r"predictor_bias must have shape \(24,\), got \(23,\)"):
+        kernels.describe_triton(features, keypoints, image, pred_w, pred_b[:-1], agg_w, agg_b)
+    with pytest.raises(ValueError, match=r"aggregation_bias must have shape \(48,\)"):
+        kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b[:5])
+    empty = [features[0], features[1], features[2][:, :, :0]]
+    with pytest.raises(ValueError, match="level 3 is empty"):
+        kernels.describe_triton(empty, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    with pytest.raises(ValueError, match="image_size must be"):
+        kernels.describe_triton(features, keypoints, (0, 64), pred_w, pred_b, agg_w, agg_b)
+    with pytest.raises(ValueError, match="aggregation_weight is on meta"):
+        kernels.describe_triton(features, keypoints, image, pred_w, pred_b,
+                                agg_w.to("meta"), agg_b)
+
+
+def _top_left_tap_tile(base, chans, channels, p00, p01, p10, p11, w00, w01, w10, w11):
+    """A faulty build of the sampling: the top-left tap alone, no interpolation."""
+    c = chans[None, None, :]
+    return tl.load(base + p00[:, :, None] + c, mask=c < channels, other=0.0).to(tl.float32)
+
+
+class _FailingLaunch:
+    """A kernel whose launch raises, as a GPU that cannot run it does."""
+
+    def __getitem__(self, grid):
+        def launch(*args, **kwargs):
+            raise RuntimeError("CUDA error: an illegal memory access was encountered")
+        return launch
+
+
+def _extractor(backend):
+    from clidd_ros.extractor import Extractor
+    torch.manual_seed(3)
+    return Extractor("A48", weights="random", device=DEVICE, backend=backend)
+
+
+def _image():
+    gen = np.random.default_rng(4)
+    return (gen.random((96, 128)) * 255).astype(np.uint8)
+
+
+@pytest.mark.skipif(ON_GPU, reason="the faulty kernel is swapped in under the interpreter")
+def test_self_test_falls_back_to_torch_on_a_mismatch(monkeypatch, caplog):
+    """A kernel that computes wrong samples fails the start-up self-test: logged once, kept in
+    kernel_fallback (the node's /diagnostics), and every description comes from torch."""
+    # Decorated now: triton.jit reads TRITON_INTERPRET (set by the fixture) when it decorates.
+    monkeypatch.setattr(kernels, "_bilinear_tile", triton.jit(_top_left_tap_tile))
+    extractor = _extractor("triton")
+    with caplog.at_level("WARNING", logger="clidd_ros.extractor"):
+        extractor.warm_up(64)
+        features = extractor(_image())
+        extractor(_image())
+    assert extractor.backend == "torch"
+    assert extractor.kernel_fallback.startswith("the fused kernels disagree with torch: max "
+                                                "|difference|")
+    assert [r.getMessage() for r in caplog.records] == [
+        f"clidd_ros: backend triton on {DEVICE}: {extractor.kernel_fallback}"]
+    reference = _extractor("torch")(_image())
+    assert len(features) > 0
+    np.testing.assert_array_equal(features.descriptors, reference.descriptors)
+
+
+def test_self_test_falls_back_to_torch_when_a_launch_fails(monkeypatch, caplog):
+    monkeypatch.setattr(kernels, "_descriptor_kernel", _FailingLaunch())
+    monkeypatch.setattr(kernels, "_descriptor_tuned", _FailingLaunch())
+    extractor = _extractor("triton")
+    with caplog.at_level("WARNING", logger="clidd_ros.extractor"):
+        features = extractor(_image())
+    assert extractor.backend == "torch" and len(features) > 0
+    assert extractor.kernel_fallback == (
+        "the fused kernels failed to run: RuntimeError: CUDA error: an illegal memory access "
+        "was encountered; describing with torch instead")
+    assert len(caplog.records) == 1
+
+
+def test_self_test_passes_for_sound_kernels(caplog):
+    extractor = _extractor("triton")
+    with caplog.at_level("WARNING", logger="clidd_ros.extractor"):
+        features = extractor(_image())
+    assert extractor.backend == "triton" and extractor.kernel_fallback is None
+    assert not caplog.records
+    reference = _extractor("torch")(_image())
+    np.testing.assert_allclose(features.descriptors, reference.descriptors, atol=TOL)
+
+
+def test_node_diagnostics_report_the_fallback(ros_domain_id, monkeypatch):
+    """A real extractor node with backend triton whose kernel launch fails: it starts, says
+    backend torch and the reason on /diagnostics, and keeps publishing features."""
+    from test_nodes import (
+        DiagnosticArray,
+        Image,
+        Parameter,
+        PointCloud2,
+        Ros,
+        extractor,
+        image_msg,
+        publish_until,
+        scene,
+        wait_for_diagnostics,
+    )
+    monkeypatch.setattr(kernels, "_descriptor_kernel", _FailingLaunch())
+    monkeypatch.setattr(kernels, "_descriptor_tuned", _FailingLaunch())
+    ros = Ros(ros_domain_id)
+    try:
+        diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+        features = ros.collect(PointCloud2, "features")
+        extractor(ros, Parameter("backend", value="triton"),
+                  Parameter("diagnostics_period", value=0.2))
+        publish_until(ros.publisher(Image, "image"), image_msg(scene(96, 128), "mono8"),
+                      features)
+        values = wait_for_diagnostics(diagnostics, "extractor",
+                                      lambda v: "kernel_fallback" in v)
+        assert values["backend"] == "torch"
+        assert values["kernel_fallback"].startswith(
+            "the fused kernels failed to run: RuntimeError: CUDA error")
+    finally:
+        ros.close()

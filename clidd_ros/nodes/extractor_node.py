@@ -392,6 +392,11 @@ def _node_class():
                 "max_keypoints": extractor.max_keypoints,
                 "descriptor_encoding": self.pipeline.descriptor_encoding,
             }
+            if extractor.kernel_fallback:
+                values["kernel_fallback"] = extractor.kernel_fallback
+                level = max(level, 1)
+                message = ("backend triton fell back to torch" if message == "ok"
+                           else f"{message}; backend triton fell back to torch")
             if extractor.backend_decisions:
                 values["backend_auto"] = "; ".join(
                     f"{w}x{h}: {choice.reason}"

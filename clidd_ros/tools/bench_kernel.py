@@ -5,6 +5,11 @@ For every variant and N = 1024 ... 16384 (log2 steps) it measures latency (media
 ``kernel.csv`` and ``kernel.png`` (log2 axes, like the paper's kernel-fusion figure) into
 ``--out`` (default bench_output/kernel).
 
+``--aot`` measures nothing: it compiles the fused kernels ahead of time for sm_90 and sm_87
+on the CPU (:mod:`clidd_ros.kernels.triton_aot`), prints variant, kernel, target, config,
+registers, spilled bytes, shared memory and whether it fits, and exits 1 when a config the
+autotuner keeps does not fit or spills.
+
 Implementations: ``unfused`` (describe_unfused: every level's samples for all N keypoints in
 one tensor, then one matmul), ``chunked`` (describe_torch, the CPU path) and, on CUDA,
 ``fused`` (the Triton kernels).
@@ -73,15 +78,23 @@ def latency_s(fn: Callable[[], object], device: torch.device, repeat: int) -> fl
 
 
 def make_inputs(variant: str, count: int, image_size: tuple[int, int], device: torch.device,
-                dtype: torch.dtype = torch.float32, seed: int = 0):
-    """Random feature maps (1/2, 1/8, 1/32 of the image), keypoints and head weights."""
+                dtype: torch.dtype = torch.float32, seed: int = 0, batch: int = 1,
+                border: bool = False):
+    """Random feature maps (1/2, 1/8, 1/32 of the image), keypoints and head weights;
+    ``border``: the first keypoints of every image on its corners and edges, and just off it."""
     cfg = get_config(variant)
     height, width = image_size
     gen = torch.Generator().manual_seed(seed)
-    features = [torch.randn(1, c, height // s, width // s, generator=gen).to(device, dtype)
+    features = [torch.randn(batch, c, height // s, width // s, generator=gen).to(device, dtype)
                 for c, s in zip(cfg.channels, (2, 8, 32), strict=True)]
-    keypoints = (torch.rand(1, count, 2, generator=gen)
-                 * torch.tensor([width - 1.0, height - 1.0])).to(device)
+    keypoints = torch.rand(batch, count, 2, generator=gen) * torch.tensor([width - 1.0,
+                                                                          height - 1.0])
+    if border:
+        edges = torch.tensor([[0.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0],
+                              [width - 1.0, 0.0], [-0.5, height / 3], [width - 0.5, 3.25],
+                              [-3.0, -3.0], [width + 2.0, height / 2]])[:count]
+        keypoints[:, :len(edges)] = edges
+    keypoints = keypoints.to(device)
     rows = cfg.offset_sets * cfg.m * 2
     pred_w = (torch.randn(rows, cfg.predictor_in, generator=gen) * 0.1).to(device)
     pred_b = torch.randn(rows, generator=gen).to(device)
@@ -113,6 +126,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("H", "W"))
     parser.add_argument("--repeat", type=int, default=5, help="timed calls per point")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--aot", action="store_true",
+                        help="compile every autotune config for sm_90 and sm_87 on the CPU "
+                             "and check registers, spills and shared memory (no timing)")
+    parser.add_argument("--targets", nargs="+", default=None, metavar="SM",
+                        help="--aot targets (default: sm_90 sm_87)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="--aot compiler processes (default: one per CPU)")
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -142,7 +162,37 @@ def plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def run_aot(args: argparse.Namespace) -> int:
+    """The ahead-of-time fit check: table on stdout, exit 1 when a kept config fails."""
+    import os
+    if os.environ.get("TRITON_INTERPRET", "0") == "1":
+        print("clidd-bench kernel --aot compiles the kernels: unset TRITON_INTERPRET",
+              file=sys.stderr)
+        return 2
+    import triton
+
+    from ..kernels import triton_aot
+    targets = [t for t in triton_aot.TARGETS if args.targets is None or t.name in args.targets]
+    unknown = set(args.targets or ()) - {t.name for t in targets}
+    if unknown:
+        print(f"clidd-bench kernel: unknown --targets {sorted(unknown)}; choose from "
+              f"{list(triton_aot.TARGET_NAMES)}", file=sys.stderr)
+        return 2
+    started = time.perf_counter()
+    jobs = triton_aot.jobs(args.variants, targets, getattr(torch, args.dtype))
+    fits = triton_aot.check(jobs, args.jobs)
+    for line in triton_aot.table_lines(fits):
+        print(line)
+    failed = [fit for fit in fits if not fit.fits]
+    print(f"triton {triton.__version__}, {args.dtype} maps: {len(fits)} compilations in "
+          f"{time.perf_counter() - started:.0f} s; "
+          + (f"{len(failed)} kept configs do not fit" if failed else "every kept config fits"))
+    return 1 if failed else 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.aot:
+        return run_aot(args)
     device = torch.device(args.device)
     if args.threads:
         torch.set_num_threads(args.threads)
