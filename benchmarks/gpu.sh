@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# One-shot GPU check of the fused description kernel: test and measure, within 10 minutes.
+# One-shot GPU check of the fused description kernels, within 5 minutes.
 #
 #   benchmarks/gpu.sh [OUT_DIR]
 #
@@ -12,20 +12,15 @@
 # is installed unless INSTALL=1: then a CUDA torch + triton go into $VENV (default .venv-gpu)
 # from $TORCH_INDEX first, for a machine with a GPU but no CUDA torch that reaches the index.
 #
-# Exit status: 0 every step ran (the bars' PASS / FAIL are in bars.txt); 3 no usable CUDA
-# python: nothing measured and nothing installed, the reason on stderr and in
-# environment.txt; 1 a step failed or ran out of its time (summary.txt says which).
+# Exit status: 0 the check ran and every correctness check held (the bars' PASS / FAIL are
+# in gpu_check.log and gpu_check.json); 3 no usable CUDA python: nothing measured and nothing
+# installed, the reason on stderr and in environment.txt; 1 a check failed or the step ran
+# out of its time (summary.txt says which).
 #
-# Steps, each cut at its limit in seconds (9 minutes in all, so that a 10-minute device call
-# ends with the files written):
-#   tests  TESTS_S=240  test/test_kernels_triton.py and test/test_kernels.py, compiled kernels
-#   fp32   FP32_S=210   clidd-bench kernel fused / unfused / chunked, N = 1024 ... 16384, for
-#                       FP32_VARIANTS (default A48 U128 M64: the bars' variants first; the CSV
-#                       is written row by row, so a cut run keeps what it measured)
-#   fp16   FP16_S=90    fused with fp16 maps, A48 and U128
-# then bars.txt: the two GPU bars of issue 4 (U128 fused >= 2x unfused at N = 4096; A48 fused
-# throughput at N = 16384 >= 50 % of that at N = 1024). Record the figures in docs/kernel.md
-# with the GPU named (environment.txt, the CSV's device column).
+# One step, python -m clidd_ros.tools.gpu_check (its docstring lists what it checks and
+# measures), with a budget of BUDGET_S=270 s that it keeps by skipping what is left, cut at
+# GPU_CHECK_S=300 s in any case, so that a 5-minute device call can be run twice in a
+# 15-minute lease. Record the figures in docs/kernel.md with the GPU named.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT_DIR=${OUT:-${1:-bench_output/gpu}}
@@ -92,44 +87,7 @@ run_step() {
 
 : > "$OUT_DIR/summary.txt"
 unset TRITON_INTERPRET
-# addopts cleared: the project's --timeout needs pytest-timeout, which the machine may lack.
-run_step tests "${TESTS_S:-240}" "$PY" -m pytest -o addopts= -q -ra -p no:cacheprovider \
-    --durations=10 test/test_kernels_triton.py test/test_kernels.py
-# shellcheck disable=SC2086  # FP32_VARIANTS is a list of names
-run_step bench_fp32 "${FP32_S:-210}" "$PY" -m clidd_ros.tools.bench_cli kernel \
-    --out "$OUT_DIR/fp32" --repeat 10 --variants ${FP32_VARIANTS:-A48 U128 M64}
-run_step bench_fp16 "${FP16_S:-90}" "$PY" -m clidd_ros.tools.bench_cli kernel \
-    --out "$OUT_DIR/fp16" --repeat 10 --impl fused --dtype float16 --variants A48 U128
-
-"$PY" - "$OUT_DIR/fp32/kernel.csv" <<'EOF' | tee "$OUT_DIR/bars.txt"
-import csv
-import os
-import sys
-
-rows = list(csv.DictReader(open(sys.argv[1]))) if os.path.exists(sys.argv[1]) else []
-
-
-def get(variant, impl, n, key):
-    return next((float(r[key]) for r in rows
-                 if r["variant"] == variant and r["impl"] == impl and int(r["n"]) == n), None)
-
-
-print(f"device: {rows[0]['device'] if rows else 'no rows measured'}")
-fused, unfused = get("U128", "fused", 4096, "latency_ms"), get("U128", "unfused", 4096,
-                                                               "latency_ms")
-if fused and unfused:
-    speedup = unfused / fused
-    print(f"U128 N=4096 fused speed-up over unfused: {speedup:.2f}x (bar >= 2): "
-          f"{'PASS' if speedup >= 2 else 'FAIL'}")
-else:
-    print("U128 N=4096: not measured")
-large, small = get("A48", "fused", 16384, "keypoints_per_s"), get("A48", "fused", 1024,
-                                                                  "keypoints_per_s")
-if large and small:
-    print(f"A48 fused throughput N=16384 / N=1024: {large / small:.2f} (bar >= 0.5): "
-          f"{'PASS' if large / small >= 0.5 else 'FAIL'}")
-else:
-    print("A48 fused N=1024 / 16384: not measured")
-EOF
+run_step gpu_check "${GPU_CHECK_S:-300}" env PYTHONUNBUFFERED=1 "$PY" -m clidd_ros.tools.gpu_check \
+    --out "$OUT_DIR" --budget-s "${BUDGET_S:-270}"
 echo "results in $OUT_DIR"
 exit "$failed"

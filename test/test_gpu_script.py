@@ -1,7 +1,10 @@
 """benchmarks/gpu.sh on a machine without a usable CUDA python: it stops with exit code 3 and
-the reason before measuring, writes into the one output folder, and installs nothing."""
+the reason before measuring, writes into the one output folder, and installs nothing. The GPU
+check it runs (clidd_ros.tools.gpu_check) in its smoke mode: the same steps on the CPU under
+TRITON_INTERPRET=1."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -82,19 +85,51 @@ def test_refuses_torch_older_than_2_11(machine, tmp_path):
     assert "has torch 2.10.1+cu126; the kernels need torch >= 2.11" in done.stdout
 
 
-def test_accepts_torch_2_11_and_reports_every_step_in_the_output_folder(machine, tmp_path):
-    """Past the check the steps run (and fail here, the torch being a stand-in), each logged
-    with its status into the same folder, and bars.txt says what was not measured."""
+def test_accepts_torch_2_11_and_reports_the_check_in_the_output_folder(machine, tmp_path):
+    """Past the environment check the GPU check runs (and fails here, the torch being a
+    stand-in), its log and status in the same folder."""
     env, calls = machine
-    env.update(PYTHONPATH=fake_cuda_torch(tmp_path, "2.11.0+cu128"), TESTS_S="60",
-               FP32_S="60", FP16_S="60")
+    env.update(PYTHONPATH=fake_cuda_torch(tmp_path, "2.11.0+cu128"), GPU_CHECK_S="60")
     out = tmp_path / "results"
     done = run_script(env, str(out))
     assert done.returncode == 1, done.stdout + done.stderr
     assert "torch 2.11.0+cu128 cuda 12.8 triton 3.6.0" in (out / "environment.txt").read_text()
     summary = (out / "summary.txt").read_text().splitlines()
-    assert [line.split(":")[0] for line in summary] == ["tests", "bench_fp32", "bench_fp16"]
-    assert {"tests.log", "bench_fp32.log", "bench_fp16.log", "bars.txt"} <= \
-        {p.name for p in out.iterdir()}
-    assert "U128 N=4096: not measured" in (out / "bars.txt").read_text()
+    assert [line.split(":")[0] for line in summary] == ["gpu_check"]
+    assert "(limit 60 s)" in summary[0]
+    assert {"gpu_check.log", "summary.txt", "environment.txt"} <= {p.name for p in out.iterdir()}
     assert not any(" pip" in line for line in calls.read_text().splitlines())
+
+
+def run_check(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "clidd_ros.tools.gpu_check", *args],
+                          env={**os.environ, **(env or {})}, capture_output=True, text=True,
+                          timeout=1200)
+
+
+def test_check_without_cuda_stops_with_exit_3(tmp_path):
+    done = run_check("--out", str(tmp_path), env={"CUDA_VISIBLE_DEVICES": ""})
+    assert done.returncode == 3, done.stdout + done.stderr
+    assert "no CUDA device" in done.stderr and not (tmp_path / "gpu_check.json").exists()
+
+
+@pytest.mark.timeout(1200)
+def test_smoke_mode_runs_every_step_on_the_cpu(tmp_path):
+    """--smoke: self-test, correctness (explicit blocks, every descriptor configuration,
+    channels-last, fp16, a 2 x 1024 batch), backward and the timing of the three
+    implementations, through the interpreter; gpu_check.json holds every row."""
+    done = run_check("--smoke", "--out", str(tmp_path))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    results = json.loads((tmp_path / "gpu_check.json").read_text())
+    assert results["environment"]["device"] == "cpu (interpreter)"
+    assert results["failures"] == []
+    cases = [row["case"] for row in results["correctness"]]
+    assert {"A48 B2 N1", "T64 B2 N33", "A48 B2 N1024", "T64 channels-last maps",
+            "T64 fp16 maps"} <= set(cases)
+    assert sum(case.startswith("T64 B1 N40 blocks") for case in cases) == 4
+    assert all(row["ok"] for row in results["correctness"] + results["backward"])
+    assert [row["reason"] for row in results["self_test"]] == [None]
+    assert {(row["variant"], row["impl"]) for row in results["speed"]} == {
+        (variant, impl) for variant in ("A48", "U128") for impl in ("fused", "unfused",
+                                                                    "chunked")}
+    assert results["skipped"] == ["autotune (the interpreter has no autotuner)"]
