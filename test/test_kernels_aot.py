@@ -88,17 +88,17 @@ def test_refuses_to_run_under_the_interpreter():
 
 
 def test_pruning_drops_configs_over_the_shared_memory_and_keeps_stages_apart():
-    """Three stages of a wide tile need more than an H100 has (the autotuner would compile
-    it, then fail to launch it): pruned before compiling. Configs that differ only in their
-    stages are two configs."""
+    """Six pipeline stages of U128's 64 x 32 tile need more shared memory than an H100 has
+    (the autotuner would compile it, then fail to launch it): pruned before compiling.
+    Configs that differ only in their stages are two configs."""
     import clidd_ros.kernels.triton_ops as ops
     cfg = get_config("U128")
     clip = ops._descriptor_config_blocks(cfg.channels, cfg.m)
     configs = ops._autotune_configs((ops.Blocks(64, 1, 32, 8, 1), ops.Blocks(64, 1, 32, 8, 2),
-                                     ops.Blocks(64, 2, 64, 8, 3)), offsets=False)
+                                     ops.Blocks(64, 1, 32, 8, 6)), offsets=False)
     kept = ops.clip_configs(configs, clip, "descriptor", 4, 128, H100_SHARED)
     assert [(c.kwargs["BLOCK_K"], c.num_stages) for c in kept] == [(64, 1), (64, 2)]
-    wide = ops.shared_memory_estimate("descriptor", clip(configs[2]), 3, 4, 128)
+    wide = ops.shared_memory_estimate("descriptor", clip(configs[2]), 6, 4, 128)
     assert wide > H100_SHARED
     def described(kept):
         return [(tuple(c.kwargs.items()), c.num_warps, c.num_stages) for c in kept]

@@ -22,7 +22,6 @@ if not ON_GPU:
     os.environ["TRITON_INTERPRET"] = "1"
 
 triton = pytest.importorskip("triton")
-tl = triton.language
 
 from kernel_inputs import MAX_OFFSET, make_inputs  # noqa: E402
 from triton.runtime.interpreter import InterpretedFunction  # noqa: E402
@@ -364,12 +363,6 @@ def test_shape_errors():
                                 agg_w.to("meta"), agg_b)
 
 
-def _top_left_tap_tile(base, chans, channels, p00, p01, p10, p11, w00, w01, w10, w11):
-    """A faulty build of the sampling: the top-left tap alone, no interpolation."""
-    c = chans[None, None, :]
-    return tl.load(base + p00[:, :, None] + c, mask=c < channels, other=0.0).to(tl.float32)
-
-
 class _FailingLaunch:
     """A kernel whose launch raises, as a GPU that cannot run it does."""
 
@@ -390,12 +383,13 @@ def _image():
     return (gen.random((96, 128)) * 255).astype(np.uint8)
 
 
-@pytest.mark.skipif(ON_GPU, reason="the faulty kernel is swapped in under the interpreter")
 def test_self_test_falls_back_to_torch_on_a_mismatch(monkeypatch, caplog):
-    """A kernel that computes wrong samples fails the start-up self-test: logged once, kept in
-    kernel_fallback (the node's /diagnostics), and every description comes from torch."""
-    # Decorated now: triton.jit reads TRITON_INTERPRET (set by the fixture) when it decorates.
-    monkeypatch.setattr(kernels, "_bilinear_tile", triton.jit(_top_left_tap_tile))
+    """Kernels fed a wrong weight layout (what a layout bug does) compute wrong descriptors:
+    the start-up self-test catches it, logs it once, keeps it in kernel_fallback (the node's
+    /diagnostics), and every description comes from torch."""
+    relaid = kernels._relaid
+    monkeypatch.setattr(kernels, "_relaid",
+                        lambda tensor, layout, make: relaid(tensor, layout, make).flip(0))
     extractor = _extractor("triton")
     with caplog.at_level("WARNING", logger="clidd_ros.extractor"):
         extractor.warm_up(64)
