@@ -26,7 +26,7 @@ def run_aot(*args: str, code: str | None = None) -> subprocess.CompletedProcess:
     command = ["-m", "clidd_ros.tools.bench_cli", "kernel", "--aot", *args]
     if code is not None:  # a patched kernel module, then the same command line
         command = ["-c", f"{code}\nfrom clidd_ros.tools.bench_cli import main\n"
-                         f"raise SystemExit(main({command[3:]!r}))"]
+                         f"raise SystemExit(main({command[2:]!r}))"]
     return subprocess.run([sys.executable, *command], env=env, capture_output=True, text=True,
                           timeout=1500)
 
