@@ -460,3 +460,24 @@ def test_node_diagnostics_report_the_fallback(ros_domain_id, monkeypatch):
             "the fused kernels failed to run: RuntimeError: CUDA error")
     finally:
         ros.close()
+
+
+def test_self_test_tunes_for_the_keypoint_budget_first(monkeypatch):
+    """On a GPU the self-test's first call describes the extractor's max_keypoints on maps of
+    a 480x640 image: the autotuner (keyed on the shapes and switches, never on N) picks its
+    configurations there, so live frames of any keypoint count re-tune nothing."""
+    assert not {"n", "count"} & set(kernels._descriptor_tuned.keys + kernels._offsets_tuned.keys)
+    assert {"HAS_BIAS", "NORMALIZE", "PRECISION"} <= set(kernels._descriptor_tuned.keys)
+    calls = []
+
+    def describe(backend, levels, keypoints, size):
+        calls.append((backend, [tuple(level.shape) for level in levels], keypoints.shape[1],
+                      size))
+        return torch.zeros(1, keypoints.shape[1], 48)
+
+    monkeypatch.setattr(kernels, "INTERPRETED", False)  # what a GPU process has
+    assert kernels.self_test(describe, (4, 4, 4), torch.device("cpu"), 2000) is None
+    assert calls == [("triton", [(1, 4, 240, 320), (1, 4, 60, 80), (1, 4, 15, 20)], 2000,
+                      (480, 640)),
+                     ("triton", [(1, 4, 32, 32), (1, 4, 8, 8), (1, 4, 2, 2)], 40, (64, 64)),
+                     ("torch", [(1, 4, 32, 32), (1, 4, 8, 8), (1, 4, 2, 2)], 40, (64, 64))]
