@@ -642,15 +642,17 @@ def describe_triton(
                                  aggregation_weight, aggregation_bias, *features)
 
 
-SELF_TEST_TOLERANCE = 1e-3  # max abs difference of unit descriptors; a sound kernel: < 1e-5
+# Max abs difference of unit descriptors; the tests hold sound kernels to 1e-4, so only a
+# real fault (a wrong layout, a miscompiled tile) trips it.
+SELF_TEST_TOLERANCE = 1e-3
 SELF_TEST_IMAGE = (64, 64)
 WARM_UP_IMAGE = (480, 640)
 
 
 def self_test(describe: Callable[[str, list[torch.Tensor], torch.Tensor, tuple[int, int]],
                                  torch.Tensor],
-              channels: Sequence[int], device: torch.device, keypoint_budget: int,
-              dtype: torch.dtype = torch.float32) -> str | None:
+              channels: Sequence[int], device: torch.device,
+              keypoint_budget: int) -> str | None:
     """Warm up and check the fused kernels before they serve: None when they agree with torch,
     else the reason (the mismatch, or the error a launch raised), for a fallback to torch.
 
@@ -664,12 +666,12 @@ def self_test(describe: Callable[[str, list[torch.Tensor], torch.Tensor, tuple[i
 
     def inputs(image, count):
         height, width = image
-        levels = [torch.randn(1, c, height // s, width // s, generator=gen).to(device, dtype)
+        levels = [torch.randn(1, c, height // s, width // s, generator=gen).to(device)
                   for c, s in zip(channels, (2, 8, 32), strict=True)]
         keypoints = torch.rand(1, count, 2, generator=gen) * torch.tensor(
             [width - 1.0, height - 1.0])
         keypoints[0, :4] = torch.tensor([[0.0, 0.0], [width - 1.0, height - 1.0],
-                                         [-0.5, height / 2], [width + 2.0, 3.25]])[:count]
+                                         [-0.5, height / 2], [width + 2.0, 3.25]])
         return levels, keypoints.to(device)
 
     try:
@@ -682,11 +684,9 @@ def self_test(describe: Callable[[str, list[torch.Tensor], torch.Tensor, tuple[i
             torch.cuda.synchronize(device)
     except Exception as exc:  # a compile error, OutOfResources, an illegal address ...
         return f"the fused kernels failed to run: {type(exc).__name__}: {exc}"
-    reference = describe("torch", [level.float() for level in levels], keypoints,
-                         SELF_TEST_IMAGE)
-    tolerance = SELF_TEST_TOLERANCE * (5 if dtype == torch.float16 else 1)
-    worst = (fused.float() - reference).abs().max().item()
-    if not worst <= tolerance:  # NaN included
+    reference = describe("torch", levels, keypoints, SELF_TEST_IMAGE)
+    worst = (fused - reference).abs().max().item()
+    if not worst <= SELF_TEST_TOLERANCE:  # NaN included
         return (f"the fused kernels disagree with torch: max |difference| {worst:.3g} > "
-                f"{tolerance:g} on a 40-keypoint self-test")
+                f"{SELF_TEST_TOLERANCE:g} on a 40-keypoint self-test")
     return None
