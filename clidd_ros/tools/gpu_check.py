@@ -3,17 +3,17 @@
     python -m clidd_ros.tools.gpu_check [--out DIR] [--budget-s 270] [--smoke]
 
 Needs torch with CUDA and triton only (no pytest, numpy or matplotlib). Steps, each skipped
-once the budget is spent, each written to DIR/gpu_check.json as it ends:
+once the budget is spent, every figure written to DIR/gpu_check.json as it is measured:
 
-1. ``self_test``: the extractor's start-up self-test (warm-up for 1024 keypoints, then fused
-   vs torch) for A48 and U128.
-2. ``correctness``: explicit blocks (no autotuner), A48 / T64 / L64 / U128 on 480x640 maps,
+1. ``correctness``: explicit blocks (no autotuner), A48 / T64 / L64 / U128 on 480x640 maps,
    batch 2, N = 1, 33 and 1000 (border keypoints first), U128 with 2 x 16,384 keypoints,
    L64 with every descriptor configuration, channels-last maps; fp16 maps for T64 and U128;
    max |fused - torch| <= 1e-4 (fp16: 5e-3) with torch's TF32 off.
-3. ``backward``: gradients of every input against torch autograd (A48, 2 x 300 keypoints).
-4. ``autotune``: U128 and A48 at N = 4096 through the autotuner: each configuration's time
+2. ``backward``: gradients of every input against torch autograd (A48, 2 x 300 keypoints).
+3. ``autotune``: U128 and A48 at N = 4096 through the autotuner: each configuration's time
    (triton's ``configs_timings``), the chosen one, the wall time of the first call.
+4. ``self_test``: the extractor's start-up self-test (fused vs torch on the model's head)
+   for A48 and U128.
 5. ``speed``: fused (autotuned) vs unfused vs chunked at N = 1024, 4096 and 16384 for A48
    and U128: median of CUDA-event timings and peak memory, and the two GPU bars (U128 fused
    >= 2x unfused at N = 4096; A48 fused keypoints/s at N = 16384 >= 50 % of N = 1024).
@@ -76,6 +76,7 @@ class Run:
         self.results.setdefault(section, []).append(row)
         if ok is False:
             self.results["failures"].append(f"{section}: {row.get('case', row)}")
+        self.save()  # row by row: a run cut at its limit keeps what it measured
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -245,13 +246,15 @@ def _check(run: Run, torch) -> int:
         for line in run.results["bars"]:
             run.log(line)
 
-    run.step("self_test", self_test)
     run.step("correctness", correctness)
     run.step("backward", backward)
+    # Before the self-test, which tunes the same keys: a tuner keeps the timings of its last
+    # tuning only, so each variant's are read right after its own.
     if smoke:
         run.results["skipped"].append("autotune (the interpreter has no autotuner)")
     else:
         run.step("autotune", autotune, needs_s=45)
+    run.step("self_test", self_test)
     run.step("speed", speed, needs_s=20)
     failures = run.results["failures"]
     run.log(f"done: {len(failures)} failures {failures or ''}; skipped "
