@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 METHODS = ("dual_softmax", "mnn")
-BLOCK_BYTES = 1 << 20  # one block of similarities, about a core's L2 cache on the CPUs we run on
+BLOCK_BYTES = 4 << 20  # per block; 0.25-4 MiB measured on the 2-core EPYC VM: 4 fastest or equal
 KEEP_BYTES = 16 << 20  # the whole matrix up to 2048 x 2048: one product instead of two
 SHARED_EXP_RANGE = 60.0  # exp(-60) ~ 1e-26: a normal float32, its sums keep full precision
 
