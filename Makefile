@@ -27,6 +27,7 @@ demo: $(STAMP)
 	$(PY) -m clidd_ros.tools.demo
 
 bench: $(STAMP)
+	$(VENV)/bin/clidd-bench match --out docs/bench
 	$(VENV)/bin/clidd-bench all --out docs/bench
 
 # Coverage-guided fuzzing (atheris) of the image and PointCloud2 decoders, FUZZ_SECONDS per

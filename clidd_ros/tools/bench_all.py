@@ -4,8 +4,10 @@ Runs `accuracy` (synthetic homographies over ../shared/data/images/val, ``--limi
 plus the density setting for ``--dense-variants``), then `extract` (every variant and the
 baselines at ``--keypoints``, reading the accuracy rows for the accuracy-vs-FPS plot), all
 into ``--out``, then writes ``--doc`` (default OUT/../benchmarks.md) with the machine, the
-command, the tables, the plots and the bars. The defaults keep the suite under 15 minutes on
-a quiet 2-core CPU (about 9 minutes there); its wall time is printed and recorded.
+command, the tables, the plots, the matching report of the last `clidd-bench match` into the
+same ``--out`` (match.md: its own run and machine lines) and the bars. The defaults keep the
+suite under 15 minutes on a quiet 2-core CPU (about 9 minutes there); its wall time is
+printed and recorded.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import bench_accuracy, bench_extract
+from . import bench_accuracy, bench_extract, bench_match
 from .report import SHARED_VAL_IMAGES, command_line, machine_lines
 
 DEFAULT_OUT = Path("docs/bench")
@@ -100,6 +102,7 @@ def render(doc: Path, out: Path, command: str, machine: list[str], seconds: floa
     ]
     if extract["accuracy_plot"]:
         lines += [f"![accuracy vs FPS]({link}/accuracy_vs_fps.png)", ""]
+    lines += bench_match.section(out)
     lines += ["## Bars", "", *[f"- {b}" for b in extract["bars"]], ""]
     notes = accuracy["notes"] + extract["notes"]
     if notes:

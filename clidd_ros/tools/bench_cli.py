@@ -14,7 +14,7 @@ SUBCOMMANDS = {
     "extract": "per-variant extraction latency split by stage, FLOPs, and baselines",
     "sizes": "FPS against camera resolution and max_image_size, CLIDD beside ORB",
     "kernel": "fused vs unfused description kernel over keypoint counts",
-    "match": "dual-softmax (chunked) vs MNN time and memory",
+    "match": "match() beside extraction, and the matcher node's latency over a bag",
     "accuracy": "MHA / matching precision on synthetic homographies or HPatches",
     "node": "node overhead and drop rate over real DDS",
     "soak": "long run at 30 Hz: latency and RSS over time",
