@@ -273,6 +273,8 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     assert counts["/clidd_demo/features"] >= 1
     if counts.get("/clidd_demo/matches", 0):
         assert (out / "matches.png").is_file()
+        # what the matcher node adds to the features' latency
+        assert re.search(r"latency features -> matches p50 \d+\.\d ms", done.stdout), done.stdout
 
 
 def test_demo_refuses_without_shipped_weights(tmp_path, ros_domain_id):

@@ -273,6 +273,8 @@ def summary(record: Record, played: int, seconds: float) -> list[str]:
     frames = [record.frames[s] for s in sorted(record.frames)]
     out = [f for f in frames if f.keypoints is not None]
     latency = [(f.features_at - f.image_at) * 1e3 for f in out if f.image_at]
+    # what the matcher node adds: the features of a frame seen here -> its matches seen here
+    matcher_ms = [(f.matches_at - f.features_at) * 1e3 for f in out if f.matches_at]
     keypoints = [f.keypoints for f in out]
     matches = [f.matches for f in frames if f.matches is not None]
     gt = [f.gt_fraction for f in frames if f.gt_fraction is not None]
@@ -288,7 +290,8 @@ def summary(record: Record, played: int, seconds: float) -> list[str]:
              f"{extractor.get('lost_in_transport', '?')}, malformed "
              f"{extractor.get('malformed', '?')})",
              f"keypoints p50 {p(keypoints, 50)}, matches p50 {p(matches, 50)}",
-             f"latency image -> features p50 {p(latency, 50)} ms, p99 {p(latency, 99)} ms"]
+             f"latency image -> features p50 {p(latency, 50)} ms, p99 {p(latency, 99)} ms",
+             f"latency features -> matches p50 {p(matcher_ms, 50)} ms, p99 {p(matcher_ms, 99)} ms"]
     if gt:
         lines.append(f"ground truth: {np.mean(gt):.1%} of matches within {GT_PIXELS:.0f} px "
                      f"(mean over {len(gt)} pairs)")
