@@ -13,9 +13,9 @@ column's largest logit lies more than :data:`SHARED_EXP_RANGE` below the largest
 (always for unit descriptors at t <= 30); otherwise the columns take a pass of their own.
 
 Ties (equal scores, e.g. duplicate descriptors) go to the lowest index on both sides, as
-torch.max and numpy.argmax break them. Scores are float32, so two candidates whose scores
-differ by float32 rounding (about 1e-7 relative) may be ordered differently by another
-evaluation of the same formula.
+torch.max and numpy.argmax break them. Scores are float32 (P about 1e-6 relative from its
+float64 value), so two candidates whose scores differ by less, or a P that close to the
+threshold, may fall the other way in another evaluation of the same formula.
 """
 from __future__ import annotations
 
