@@ -24,7 +24,9 @@ import torch
 
 METHODS = ("dual_softmax", "mnn")
 BLOCK_BYTES = 4 << 20  # per block; 0.25-4 MiB measured on the 2-core EPYC VM: 4 fastest or equal
-KEEP_BYTES = 16 << 20  # the whole matrix up to 2048 x 2048: one product instead of two
+# The whole matrix up to 2048 x 2048 (one product instead of two); at 4096 x 4096 recomputing
+# cached blocks measured faster than passes over a 64 MiB matrix out of cache.
+KEEP_BYTES = 16 << 20
 SHARED_EXP_RANGE = 60.0  # exp(-60) ~ 1e-26: a normal float32, its sums keep full precision
 
 
