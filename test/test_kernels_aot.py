@@ -6,15 +6,19 @@ pruning rules themselves are checked without compiling.
 """
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
 
 import pytest
 
-triton = pytest.importorskip("triton")
+from clidd_ros.model.config import VARIANTS, get_config
 
-from clidd_ros.model.config import VARIANTS, get_config  # noqa: E402
+# Not imported here: test_kernels_triton.py must be the first to import triton in the
+# process, under TRITON_INTERPRET=1 (pytest collects every test module before any runs).
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("triton") is None,
+                                reason="triton is not installed")
 
 H100_SHARED = 232448  # bytes per block, the opt-in maximum
 
