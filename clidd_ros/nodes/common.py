@@ -861,6 +861,10 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
                 executor.spin_until_future_complete(node.finished)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except rclpy_implementation.RCLError:
+            if context.ok():
+                raise
+            # a signal shut the context down while the executor was making its wait set
         finally:
             executor.shutdown()
         node.close()
