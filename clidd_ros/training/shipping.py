@@ -238,8 +238,9 @@ def judge(variant: str, candidate: Path, pose: Path, homography: Path | None,
             "the gain is within the noise of these pairs")
     worst = comparison.worst_left_out
     if worst is not None and worst[1] < 0:
+        carried = ": one scene carries the gain" if comparison.delta > 0 else ""
         verdict.failures.append(f"with {worst[0]} left out the AUC@10 change is "
-                                f"{worst[1]:+.2f}: one scene carries the gain")
+                                f"{worst[1]:+.2f}{carried}")
     if evd is not None and evd[1] < evd[0]:
         verdict.failures.append(f"EVD MHA@3 falls {evd[0]:.1f} -> {evd[1]:.1f}")
     return verdict
