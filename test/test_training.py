@@ -76,21 +76,8 @@ def test_short_training_run_reduces_loss_and_exports_loadable_weights(tmp_path):
     from clidd_ros import Extractor
     from clidd_ros.training.trainer import TrainConfig, train
 
-    rng = np.random.default_rng(0)
-    crops, counts, keypoints, descriptors = [], [], [], []
-    for _ in range(4):  # synthetic crops with blob-like structure; keypoints at the blobs
-        crop = np.zeros((64, 64, 3), np.uint8)
-        points = rng.uniform(8, 56, (40, 2)).astype(np.float32)
-        for x, y in points.astype(int):
-            crop[y - 2:y + 3, x - 2:x + 3] = rng.integers(80, 255, 3)
-        crops.append(crop)
-        counts.append(len(points))
-        keypoints.append(points)
-        descriptors.append(F.normalize(torch.randn(40, 128), dim=1).numpy().astype(np.float16))
-    cache = tmp_path / "cache.npz"
-    np.savez(cache, crops=np.stack(crops), counts=np.array(counts),
-             keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
-             crop_size=64, seed=0)
+    cache = _blob_cache(tmp_path / "cache.npz")  # synthetic crops, keypoints at the blobs
+    crops = np.load(cache)["crops"]
     out = tmp_path / "run"
     # "auto": the CPU here, the GPU where one is visible, so a GPU machine runs this test there
     cfg = TrainConfig(variant="A48", cache=str(cache), out=str(out), iterations=60,

@@ -94,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"clidd-train ship: {args.variant} not shipped; the shipped file and the "
                   "manifest are unchanged", file=sys.stderr)
             return 1
-        entry = ship(verdict, args.candidate, args.weights_dir, args.real_pose, homography,
-                     args.metrics, args.reason if args.force else None, rule)
+        entry = ship(verdict, args.candidate, args.weights_dir, homography, args.metrics,
+                     args.reason if args.force else None, rule)
     except ShipError as exc:
         print(f"clidd-train {args.command}: {exc}", file=sys.stderr)
         return 2

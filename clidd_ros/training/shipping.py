@@ -144,6 +144,8 @@ class Verdict:
     shipped_auc: float
     candidate_auc: float
     evd_mha3: tuple[float, float] | None  # (shipped, candidate), None when not measured
+    candidate_row: dict = field(repr=False, default_factory=dict)  # its pose results row
+    pose_rows: list[dict] = field(repr=False, default_factory=list)  # the whole results file
     failures: list[str] = field(default_factory=list)
 
     @property
@@ -231,7 +233,8 @@ def judge(variant: str, candidate: Path, pose: Path, homography: Path | None,
                     for sha, what in ((shipped_sha, f"the shipped {variant}"),
                                       (candidate_sha, str(candidate))))
     verdict = Verdict(variant, shipped_sha, candidate_sha, comparison,
-                      float(shipped_row["AUC@10"]), float(candidate_row["AUC@10"]), evd)
+                      float(shipped_row["AUC@10"]), float(candidate_row["AUC@10"]), evd,
+                      candidate_row, pose_rows)
     if comparison.low <= 0:
         verdict.failures.append(
             f"the 5th percentile of the AUC@10 change is {comparison.low:+.2f}, not above 0: "
@@ -279,7 +282,7 @@ def run_summary(candidate: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def ship(verdict: Verdict, candidate: Path, weights_dir: Path, pose: Path,
+def ship(verdict: Verdict, candidate: Path, weights_dir: Path,
          homography: Path | None = None, synthetic: list[Path] = (),
          forced_reason: str | None = None, rule: ShipRule = ShipRule()) -> dict:
     """Copy the candidate over the shipped file and write its manifest entry. A verdict that
@@ -290,7 +293,6 @@ def ship(verdict: Verdict, candidate: Path, weights_dir: Path, pose: Path,
     summary = run_summary(candidate)
     manifest = load_manifest(weights_dir)
     previous = manifest["variants"].get(verdict.variant, {})
-    pose_rows = read_rows(pose)
     target = weights_dir / f"{verdict.variant}{EXTENSION}"
     entry = {
         "file": target.name,
@@ -305,11 +307,10 @@ def ship(verdict: Verdict, candidate: Path, weights_dir: Path, pose: Path,
     }
     if "init" in summary:
         entry["fine_tuned_from"] = _origin(summary["init"], previous)
-    candidate_row = find_row(pose_rows, verdict.candidate_sha256, rule.keypoints,
-                             str(candidate), pose)
     entry["real_metrics"] = {"pose": {
-        **pose_record(candidate_row, rule.keypoints, rule.draws, rule.seed),
-        "candidates_sha256": candidates_measured(previous, pose_rows, verdict.variant)}}
+        **pose_record(verdict.candidate_row, rule.keypoints, rule.draws, rule.seed),
+        "candidates_sha256": candidates_measured(previous, verdict.pose_rows,
+                                                 verdict.variant)}}
     entry["real_metrics"]["pose"]["candidates_measured"] = len(
         entry["real_metrics"]["pose"]["candidates_sha256"])
     if homography is not None:
