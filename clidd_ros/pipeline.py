@@ -18,6 +18,7 @@ never imports rclpy:
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -43,6 +44,7 @@ from .extractor import Extractor, Features, network_size
 from .kernels import BACKENDS
 from .matching import METHODS, match
 from .model.config import VARIANTS
+from .model.weights import load_manifest
 from .rig import BatchInput, batch_input, extract_batch
 from .variant_select import PAPER_ORDER, Decision, select_variant, timing_image
 
@@ -375,16 +377,28 @@ class SetResult:
     total_ms: float  # the whole set's extraction time (0 when no image was good)
 
 
+AUTO_METHOD = "auto"
+
+
 @dataclass(frozen=True)
 class MatchSettings:
-    method: str = "dual_softmax"
+    """How two frames' features are matched (:func:`clidd_ros.matching.match`).
+
+    ``method: auto`` (the default) takes, per variant, the settings measured for its shipped
+    weights on real pairs: the manifest's ``matcher`` entry (``clidd-train record --matchers``,
+    chosen by :func:`clidd_ros.evaluation.matchers.choose_settings`); the temperature,
+    threshold and ratio given here then serve only a variant without that entry, which is
+    matched by dual-softmax with them. Any other method uses exactly the values given."""
+
+    method: str = AUTO_METHOD
     temperature: float = 20.0
     threshold: float = 0.01
     ratio: float = 0.0  # Lowe ratio for mnn; 0 disables
 
-    def problem(self) -> str | None:
-        if self.method not in METHODS:
-            return f"method {self.method!r} is not one of {', '.join(METHODS)}"
+    def problem(self, allow_auto: bool = True) -> str | None:
+        methods = (*METHODS, AUTO_METHOD) if allow_auto else METHODS
+        if self.method not in methods:
+            return f"method {self.method!r} is not one of {', '.join(methods)}"
         if not self.temperature > 0:
             return f"temperature must be > 0, got {self.temperature}"
         if not 0.0 <= self.ratio <= 1.0:
@@ -394,6 +408,40 @@ class MatchSettings:
     def updated(self, values: dict[str, Any]) -> MatchSettings:
         names = self.__dataclass_fields__
         return replace(self, **{key: value for key, value in values.items() if key in names})
+
+    def resolved(self, variant: str) -> MatchSettings:
+        """The settings that match ``variant``'s features (``auto`` looked up, see above)."""
+        if self.method != AUTO_METHOD:
+            return self
+        measured = _measured_matchers().get(variant)
+        return measured if measured is not None else replace(self, method="dual_softmax")
+
+    def describe(self) -> str:
+        if self.method == "mnn":
+            words = [f"threshold {self.threshold:g}" if self.threshold > 0 else "",
+                     f"ratio {self.ratio:g}" if self.ratio else ""]
+        else:
+            words = [f"temperature {self.temperature:g}", f"threshold {self.threshold:g}"]
+        return " ".join([self.method, *filter(None, words)])
+
+    def match(self, descriptors0, descriptors1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(idx0, idx1, confidence) of two descriptor sets; ``auto`` must be resolved first."""
+        if self.method == AUTO_METHOD:
+            raise ValueError("method auto is resolved per variant first (MatchSettings.resolved)")
+        return match(descriptors0, descriptors1, method=self.method,
+                     temperature=self.temperature, threshold=self.threshold,
+                     ratio=self.ratio or None)
+
+
+@functools.lru_cache(maxsize=1)
+def _measured_matchers() -> dict[str, MatchSettings]:
+    """{variant: measured MatchSettings} from the shipped manifest, read once per process."""
+    measured = {}
+    for variant, entry in load_manifest().get("variants", {}).items():
+        settings = entry.get("matcher", {}).get("settings")
+        if settings:
+            measured[variant] = MatchSettings(**settings)
+    return measured
 
 
 def decode_features(msg) -> FeaturesMessage:
@@ -433,6 +481,7 @@ class FrameMatcher:
         self.settings = settings
         self._matches_cls = matches_cls
         self._last_refusal: str | None = None
+        self.last_used: str | None = None  # the settings that matched the last pair, in words
 
     def match(self, frame0: FeaturesMessage, frame1: FeaturesMessage) -> MatchResult | Incompatible:
         reason = _incompatibility(frame0, frame1)
@@ -441,12 +490,10 @@ class FrameMatcher:
             self._last_refusal = reason
             return Incompatible(reason, warn)
         self._last_refusal = None
-        settings = self.settings
+        settings = self.settings.resolved(frame0.variant)
+        self.last_used = settings.describe()
         start = time.perf_counter()
-        idx0, idx1, confidence = match(
-            frame0.descriptors, frame1.descriptors, method=settings.method,
-            temperature=settings.temperature, threshold=settings.threshold,
-            ratio=settings.ratio or None)
+        idx0, idx1, confidence = settings.match(frame0.descriptors, frame1.descriptors)
         match_ms = (time.perf_counter() - start) * 1e3
         message = matches_to_pointcloud2(
             frame0.keypoints[idx0], frame1.keypoints[idx1], confidence, idx0, idx1,

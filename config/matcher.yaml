@@ -8,9 +8,11 @@
     # cameras, matched as pairs and sequential say. One of: sequential, pair, rig. Read-only: set
     # it at start-up (--ros-args -p / --params-file).
     mode: "sequential"
-    # Matching rule: dual_softmax (the paper's) or mnn (mutual nearest neighbours). One of:
-    # dual_softmax, mnn.
-    method: "dual_softmax"
+    # Matching rule: auto (per variant, the settings measured for its shipped weights on real
+    # pairs, from the weights manifest; dual_softmax with the values below for a variant without
+    # them), dual_softmax (the paper's) or mnn (mutual nearest neighbours) with the values below.
+    # One of: auto, dual_softmax, mnn.
+    method: "auto"
     # Dual-softmax temperature t (scores are softmax(t S) twice).
     temperature: 20.0
     # dual_softmax: minimum match probability; mnn: minimum cosine similarity (0 disables).

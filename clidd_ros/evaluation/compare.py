@@ -130,9 +130,10 @@ def paired_comparison(reference: dict, candidate: dict, draws: int = BOOTSTRAP_D
     per_scene, left_out = {}, {}
     for scene in dict.fromkeys(scenes):
         inside = np.array(scenes) == scene
-        within, without = (auc_of_draws(both[:, part], threshold) for part in (inside, ~inside))
+        within = auc_of_draws(both[:, inside], threshold)
         per_scene[scene] = float(within[1] - within[0])
-        if without.size and (~inside).any():
+        if (~inside).any():  # one scene alone has no pairs left without it
+            without = auc_of_draws(both[:, ~inside], threshold)
             left_out[scene] = float(without[1] - without[0])
     return PairedComparison(float(delta[1] - delta[0]), float(low), float(high), per_scene,
                             left_out, len(keys), draws, seed)

@@ -28,6 +28,7 @@ class Method:
     matcher: str = "mnn"  # for float descriptors; binary ones are always matched by MNN
     weights_sha256: str | None = None  # the CLIDD weights evaluated (results name them)
     keypoints: str | None = None  # CLIDD rows: "subpixel" (the default) or "integer"
+    variant: str | None = None  # CLIDD rows: the variant
 
     def match(self, desc0: np.ndarray, desc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mutual nearest neighbours (the default protocol) or dual-softmax (the paper's
@@ -66,7 +67,7 @@ def clidd_method(variant: str, weights=None, max_keypoints: int = 1024, **kwargs
     if kwargs.get("max_image_size"):
         label += f" max {kwargs['max_image_size']} px"
     return Method(label, detect, weights_sha256=extractor.weights_sha256(),
-                  keypoints=keypoint_mode(extractor.subpixel))
+                  keypoints=keypoint_mode(extractor.subpixel), variant=variant)
 
 
 def keypoint_mode(subpixel: bool) -> str:

@@ -163,34 +163,55 @@ def evaluate_scenes(method: Method, scenes: list[PoseScene], threshold_px: float
 
     Each image is detected once, however many pairs it is in; ``on_pair`` is called after each
     pair (a progress bar)."""
-    results, detect_times = [], []
+    by_matcher, seconds = evaluate_matchers(method.detect, {method.matcher: method.match},
+                                            scenes, threshold_px, on_pair)
+    return by_matcher[method.matcher], seconds
+
+
+Matcher = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def evaluate_matchers(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                      matchers: dict[str, Matcher], scenes: list[PoseScene],
+                      threshold_px: float = 1.0, on_pair: Callable[[], object] | None = None
+                      ) -> tuple[dict[str, list[PoseResult]], float]:
+    """{matcher name: per-pair results} of one detector matched by each of ``matchers``
+    (descriptors -> idx0, idx1), and the mean detection time per image (seconds). Each image is
+    detected once for all of them; ``on_pair`` is called after each pair."""
+    results: dict[str, list[PoseResult]] = {name: [] for name in matchers}
+    detect_times = []
     for scene in scenes:
         features = {}
 
-        def detect(name, scene=scene, features=features):
+        def detected(name, scene=scene, features=features):
             if name not in features:
                 image = load_rgb(scene.image_dir / name)
                 start = time.perf_counter()
-                features[name] = method.detect(image)
+                features[name] = detect(image)
                 detect_times.append(time.perf_counter() - start)
             return features[name]
 
         for name0, name1 in scene.pairs:
-            (kps0, desc0), (kps1, desc1) = detect(name0), detect(name1)
-            idx0, idx1 = method.match(desc0, desc1)
+            (kps0, desc0), (kps1, desc1) = detected(name0), detected(name1)
             cam0, cam1 = scene.cameras[name0], scene.cameras[name1]
-            estimate = estimate_relative_pose(kps0[idx0], kps1[idx1], cam0.K, cam1.K,
-                                              threshold_px)
-            if estimate is None:
-                error, inliers = FAILED_DEG, 0
-            else:
-                r_true, t_true = relative_pose(cam0, cam1)
-                error = max(pose_error(estimate[0], estimate[1], r_true, t_true))
-                inliers = estimate[2]
-            results.append(PoseResult(scene.name, (name0, name1), error, len(idx0), inliers))
+            for matcher_name, matcher in matchers.items():
+                idx0, idx1 = matcher(desc0, desc1)
+                results[matcher_name].append(_pair_result(
+                    scene.name, (name0, name1), kps0[idx0], kps1[idx1], cam0, cam1,
+                    threshold_px))
             if on_pair is not None:
                 on_pair()
     return results, float(np.mean(detect_times)) if detect_times else 0.0
+
+
+def _pair_result(scene: str, pair: tuple[str, str], points0: np.ndarray, points1: np.ndarray,
+                 cam0: Camera, cam1: Camera, threshold_px: float) -> PoseResult:
+    estimate = estimate_relative_pose(points0, points1, cam0.K, cam1.K, threshold_px)
+    if estimate is None:
+        return PoseResult(scene, pair, FAILED_DEG, len(points0), 0)
+    r_true, t_true = relative_pose(cam0, cam1)
+    error = max(pose_error(estimate[0], estimate[1], r_true, t_true))
+    return PoseResult(scene, pair, error, len(points0), estimate[2])
 
 
 def leave_one_scene_out(results: list[PoseResult], threshold: int = 10) -> dict[str, float]:

@@ -23,6 +23,7 @@ from collections import deque
 
 from ..matching import METHODS
 from ..pipeline import (
+    AUTO_METHOD,
     ApproximateSync,
     FrameMatcher,
     Incompatible,
@@ -77,8 +78,10 @@ PARAMS = (
           "`features`; pair: `features0` against `features1`, approximately time-synchronised; "
           "rig: the sets of `<cam>/features` of the cameras, matched as pairs and sequential "
           "say.", choices=("sequential", "pair", "rig"), read_only=True),
-    Param("method", "dual_softmax", "Matching rule: dual_softmax (the paper's) or mnn "
-          "(mutual nearest neighbours).", choices=METHODS),
+    Param("method", AUTO_METHOD, "Matching rule: auto (per variant, the settings measured for "
+          "its shipped weights on real pairs, from the weights manifest; dual_softmax with the "
+          "values below for a variant without them), dual_softmax (the paper's) or mnn "
+          "(mutual nearest neighbours) with the values below.", choices=(AUTO_METHOD, *METHODS)),
     Param("temperature", 20.0, "Dual-softmax temperature t (scores are softmax(t S) twice).",
           float_range=(0.01, 1000.0)),
     Param("threshold", 0.01, "dual_softmax: minimum match probability; mnn: minimum cosine "
@@ -403,6 +406,7 @@ def _node_class():
                 **values, "mode": mode,
                 "method": settings.method, "temperature": settings.temperature,
                 "threshold": settings.threshold, "ratio": settings.ratio,
+                "matched_with": self.matcher.last_used or "",
             }
 
     return MatcherNode

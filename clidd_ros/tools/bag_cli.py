@@ -34,7 +34,8 @@ EXTRACTOR_OPTIONS = (  # (flag, ExtractorSettings field, type, help)
     ("--max-image-size", "max_image_size", int, "longer side the network runs at; 0 = input"),
 )
 MATCH_OPTIONS = (
-    ("--method", "method", str, "dual_softmax (default) or mnn"),
+    ("--method", "method", str, "auto (default: the variant's measured settings, see "
+     "config/matcher.yaml), dual_softmax or mnn"),
     ("--temperature", "temperature", float, "dual-softmax temperature (default 20)"),
     ("--threshold", "threshold", float, "dual_softmax: min probability; mnn: min similarity"),
     ("--ratio", "ratio", float, "mnn only: Lowe ratio, 0 disables (default 0)"),

@@ -19,15 +19,18 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+from dataclasses import asdict
 import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
+from ..evaluation.matchers import DEFAULT_SPECS, parse_spec, spec_of
 from ..evaluation.methods import MATCHERS, row_keypoints
 from ..evaluation.pose import (
     AUC_THRESHOLDS,
     LEAVE_ONE_OUT,
+    evaluate_matchers,
     evaluate_scenes,
     leave_one_scene_out,
     load_scenes,
@@ -94,6 +97,12 @@ def build_pose_parser() -> argparse.ArgumentParser:
                         help="no progress bar (on stderr, one step per pair and method)")
     parser.add_argument("--plot", action="store_true",
                         help="with --out: auc_vs_fps.png (AUC@10 against extraction FPS)")
+    parser.add_argument("--matchers", default=None, metavar="SPEC,SPEC,...",
+                        help="CLIDD rows: match every pair with each of these settings "
+                             "(METHOD[:NAME=VALUE...], e.g. mnn:ratio=0.95 or "
+                             "dual_softmax:temperature=10), each image detected once; 'grid' = "
+                             f"{','.join(DEFAULT_SPECS)}. One row per setting, named "
+                             "'METHOD [SPEC]', for clidd-train record --matchers")
     _add_method_arguments(parser, 2048)
     return parser
 
@@ -263,6 +272,32 @@ def _pose_row(method, pair_results, seconds: float, names: list[str]) -> dict:
                               "inliers": r.inliers} for r in pair_results]}
 
 
+def matcher_settings(text: str | None) -> dict:
+    """{spec: MatchSettings} of --matchers (each spec as spec_of writes it back)."""
+    if not text:
+        return {}
+    specs = DEFAULT_SPECS if text.strip() == "grid" else [t for t in text.split(",") if t.strip()]
+    settings = {}
+    for spec in specs:
+        parsed = parse_spec(spec)
+        settings[spec_of(parsed)] = parsed
+    return settings
+
+
+def _matcher_rows(method, settings: dict, scenes, threshold_px: float, on_pair,
+                  names: list[str]) -> list[dict]:
+    """One row per matcher setting of one CLIDD method, each image detected once."""
+    matchers = {spec: (lambda d0, d1, s=s: s.match(d0, d1)[:2]) for spec, s in settings.items()}
+    by_spec, seconds = evaluate_matchers(method.detect, matchers, scenes, threshold_px, on_pair)
+    rows = []
+    for spec, pair_results in by_spec.items():
+        row = _pose_row(method, pair_results, seconds, names)
+        row.update(method=f"{method.name} [{spec}]", matcher=spec,
+                   match_settings=asdict(settings[spec]), variant=method.variant)
+        rows.append(row)
+    return rows
+
+
 def run_pose(args) -> int:
     _set_threads(args.threads)
     scenes = load_scenes(args.root)
@@ -273,6 +308,7 @@ def run_pose(args) -> int:
           f"({args.threshold_px} px / focal), error = max(rotation, translation direction), "
           "failure = 180 deg")
     names = [s.name for s in scenes]
+    settings = matcher_settings(args.matchers)
     print(f"{'method':<28}" + "".join(f"{f'AUC@{t}':>8}" for t in AUC_THRESHOLDS)
           + f"{'match':>7}{'inl':>6}{'FPS':>7}  AUC@10 per scene: " + " ".join(names),
           flush=True)
@@ -282,15 +318,20 @@ def run_pose(args) -> int:
               disable=args.no_progress) as bar:
         for method in methods:
             bar.set_postfix_str(method.name, refresh=False)
-            pair_results, seconds = evaluate_scenes(method, scenes, args.threshold_px,
-                                                    on_pair=bar.update)
-            row = _pose_row(method, pair_results, seconds, names)
-            results.append(row)
-            bar.write(f"{row['method']:<28}"
-                      + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
-                      + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
-                      + " ".join(f"{row['scenes'][n]['AUC@10']:.1f}" for n in names),
-                      file=sys.stdout)
+            if settings and method.variant:
+                rows = _matcher_rows(method, settings, scenes, args.threshold_px, bar.update,
+                                     names)
+            else:
+                pair_results, seconds = evaluate_scenes(method, scenes, args.threshold_px,
+                                                        on_pair=bar.update)
+                rows = [_pose_row(method, pair_results, seconds, names)]
+            for row in rows:
+                results.append(row)
+                bar.write(f"{row['method']:<28}"
+                          + "".join(f"{row[f'AUC@{t}']:>8.1f}" for t in AUC_THRESHOLDS)
+                          + f"{row['matches']:>7.0f}{row['inliers']:>6.0f}{row['fps']:>7.1f}  "
+                          + " ".join(f"{row['scenes'][n]['AUC@10']:.1f}" for n in names),
+                          file=sys.stdout)
             sys.stdout.flush()
     gains = gains_against_first(results)
     for line in gains:

@@ -2,7 +2,8 @@
 
   clidd-train ship --variant V --candidate RUN/V.pt --real-pose POSE.json
       [--real-homography EVD.json] [--metrics VAL.json] [--force --reason TEXT]
-  clidd-train record --real-pose POSE.json [...] [--real-homography ...] [--metrics ...] [V ...]
+  clidd-train record --real-pose POSE.json [...] [--real-homography ...] [--metrics ...]
+      [--matchers MATCHERS.json] [V ...]
 
 `ship` exits 0 when the candidate replaced the shipped file, 1 when the rule refused it
 (nothing on disk changes; the table says why), 2 when it cannot be judged (a missing file
@@ -55,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_argument("--real-pose", type=Path, action="append", default=[],
                         help="clidd-eval pose results; every file of a variant they measured "
                              "counts as a candidate tried on these pairs")
+    record.add_argument("--matchers", type=Path, action="append", default=[],
+                        help="clidd-eval pose --matchers results: each variant's matcher "
+                             "settings (method: auto) chosen from the rows of its shipped file")
     _common(record)
     return parser
 
@@ -76,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "record":
             for line in record_shipped(args.weights_dir, args.variants, args.real_pose,
-                                       args.real_homography, args.metrics, rule):
+                                       args.real_homography, args.metrics, rule,
+                                       args.matchers):
                 print(line)
             if args.table is not None:
                 args.table.parent.mkdir(parents=True, exist_ok=True)

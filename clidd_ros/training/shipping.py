@@ -26,6 +26,7 @@ from ..evaluation.compare import (
     auc_interval,
     paired_comparison,
 )
+from ..evaluation.matchers import choose_settings
 from ..evaluation.methods import row_keypoints
 from ..evaluation.pose import LEAVE_ONE_OUT, row_leave_one_scene_out
 from ..model.config import VARIANTS
@@ -41,6 +42,9 @@ REAL_HOMOGRAPHY_PROTOCOL = ("clidd-eval homography --root ../shared/data/realval
                             "14 extreme-viewpoint planar pairs (EVD), 2048 {keypoints} "
                             "keypoints, MNN, USAC_MAGSAC 3 px, MHA@t = % of pairs with mean "
                             "corner error <= t")
+MATCHER_PROTOCOL = ("clidd-eval pose --matchers on ../shared/data/realval/pose: the real-pose "
+                    "protocol above with each matcher setting on the same 2048 {keypoints} "
+                    "keypoints of the shipped file")
 SYNTHETIC_PROTOCOL = ("clidd-eval on ../shared/data/images/val: 62 synthetic homography "
                       "pairs, 640x480, 1024 {keypoints} keypoints, MNN, USAC_MAGSAC, seed 0")
 POSE_KEYS = ("AUC@5", "AUC@10", "AUC@20", "median_error_deg", "matches", "inliers", "pairs")
@@ -334,15 +338,17 @@ def ship(verdict: Verdict, candidate: Path, weights_dir: Path,
 
 def record_shipped(weights_dir: Path, variants: list[str], pose: list[Path] = (),
                    homography: list[Path] = (), synthetic: list[Path] = (),
-                   rule: ShipRule = ShipRule()) -> list[str]:
+                   rule: ShipRule = ShipRule(), matchers: list[Path] = ()) -> list[str]:
     """Record the metrics measured on the shipped files themselves (rows naming their
-    sha256) and count every file of each variant the pose results measured; returns what was
+    sha256), count every file of each variant the pose results measured, and record the
+    matcher settings chosen from ``clidd-eval pose --matchers`` results; returns what was
     recorded, one line per variant."""
     manifest = load_manifest(weights_dir)
     pose_rows = [row for path in pose for row in read_rows(path)]
     shipped_rows = {}
     homography_rows = [row for path in homography for row in read_rows(path)]
     synthetic_rows = [row for path in synthetic for row in read_rows(path)]
+    matcher_choices = _matcher_choices(manifest, matchers, rule)
     done = []
     for variant in variants:
         entry = manifest["variants"].get(variant)
@@ -370,12 +376,32 @@ def record_shipped(weights_dir: Path, variants: list[str], pose: list[Path] = ()
             entry["metrics"] = metrics
             entry["metrics_protocol"] = SYNTHETIC_PROTOCOL.format(**_mode_words(rule.keypoints))
             what.append("synthetic")
+        if variant in matcher_choices:
+            entry["matcher"] = matcher_choices[variant]
+            what.append(f"matcher ({matcher_choices[variant]['spec']})")
         if what:
             done.append(f"{variant}: recorded {', '.join(what)} metrics of {sha[:12]}")
     for variant, versus in versus_records(shipped_rows, rule).items():
         manifest["variants"][variant]["real_metrics"]["pose"]["versus"] = versus
     write_manifest(weights_dir, manifest)
     return done
+
+
+def _matcher_choices(manifest: dict, matchers: list[Path], rule: ShipRule) -> dict[str, dict]:
+    """{variant: matcher record} from the setting rows measured on each shipped file."""
+    shipped = {v: e["sha256"] for v, e in manifest["variants"].items()}
+    rows, sources = [], {}
+    for path in matchers:
+        for row in read_rows(path):
+            if (row.get("match_settings") and row_keypoints(row) == rule.keypoints
+                    and shipped.get(row.get("variant")) == row.get("weights_sha256")):
+                rows.append(row)
+                sources[row["variant"]] = Path(path).name
+    choices = choose_settings(rows, rule.draws, rule.seed)
+    for variant, choice in choices.items():
+        choice["results"] = sources[variant]
+        choice["protocol"] = MATCHER_PROTOCOL.format(**_mode_words(rule.keypoints))
+    return choices
 
 
 def versus_records(rows: dict[str, dict], rule: ShipRule = ShipRule()) -> dict[str, dict]:
