@@ -550,21 +550,59 @@ def draw_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
     return canvas
 
 
+INLIER_BGR = (0, 200, 0)
+OUTLIER_BGR = (0, 0, 230)
+UNCHECKED_BGR = (0, 215, 255)  # too few matches to fit a fundamental matrix
+
+
+def match_inliers(points0: np.ndarray, points1: np.ndarray) -> np.ndarray | None:
+    """Inlier mask of a fundamental matrix fitted by USAC_MAGSAC at 1 px (epipolar
+    consistency: right for any rigid scene); None with fewer than 8 matches or no fit."""
+    if len(points0) < 8:
+        return None
+    _, mask = cv2.findFundamentalMat(np.float32(points0), np.float32(points1), cv2.USAC_MAGSAC,
+                                     1.0, 0.999, 1000)
+    return None if mask is None else mask.ravel().astype(bool)
+
+
 def draw_matches(image0: np.ndarray, image1: np.ndarray, points0: np.ndarray,
-                 points1: np.ndarray, max_lines: int = 300) -> np.ndarray:
-    """Side-by-side images with a line per match (an evenly spaced subset past max_lines)."""
+                 points1: np.ndarray, max_lines: int = 150, *,
+                 inliers: np.ndarray | None = None) -> np.ndarray:
+    """The two images side by side (image0 left) with a line per match: inliers green,
+    outliers red, yellow when fewer than 8 matches leave nothing to check against.
+
+    ``inliers``: a boolean mask per match; None fits a fundamental matrix
+    (:func:`match_inliers`). Past ``max_lines`` matches an evenly spaced subset is drawn; a
+    caption on the top left gives the counts of all matches. Returns BGR uint8 of
+    height max(h0, h1) and width w0 + w1.
+    """
+    points0, points1 = np.asarray(points0, np.float32), np.asarray(points1, np.float32)
+    if inliers is None:
+        inliers = match_inliers(points0, points1)
     left, right = to_bgr8(image0), to_bgr8(image1)
     height = max(left.shape[0], right.shape[0])
     canvas = np.zeros((height, left.shape[1] + right.shape[1], 3), np.uint8)
-    canvas[:left.shape[0], :left.shape[1]] = left
-    canvas[:right.shape[0], left.shape[1]:] = right
-    step = max(1, len(points0) // max_lines)
+    # Dimmed frames so the coloured lines stand out on any texture.
+    canvas[:left.shape[0], :left.shape[1]] = left // 4 * 3
+    canvas[:right.shape[0], left.shape[1]:] = right // 4 * 3
+    shown = np.linspace(0, len(points0) - 1, min(len(points0), max_lines)).round().astype(int)
     offset = np.array([left.shape[1], 0], np.float32)
-    for index, (p0, p1) in enumerate(zip(points0[::step], points1[::step] + offset, strict=True)):
-        colour = tuple(int(c) for c in cv2.applyColorMap(
-            np.uint8([[index * 37 % 256]]), cv2.COLORMAP_HSV)[0, 0])
-        a, b = tuple(int(v) for v in np.round(p0)), tuple(int(v) for v in np.round(p1))
+    for index in shown:
+        colour = (UNCHECKED_BGR if inliers is None else
+                  INLIER_BGR if inliers[index] else OUTLIER_BGR)
+        a = tuple(int(v) for v in np.round(points0[index]))
+        b = tuple(int(v) for v in np.round(points1[index] + offset))
         cv2.line(canvas, a, b, colour, 1, cv2.LINE_AA)
-        cv2.circle(canvas, a, 2, colour, 1, cv2.LINE_AA)
-        cv2.circle(canvas, b, 2, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, a, 3, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, b, 3, colour, 1, cv2.LINE_AA)
+    caption = f"{len(points0)} matches"
+    if inliers is not None:
+        caption += f", {int(inliers.sum())} inliers (green), {int((~inliers).sum())} outliers (red)"
+    if len(shown) < len(points0):
+        caption += f"; {len(shown)} drawn"
+    scale = max(0.4, height / 800)
+    (width, text_height), _ = cv2.getTextSize(caption, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(canvas, (0, 0), (width + 8, text_height + 10), (0, 0, 0), cv2.FILLED)
+    cv2.putText(canvas, caption, (4, text_height + 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                (255, 255, 255), 1, cv2.LINE_AA)
     return canvas

@@ -24,8 +24,8 @@ COPY_IGNORE = shutil.ignore_patterns(".venv", ".git", "runs", "cache", "build", 
 
 def readme_copy_step() -> tuple[Path, Path]:
     """(the folder the README's colcon section copies into the workspace, and where to, below
-    the home folder), reading its `mkdir -p` and `cp -r` as the shell does: cp -r into a folder
-    that exists copies under the source's own name. The README's commands run from the
+    the home folder), reading its `mkdir -p` and `cp -r` (or `rsync`) as the shell does: cp -r
+    into a folder that exists copies under the source's own name. The README's commands run from the
     repository root."""
     section = (REPO / "README.md").read_text().split("(colcon)\n", 1)[1]
     block = section.split("```bash\n", 1)[1].split("```", 1)[0]
@@ -38,6 +38,13 @@ def readme_copy_step() -> tuple[Path, Path]:
                 source, target = command[2], command[3].removeprefix("~/").rstrip("/")
                 if target in made:
                     target = f"{target}/{Path(source).name}"
+                return (REPO / source).resolve(), Path(target)
+            elif command[:1] == ["rsync"]:
+                # rsync -a [--exclude X]... SOURCE/ TARGET/: the source's contents into TARGET
+                paths = [arg for before, arg in zip(command, command[1:], strict=False)
+                         if not arg.startswith("-") and before != "--exclude"]
+                source, target = paths[0], paths[1].removeprefix("~/").rstrip("/")
+                assert source.endswith("/"), "rsync without a trailing / nests the folder"
                 return (REPO / source).resolve(), Path(target)
     raise AssertionError("the README's colcon section copies nothing into a workspace")
 

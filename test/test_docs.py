@@ -1,0 +1,319 @@
+"""The user docs (README.md, docs/*.md) stay true: no dated run narrative, every command in a
+```bash block is checked against the real tool (or marked as a placeholder), the README's
+variant table is what its generator prints, and the matches picture is drawn as documented."""
+from __future__ import annotations
+
+import ast
+import contextlib
+import importlib
+import io
+import os
+import re
+import shlex
+import subprocess
+import sys
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+USER_DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]  # not docs/results/
+
+# Words of a lab notebook, not of a user guide: dated runs, issue numbers, rounds of work,
+# sessions, which machine was lent. Dated results belong in docs/results/.
+NARRATIVE = [
+    (re.compile(r"\b20\d\d-\d\d-\d\d\b"), "a date"),
+    (re.compile(r"\bissues? \d+", re.I), "an issue number"),
+    (re.compile(r"\bissue [\"'`]", re.I), "an issue by name"),
+    (re.compile(r"\b(this|that|earlier|later|previous|next|each|every) rounds?\b", re.I),
+     "a round of work"),
+    (re.compile(r"\brounds? of work\b", re.I), "a round of work"),
+    (re.compile(r"\bthis session\b", re.I), "a session"),
+    (re.compile(r"\blent\b", re.I), "a lent machine"),
+    (re.compile(r"\b(until|since|before|after) (today|yesterday)\b", re.I), "a dated change"),
+    (re.compile(r"\bruns of \d", re.I), "a dated run"),
+]
+
+# Install steps of other tools, exercised by `make venv` and test/test_packaging.py.
+INSTALL_STEPS = {"python3", ".", "source", "pip", "rsync", "mkdir", "cd", "colcon", "export"}
+PLACEHOLDER = re.compile(r"<[^<>\s]+>")
+# Commands cheap enough to run as written: reading, printing, checking.
+CHEAP = [re.compile(p) for p in (r"--help$", r"^clidd-bag info \S+$",
+                                 r"^python docs/variant_table\.py$")]
+
+
+def fenced_commands(path: Path) -> list[tuple[int, str]]:
+    """(line number, command) of every shell command in the page's ```bash / ```sh blocks:
+    continuation lines joined, `&&` and `;` split apart, each with the line's comment."""
+    commands, block, start, joined = [], None, 0, ""
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if block is None:
+            if re.match(r"^```(bash|sh|shell)\s*$", line):
+                block = []
+            continue
+        if line.startswith("```"):
+            block = None
+            continue
+        if not joined:
+            start = number
+        if line.rstrip().endswith("\\"):
+            joined += line.rstrip()[:-1] + " "
+            continue
+        joined += line
+        if joined.strip() and not joined.lstrip().startswith("#"):
+            code, _, comment = joined.partition(" #")
+            for part in re.split(r"&&|;", code):
+                if part.strip():
+                    commands.append((start, f"{part.strip()}  #{comment}" if comment
+                                     else part.strip()))
+        joined = ""
+    return commands
+
+
+def all_commands() -> list[tuple[str, str]]:
+    return [(f"{path.relative_to(REPO)}:{number}", command)
+            for path in USER_DOCS for number, command in fenced_commands(path)]
+
+
+@cache
+def console_scripts() -> dict[str, str]:
+    tree = ast.parse((REPO / "setup.py").read_text())
+    for node in tree.body:
+        if (isinstance(node, ast.Assign) and isinstance(node.targets[0], ast.Name)
+                and node.targets[0].id == "SCRIPTS"):
+            return ast.literal_eval(node.value)
+    raise AssertionError("setup.py: no SCRIPTS")
+
+
+@cache
+def makefile_targets() -> set[str]:
+    text = (REPO / "Makefile").read_text()
+    return set(re.findall(r"^([a-z][\w-]*):", text, re.M))
+
+
+@cache
+def node_interface(executable: str) -> tuple[dict[str, list[str] | None], set[str]]:
+    """From the node's --help: {parameter: its choices or None}, and its topic names."""
+    result = subprocess.run([str(BIN / executable), "--help"], capture_output=True, text=True,
+                            timeout=120, env=_env())
+    assert result.returncode == 0, result.stderr
+    params: dict[str, list[str] | None] = {}
+    topics: set[str] = set()
+    section, name = "", None
+    for line in result.stdout.splitlines():
+        if line in ("Topics:", ) or line.startswith("Parameters"):
+            section = line
+            continue
+        if section == "Topics:" and re.match(r"^  (sub|pub)\s", line):
+            for word in re.split(r"[\s,|]+", line.split(None, 1)[1].split("  ")[0]):
+                if word and not word.startswith("<"):
+                    topics.add(word.lstrip("/"))
+        elif section.startswith("Parameters"):
+            match = re.match(r"^  (\w+) \(default", line)
+            if match:
+                name = match.group(1)
+                params[name] = None
+            elif name and "One of: " in line:
+                params[name] = line.split("One of: ", 1)[1].split(".", 1)[0].split(", ")
+    return params, topics
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO), "PATH": f"{BIN}{os.pathsep}{os.environ['PATH']}",
+            "RMW_IMPLEMENTATION": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")}
+
+
+def check_ros_args(executable: str, args: list[str]) -> list[str]:
+    """Problems of a node command line: unknown -p names or values, unknown -r topics."""
+    params, topics = node_interface(executable)
+    if args and args[0] in ("--help", "-h"):
+        return []
+    if not args or args[0] != "--ros-args":
+        return [f"{executable} takes --ros-args, got {args[:1]}"]
+    problems, tokens = [], iter(args[1:])
+    for token in tokens:
+        if token == "-p":
+            name, _, value = next(tokens).partition(":=")
+            if name not in params:
+                problems.append(f"{executable} has no parameter {name!r}")
+            elif params[name] and value.strip("'\"") not in params[name]:
+                problems.append(f"{executable}: {name}:={value} is not one of {params[name]}")
+        elif token == "-r":
+            source = next(tokens).partition(":=")[0]
+            if not source.startswith("__") and source.lstrip("/") not in topics:
+                problems.append(f"{executable} has no topic {source!r} to remap")
+        elif token == "--params-file":
+            if not (REPO / next(tokens)).is_file():
+                problems.append(f"{executable}: no such parameter file")
+        elif token == "--log-level":
+            next(tokens)
+        else:
+            problems.append(f"{executable}: unexpected ROS argument {token!r}")
+    return problems
+
+
+class _Parsed(Exception):
+    pass
+
+
+def check_argparse(target: str, argv: list[str]) -> list[str]:
+    """Parse ``argv`` with the tool's own parser (its main, stopped once its arguments are
+    parsed): a stale flag or subcommand is an error."""
+    module_name, _, function = target.partition(":")
+    main = getattr(importlib.import_module(module_name), function or "main")
+    original = __import__("argparse").ArgumentParser.parse_args
+
+    def parse_then_stop(self, *args, **kwargs):
+        original(self, *args, **kwargs)
+        raise _Parsed
+
+    stderr = io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stderr(stderr), \
+            contextlib.redirect_stdout(io.StringIO()):
+        patch.setattr("argparse.ArgumentParser.parse_args", parse_then_stop)
+        try:
+            main(argv)
+        except _Parsed:
+            return []
+        except SystemExit as exc:
+            if exc.code in (0, None):
+                return []  # --help
+            return [f"{target} refuses {argv}: {stderr.getvalue().strip().splitlines()[-1:]}"]
+    return [f"{target} did not parse its arguments before working"]
+
+
+def classify(command: str) -> tuple[str, list[str]]:
+    """('placeholder' | 'install' | 'make' | 'node' | 'tool' | 'script' | 'unchecked', argv)."""
+    code, _, comment = command.partition("#")
+    if PLACEHOLDER.search(code) or "placeholder" in comment or comment.strip().startswith(
+            "needs:"):
+        return "placeholder", []
+    try:
+        argv = shlex.split(code)
+    except ValueError:
+        return "unchecked", []
+    while argv and re.match(r"^[A-Z_]+=", argv[0]):
+        argv = argv[1:]  # VAR=value prefixes
+    if not argv:
+        return "unchecked", argv
+    if argv[:3] == ["ros2", "run", "clidd_ros"]:
+        return "node", argv[3:]
+    if argv[0] in ("extractor", "matcher", "vo", "clidd-extractor", "clidd-matcher",
+                   "clidd-vo"):
+        return "node", argv
+    if argv[0] in console_scripts():
+        return "tool", argv
+    if argv[0] in ("python", "python3") and argv[1:2] == ["-m"] and \
+            argv[2].startswith("clidd_ros."):
+        return "tool", argv
+    if argv[0] in ("python", "python3") and argv[1:2] and argv[1].startswith("docs/"):
+        return "script", argv
+    if argv[0] == "make":
+        return "make", argv
+    if argv[0] in INSTALL_STEPS:
+        return "install", argv
+    return "unchecked", argv
+
+
+def test_user_docs_tell_no_dated_narrative():
+    found = []
+    for path in USER_DOCS:
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            found += [f"{path.relative_to(REPO)}:{number}: {what}: {line.strip()[:100]}"
+                      for pattern, what in NARRATIVE if pattern.search(line)]
+    assert not found, "dated narrative belongs in docs/results/:\n" + "\n".join(found)
+
+
+def test_narrative_patterns_catch_a_lab_notebook():
+    notebook = ["## Runs of 2026-12-22", "Issue 16's bars are not met",
+                "before this round", "the machine lent to this session"]
+    for line in notebook:
+        assert any(p.search(line) for p, _ in NARRATIVE), line
+
+
+def test_every_command_is_checked_or_marked_as_a_placeholder():
+    problems, kinds = [], {}
+    for where, command in all_commands():
+        kind, argv = classify(command)
+        kinds[kind] = kinds.get(kind, 0) + 1
+        if kind == "unchecked":
+            problems.append(f"{where}: neither checked nor marked: {command}")
+        elif kind == "make" and not set(argv[1:]) <= makefile_targets():
+            problems.append(f"{where}: no make target {argv[1:]}")
+        elif kind == "node":
+            executable = argv[0] if argv[0].startswith("clidd-") else f"clidd-{argv[0]}"
+            problems += [f"{where}: {p}" for p in check_ros_args(executable, argv[1:])]
+        elif kind == "tool":
+            if argv[0] in console_scripts():
+                target, args = console_scripts()[argv[0]], argv[1:]
+            else:
+                target, args = argv[2] + ":main", argv[3:]
+            problems += [f"{where}: {p}" for p in check_argparse(target, args)]
+        elif kind == "script":
+            if not (REPO / argv[1]).is_file():
+                problems.append(f"{where}: no such script {argv[1]}")
+    assert not problems, "\n".join(problems)
+    assert kinds.get("node") and kinds.get("tool")  # the parser found the pages' commands
+
+
+def test_cheap_commands_run_as_written():
+    ran = []
+    for where, command in all_commands():
+        code = command.partition("#")[0].strip()
+        kind, argv = classify(command)
+        if kind not in ("tool", "node", "script") or not any(p.search(code) for p in CHEAP):
+            continue
+        if argv[:2] == ["clidd-bag", "info"] and not (REPO / argv[2]).exists():
+            continue  # a bag the page records first
+        executable = [sys.executable] if argv[0] in ("python", "python3") else []
+        result = subprocess.run(executable + (argv[1:] if executable else argv),
+                                cwd=REPO, capture_output=True, text=True, timeout=60,
+                                env=_env())
+        assert result.returncode == 0, f"{where}: {code}\n{result.stderr[-2000:]}"
+        ran.append(code)
+    assert any("clidd-bag info" in code for code in ran), ran
+
+
+def test_readme_variant_table_is_the_generators():
+    sys.path.insert(0, str(REPO / "docs"))
+    try:
+        import variant_table
+    finally:
+        sys.path.remove(str(REPO / "docs"))
+    readme = (REPO / "README.md").read_text()
+    assert variant_table.readme_table(readme) == variant_table.generate(), \
+        "README.md's variant table is stale: run python docs/variant_table.py --write"
+
+
+def test_draw_matches_colours_inliers_and_outliers_side_by_side():
+    from clidd_ros.pipeline import INLIER_BGR, OUTLIER_BGR, draw_matches
+
+    image0 = np.full((120, 160), 128, np.uint8)
+    image1 = np.full((100, 150, 3), 128, np.uint8)
+    points0 = np.array([[20.0, 60.0], [20.0, 100.0]])
+    points1 = np.array([[120.0, 60.0], [120.0, 95.0]])
+    canvas = draw_matches(image0, image1, points0, points1,
+                          inliers=np.array([True, False]))
+    assert canvas.shape == (120, 310, 3) and canvas.dtype == np.uint8
+    # on each line, between the frames: its colour (anti-aliased: the line's middle row)
+    assert np.abs(canvas[60, 100].astype(int) - INLIER_BGR).max() < 20
+    assert np.abs(canvas[97:100, 100].astype(int) - OUTLIER_BGR).max(axis=1).min() < 40
+    assert (canvas[10:50, 200:300] == 96).all()  # the frames dimmed to 3/4, nothing drawn there
+
+
+def test_draw_matches_finds_outliers_by_the_epipolar_geometry():
+    from clidd_ros.pipeline import match_inliers
+
+    rng = np.random.default_rng(0)
+    world = rng.uniform([-2, -2, 4], [2, 2, 8], (60, 3))  # a 3-D scene, not a plane
+    focal, centre = 300.0, np.array([160.0, 120.0])
+    points0 = world[:, :2] / world[:, 2:] * focal + centre
+    moved = world - np.array([0.5, 0.1, 0.2])
+    points1 = moved[:, :2] / moved[:, 2:] * focal + centre
+    points1[:5] += rng.uniform(30, 60, (5, 2))  # five wrong matches
+    inliers = match_inliers(points0, points1)
+    assert not inliers[:5].any() and inliers[5:].mean() > 0.95
+    assert match_inliers(points0[:7], points1[:7]) is None  # too few to fit
