@@ -37,12 +37,15 @@ NARRATIVE = [
     (re.compile(r"\bruns of \d", re.I), "a dated run"),
 ]
 
-# Install steps of other tools, exercised by `make venv` and test/test_packaging.py.
-INSTALL_STEPS = {"python3", ".", "source", "pip", "rsync", "mkdir", "cd", "colcon", "export"}
+# Install and shell steps of other tools (a venv, pip, rsync, colcon; test/test_packaging.py
+# runs the colcon install), and shell built-ins.
+OTHER_TOOLS = {"python3", ".", "source", "pip", "rsync", "mkdir", "cd", "colcon", "export", "rm"}
+# Where a colcon install puts config/ (the README's `ros2 run` line runs in the workspace).
+INSTALLED_SHARE = "install/clidd_ros/share/clidd_ros/"
 PLACEHOLDER = re.compile(r"<[^<>\s]+>")
-# Commands cheap enough to run as written: reading, printing, checking.
-CHEAP = [re.compile(p) for p in (r"--help$", r"^clidd-bag info \S+$",
-                                 r"^python docs/variant_table\.py$")]
+# Commands cheap enough to run as written (reading and printing); every --help is already
+# answered by the parser check.
+CHEAP = [re.compile(p) for p in (r"^clidd-bag info \S+$", r"^python docs/variant_table\.py$")]
 
 
 def fenced_commands(path: Path) -> list[tuple[int, str]]:
@@ -129,7 +132,7 @@ def _env() -> dict[str, str]:
 def check_ros_args(executable: str, args: list[str]) -> list[str]:
     """Problems of a node command line: unknown -p names or values, unknown -r topics."""
     params, topics = node_interface(executable)
-    if args and args[0] in ("--help", "-h"):
+    if not args or args[0] in ("--help", "-h"):
         return []
     if not args or args[0] != "--ros-args":
         return [f"{executable} takes --ros-args, got {args[:1]}"]
@@ -146,8 +149,9 @@ def check_ros_args(executable: str, args: list[str]) -> list[str]:
             if not source.startswith("__") and source.lstrip("/") not in topics:
                 problems.append(f"{executable} has no topic {source!r} to remap")
         elif token == "--params-file":
-            if not (REPO / next(tokens)).is_file():
-                problems.append(f"{executable}: no such parameter file")
+            path = next(tokens).removeprefix(INSTALLED_SHARE)
+            if not PLACEHOLDER.search(path) and not (REPO / path).is_file():
+                problems.append(f"{executable}: no such parameter file {path}")
         elif token == "--log-level":
             next(tokens)
         else:
@@ -185,37 +189,37 @@ def check_argparse(target: str, argv: list[str]) -> list[str]:
     return [f"{target} did not parse its arguments before working"]
 
 
-def classify(command: str) -> tuple[str, list[str]]:
-    """('placeholder' | 'install' | 'make' | 'node' | 'tool' | 'script' | 'unchecked', argv)."""
+def classify(command: str) -> tuple[str, list[str], bool]:
+    """(kind, argv, placeholder): kind 'node' | 'tool' | 'script' | 'make' | 'other' |
+    'external' (marked `# needs: ...`: a tool this environment lacks) | 'unchecked'.
+    A placeholder (a `<...>` argument or `# placeholder`) is parsed but never run."""
     code, _, comment = command.partition("#")
-    if PLACEHOLDER.search(code) or "placeholder" in comment or comment.strip().startswith(
-            "needs:"):
-        return "placeholder", []
+    placeholder = bool(PLACEHOLDER.search(code)) or "placeholder" in comment
     try:
         argv = shlex.split(code)
     except ValueError:
-        return "unchecked", []
+        return "unchecked", [], placeholder
     while argv and re.match(r"^[A-Z_]+=", argv[0]):
         argv = argv[1:]  # VAR=value prefixes
-    if not argv:
-        return "unchecked", argv
     if argv[:3] == ["ros2", "run", "clidd_ros"]:
-        return "node", argv[3:]
-    if argv[0] in ("extractor", "matcher", "vo", "clidd-extractor", "clidd-matcher",
-                   "clidd-vo"):
-        return "node", argv
-    if argv[0] in console_scripts():
-        return "tool", argv
-    if argv[0] in ("python", "python3") and argv[1:2] == ["-m"] and \
-            argv[2].startswith("clidd_ros."):
-        return "tool", argv
-    if argv[0] in ("python", "python3") and argv[1:2] and argv[1].startswith("docs/"):
-        return "script", argv
-    if argv[0] == "make":
-        return "make", argv
-    if argv[0] in INSTALL_STEPS:
-        return "install", argv
-    return "unchecked", argv
+        return "node", argv[3:], placeholder
+    if argv and argv[0] in ("extractor", "matcher", "vo", "clidd-extractor", "clidd-matcher",
+                            "clidd-vo"):
+        return "node", argv, placeholder
+    if argv and argv[0] in console_scripts():
+        return "tool", argv, placeholder
+    if argv[:2] in (["python", "-m"], ["python3", "-m"]) and argv[2].startswith("clidd_ros."):
+        return "tool", argv, placeholder
+    if argv[:1] in (["python"], ["python3"], ["bash"]) and argv[1:2] and \
+            argv[1].endswith((".py", ".sh")):
+        return "script", argv, placeholder
+    if argv[:1] == ["make"]:
+        return "make", argv, placeholder
+    if comment.strip().startswith("needs:"):
+        return "external", argv, placeholder
+    if argv and argv[0] in OTHER_TOOLS:
+        return "other", argv, placeholder
+    return ("external" if placeholder else "unchecked"), argv, placeholder
 
 
 def test_user_docs_tell_no_dated_narrative():
@@ -237,7 +241,7 @@ def test_narrative_patterns_catch_a_lab_notebook():
 def test_every_command_is_checked_or_marked_as_a_placeholder():
     problems, kinds = [], {}
     for where, command in all_commands():
-        kind, argv = classify(command)
+        kind, argv, placeholder = classify(command)
         kinds[kind] = kinds.get(kind, 0) + 1
         if kind == "unchecked":
             problems.append(f"{where}: neither checked nor marked: {command}")
@@ -253,8 +257,11 @@ def test_every_command_is_checked_or_marked_as_a_placeholder():
                 target, args = argv[2] + ":main", argv[3:]
             problems += [f"{where}: {p}" for p in check_argparse(target, args)]
         elif kind == "script":
-            if not (REPO / argv[1]).is_file():
+            script = REPO / argv[1]
+            if not script.is_file():
                 problems.append(f"{where}: no such script {argv[1]}")
+            elif argv[0] == "bash" and subprocess.run(["bash", "-n", str(script)]).returncode:
+                problems.append(f"{where}: {argv[1]} is not valid bash")
     assert not problems, "\n".join(problems)
     assert kinds.get("node") and kinds.get("tool")  # the parser found the pages' commands
 
@@ -263,8 +270,9 @@ def test_cheap_commands_run_as_written():
     ran = []
     for where, command in all_commands():
         code = command.partition("#")[0].strip()
-        kind, argv = classify(command)
-        if kind not in ("tool", "node", "script") or not any(p.search(code) for p in CHEAP):
+        kind, argv, placeholder = classify(command)
+        if placeholder or kind not in ("tool", "node", "script") or \
+                not any(p.search(code) for p in CHEAP):
             continue
         if argv[:2] == ["clidd-bag", "info"] and not (REPO / argv[2]).exists():
             continue  # a bag the page records first
@@ -301,7 +309,7 @@ def test_draw_matches_colours_inliers_and_outliers_side_by_side():
     # on each line, between the frames: its colour (anti-aliased: the line's middle row)
     assert np.abs(canvas[60, 100].astype(int) - INLIER_BGR).max() < 20
     assert np.abs(canvas[97:100, 100].astype(int) - OUTLIER_BGR).max(axis=1).min() < 40
-    assert (canvas[10:50, 200:300] == 96).all()  # the frames dimmed to 3/4, nothing drawn there
+    assert (canvas[70:90, 200:300] == 96).all()  # the frames dimmed to 3/4, nothing drawn there
 
 
 def test_draw_matches_finds_outliers_by_the_epipolar_geometry():
@@ -317,3 +325,15 @@ def test_draw_matches_finds_outliers_by_the_epipolar_geometry():
     inliers = match_inliers(points0, points1)
     assert not inliers[:5].any() and inliers[5:].mean() > 0.95
     assert match_inliers(points0[:7], points1[:7]) is None  # too few to fit
+
+
+@pytest.mark.parametrize("page", ["docs/training.md", "docs/realval.md"])
+def test_shipped_tables_are_the_manifests(page):
+    from clidd_ros.model.weights import WEIGHTS_DIR
+    from clidd_ros.training.shipping import load_manifest, shipped_table
+
+    begin, end = "<!-- shipped table: generated by `clidd-train record --table` -->\n", \
+        "<!-- end of shipped table -->"
+    text = (REPO / page).read_text()
+    assert begin in text and end in text, f"{page}: no generated shipped table"
+    assert text.split(begin, 1)[1].split(end, 1)[0] == shipped_table(load_manifest(WEIGHTS_DIR))

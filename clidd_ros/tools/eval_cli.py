@@ -305,25 +305,45 @@ def run_pose(args) -> int:
 
 
 def plot_auc_vs_fps(results: list[dict], path: Path, subtitle: str) -> None:
-    """AUC@10 against extraction FPS, one labelled point per method (log FPS axis)."""
+    """AUC@10 against extraction FPS, one labelled point per method (log FPS axis); each
+    label takes the first of a few offsets where it overlaps no other label or point."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8, 5))
     for row in results:
         clidd = row["method"].startswith("CLIDD")
         ax.scatter(row["fps"], row["AUC@10"], marker="o" if clidd else "s",
-                   color="tab:red" if clidd else "tab:gray")
-        ax.annotate(row["method"].replace("CLIDD-", ""), (row["fps"], row["AUC@10"]),
-                    textcoords="offset points", xytext=(4, 4), fontsize=8)
+                   color="tab:red" if clidd else "tab:gray", zorder=3)
     ax.set_xscale("log")
     ax.set_xlabel("extraction FPS on this machine (log)")
     ax.set_ylabel("relative pose AUC@10 (%)")
     ax.set_title(f"Accuracy vs speed: {subtitle}", fontsize=10)
     ax.grid(True, alpha=0.3)
+    ax.margins(x=0.12, y=0.08)
     fig.tight_layout()
+    renderer = fig.canvas.get_renderer()
+    taken = [ax.transData.transform((row["fps"], row["AUC@10"])) for row in results]
+    taken = [matplotlib.transforms.Bbox([xy - 4, xy + 4]) for xy in taken]
+    offsets = [(5, 3), (5, -11), (-5, 3), (-5, -11), (5, 12), (5, -20), (-5, 12), (-5, -20)]
+    for row in sorted(results, key=lambda r: r["AUC@10"], reverse=True):
+        for dx, dy in offsets:
+            label = ax.annotate(row["method"].replace("CLIDD-", ""), (row["fps"], row["AUC@10"]),
+                                textcoords="offset points", xytext=(dx, dy), fontsize=8,
+                                ha="left" if dx > 0 else "right")
+            box = label.get_window_extent(renderer)
+            if not any(box.overlaps(other) for other in taken):
+                break
+            label.remove()
+        else:  # every place is taken: the first one, with a line to its point
+            label = ax.annotate(row["method"].replace("CLIDD-", ""),
+                                (row["fps"], row["AUC@10"]), textcoords="offset points",
+                                xytext=(14, -26), fontsize=8,
+                                arrowprops={"arrowstyle": "-", "lw": 0.5})
+            box = label.get_window_extent(renderer)
+        taken.append(box)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
