@@ -337,3 +337,14 @@ def test_shipped_tables_are_the_manifests(page):
     text = (REPO / page).read_text()
     assert begin in text and end in text, f"{page}: no generated shipped table"
     assert text.split(begin, 1)[1].split(end, 1)[0] == shipped_table(load_manifest(WEIGHTS_DIR))
+
+
+def test_links_between_pages_resolve():
+    broken = []
+    for page in [*USER_DOCS, *sorted((REPO / "docs/results").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+            path = target.split("#", 1)[0]
+            if path and not re.match(r"^[a-z]+://", path) and \
+                    not (page.parent / path).exists():
+                broken.append(f"{page.relative_to(REPO)}: {target}")
+    assert not broken, "\n".join(broken)
