@@ -167,6 +167,15 @@ def test_info_reports_topics_counts_and_image_formats(capsys):
     assert "/camera/image_mono" in table and "320x240 mono8" in table and "2.900 s" in table
 
 
+def test_info_of_a_bag_without_images(tmp_path, capsys):
+    """A recording of features only (the README's camera quick start) has no image topic."""
+    with BagWriter(tmp_path / "bag") as bag:
+        conn = bag.add_topic("/a", "std_msgs/msg/String")
+        bag.write_message(conn, 5, m.TYPES["std_msgs/msg/String"](data="no image"))
+    assert main(["info", str(tmp_path / "bag")]) == 0
+    assert "/a" in capsys.readouterr().out
+
+
 def test_generate_a_small_fixture(tmp_path):
     out = tmp_path / "mini"
     assert main(["generate", "planar_flight", str(out), "--frames", "3", "--width", "64",

@@ -27,7 +27,8 @@ def bag_info(path: str | Path) -> dict:
         topics = reader.topics()
         images = {}
         wanted = [c for c in reader.connections if c.msgtype in (IMAGE, COMPRESSED_IMAGE)]
-        for conn, _, raw in reader.messages(wanted):
+        # no connections would mean every message to the reader
+        for conn, _, raw in reader.messages(wanted) if wanted else ():
             if conn.topic not in images:
                 images[conn.topic] = _image_format(reader, conn, raw)
             if len(images) == len({c.topic for c in wanted}):
