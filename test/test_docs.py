@@ -238,6 +238,18 @@ def test_narrative_patterns_catch_a_lab_notebook():
         assert any(p.search(line) for p, _ in NARRATIVE), line
 
 
+def test_the_command_checks_catch_stale_commands():
+    assert check_argparse(console_scripts()["clidd-bag"],
+                          ["play", "bags/planar_flight", "--wait-for-peers", "60"])
+    assert not check_argparse(console_scripts()["clidd-bag"],
+                              ["play", "bags/planar_flight", "--wait-for-subscribers", "60"])
+    problems = check_ros_args("clidd-extractor", ["--ros-args", "-p", "warmup:=[1, 2]", "-r",
+                                                  "img:=/x", "-p", "variant:=A49"])
+    assert len(problems) == 3, problems
+    assert classify("clidd-bag process <fleet>/ --out <features>/")[2]  # a placeholder
+    assert classify("ros2 topic hz /features")[0] == "unchecked"  # neither run nor marked
+
+
 def test_every_command_is_checked_or_marked_as_a_placeholder():
     problems, kinds = [], {}
     for where, command in all_commands():
@@ -245,7 +257,7 @@ def test_every_command_is_checked_or_marked_as_a_placeholder():
         kinds[kind] = kinds.get(kind, 0) + 1
         if kind == "unchecked":
             problems.append(f"{where}: neither checked nor marked: {command}")
-        elif kind == "make" and not set(argv[1:]) <= makefile_targets():
+        elif kind == "make" and not {a for a in argv[1:] if "=" not in a} <= makefile_targets():
             problems.append(f"{where}: no make target {argv[1:]}")
         elif kind == "node":
             executable = argv[0] if argv[0].startswith("clidd-") else f"clidd-{argv[0]}"
