@@ -582,9 +582,8 @@ def draw_matches(image0: np.ndarray, image1: np.ndarray, points0: np.ndarray,
     left, right = to_bgr8(image0), to_bgr8(image1)
     height = max(left.shape[0], right.shape[0])
     canvas = np.zeros((height, left.shape[1] + right.shape[1], 3), np.uint8)
-    # Dimmed frames so the coloured lines stand out on any texture.
-    canvas[:left.shape[0], :left.shape[1]] = left // 4 * 3
-    canvas[:right.shape[0], left.shape[1]:] = right // 4 * 3
+    canvas[:left.shape[0], :left.shape[1]] = left
+    canvas[:right.shape[0], left.shape[1]:] = right
     shown = np.linspace(0, len(points0) - 1, min(len(points0), max_lines)).round().astype(int)
     offset = np.array([left.shape[1], 0], np.float32)
     for index in shown:

@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bag", type=Path, default=REPO / "bags/textured_room")
-    parser.add_argument("--topic", default="/camera/image_color/compressed")
+    parser.add_argument("--topic", default="/camera/image_mono")
     parser.add_argument("--frames", type=int, nargs=2, default=(0, 5),
                         help="the two frame indices (default: 0 5)")
     parser.add_argument("--lines", type=int, default=100, help="matches drawn at most")

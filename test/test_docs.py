@@ -321,7 +321,7 @@ def test_draw_matches_colours_inliers_and_outliers_side_by_side():
     # on each line, between the frames: its colour (anti-aliased: the line's middle row)
     assert np.abs(canvas[60, 100].astype(int) - INLIER_BGR).max() < 20
     assert np.abs(canvas[97:100, 100].astype(int) - OUTLIER_BGR).max(axis=1).min() < 40
-    assert (canvas[70:90, 200:300] == 96).all()  # the frames dimmed to 3/4, nothing drawn there
+    assert (canvas[70:90, 200:300] == 128).all()  # the frames as they are where nothing is drawn
 
 
 def test_draw_matches_finds_outliers_by_the_epipolar_geometry():
