@@ -45,8 +45,8 @@ def speeds(extract_csv: Path) -> dict[tuple[str, str], dict]:
 def variant_table(manifest: dict, rows: dict[tuple[str, str], dict], cpu: str) -> str:
     lines = [
         "| variant | parameters | FPS, torch | FPS, best CPU backend | real pose AUC@10 | "
-        "90 % interval | files tried on these pairs |",
-        "|---|---:|---:|---:|---:|---|---:|",
+        "90 % interval | files tried on these pairs | matcher (`method: auto`), its AUC@10 |",
+        "|---|---:|---:|---:|---:|---|---:|---|",
     ]
     for variant, entry in manifest["variants"].items():
         pose = entry["real_metrics"]["pose"]
@@ -57,15 +57,25 @@ def variant_table(manifest: dict, rows: dict[tuple[str, str], dict], cpu: str) -
         lines.append(
             f"| {variant} | {int(torch_row['params']):,} | {float(torch_row['fps']):.1f} | "
             f"{float(best['fps']):.1f} ({best['backend']}) | {pose['AUC@10']:.1f} | "
-            f"{low:.1f} – {high:.1f} | {pose['candidates_measured']} |")
+            f"{low:.1f} – {high:.1f} | {pose['candidates_measured']} | {matcher_cell(entry)} |")
     lines += [
         "",
         f"FPS: `clidd-bench all`, 640x480, {KEYPOINTS} keypoints, {cpu} "
         "([docs/bench/extract.md](docs/bench/extract.md)). AUC@10: relative pose on 185 real "
         "pairs of 6 scenes, 2048 keypoints, with its 90 % bootstrap interval "
-        "([docs/results/realval_shipped.md](docs/results/realval_shipped.md)).",
+        "([docs/results/realval_shipped.md](docs/results/realval_shipped.md)), matched by "
+        "MNN; the matcher column: the setting `method: auto` uses for the variant and its "
+        "AUC@10 on the same pairs ([docs/nodes.md](docs/nodes.md#matcher)).",
     ]
     return "\n".join(lines) + "\n"
+
+
+def matcher_cell(entry: dict) -> str:
+    """The manifest's measured matcher setting (clidd-train record --matchers) and its AUC@10."""
+    matcher = entry.get("matcher")
+    if not matcher:
+        return "dual_softmax (not measured)"
+    return f"`{matcher['spec']}`, {matcher['AUC@10']:.1f}"
 
 
 def generate() -> str:

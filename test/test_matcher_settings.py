@@ -66,8 +66,8 @@ def test_the_reference_stays_unless_a_setting_is_better_beyond_the_noise():
     choices = choose_settings(rows, draws=500)
     assert choices["A48"]["spec"] == "dual_softmax"  # noise, and a gain one scene makes alone
     assert choices["A48"]["settings"] == asdict(REFERENCE)
-    left_out = choices["A48"]["others"]["dual_softmax:temperature=10"]["leave_one_scene_out"]
-    assert min(left_out.values()) < 0
+    worst = choices["A48"]["others"]["dual_softmax:temperature=10"]["worst_left_out"]
+    assert worst["scene"] == "a" and worst["delta_AUC@10"] < 0
     assert choices["M64"]["spec"] == "mnn:ratio=0.95"
     assert choices["M64"]["others"]["mnn:ratio=0.95"]["interval"][0] > 0
     assert choices["M64"]["reference"] == {"spec": "dual_softmax",

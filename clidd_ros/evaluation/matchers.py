@@ -76,7 +76,10 @@ def choose_settings(rows: list[dict], draws: int = BOOTSTRAP_DRAWS, seed: int = 
                 continue
             comparison = paired_comparison(reference, row, draws, seed)
             worst = comparison.worst_left_out
-            measured[row["matcher"]] = {"AUC@10": row["AUC@10"], **comparison.as_dict()}
+            measured[row["matcher"]] = {
+                "AUC@10": row["AUC@10"], "delta_AUC@10": comparison.delta,
+                "interval": [comparison.low, comparison.high],
+                "worst_left_out": worst and {"scene": worst[0], "delta_AUC@10": worst[1]}}
             if comparison.low > 0 and (worst is None or worst[1] >= 0):
                 passing.append(row)
         best = max(passing, key=lambda r: r["AUC@10"], default=reference)
