@@ -30,8 +30,8 @@ from clidd_ros.engines.export import DENSE_GRAPHS, DenseGraph, trace_to_onnx  # 
 from clidd_ros.engines.runners import open_runner  # noqa: E402
 from clidd_ros.extractor import Extractor  # noqa: E402
 from clidd_ros.render import procedural_texture  # noqa: E402
+from clidd_ros.report import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.timing import time_in_turn  # noqa: E402
-from clidd_ros.tools.report import machine_lines, markdown_table  # noqa: E402
 
 SIZES = ((480, 640), (704, 1280))
 

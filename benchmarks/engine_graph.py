@@ -64,8 +64,8 @@ from clidd_ros.model.postprocess import (  # noqa: E402
     nms_mask,
     select_keypoints,
 )
+from clidd_ros.report import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.tools.bench_extract import benchmark_images  # noqa: E402
-from clidd_ros.tools.report import machine_lines, markdown_table  # noqa: E402
 
 SIZE = (480, 640)
 KEYPOINTS = 1024

@@ -14,10 +14,10 @@ from bag_helpers import BAGS, REPO, read_topic, stamp_ns, topic_counts
 
 from clidd_ros.bagio import BagError, BagWriter
 from clidd_ros.bagio import messages as m
+from clidd_ros.bagtools.record import camera_info_topic
 from clidd_ros.model.weights import load_manifest
 from clidd_ros.render import procedural_texture
 from clidd_ros.tools.bag_cli import main
-from clidd_ros.tools.bag_record import camera_info_topic
 from msg_adapters import compressed_to_numpy, image_to_numpy, pointcloud2_to_features
 
 SUBCOMMANDS = ("record", "process", "play", "info", "recover", "generate")

@@ -20,7 +20,7 @@ from mcap.writer import Writer as McapWriter
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
-from clidd_ros.tools import fixtures
+from clidd_ros.bagtools import fixtures
 from clidd_ros.tools.bag_cli import main
 
 PLANAR = BAGS / "planar_flight"

@@ -7,6 +7,7 @@ import pytest
 from bag_helpers import BAGS, FIXTURE_BAGS, read_topic, stamp_ns, topic_counts
 
 from clidd_ros.bagio.messages import matrix_from_message
+from clidd_ros.bagtools import fixtures
 from clidd_ros.render import (
     Pose,
     Scene,
@@ -17,7 +18,6 @@ from clidd_ros.render import (
     to_uint8,
 )
 from clidd_ros.render.scenes import default_camera, planar_scene, room_scene
-from clidd_ros.tools import fixtures
 from msg_adapters import compressed_to_numpy, image_to_numpy
 
 PLANAR = BAGS / "planar_flight"

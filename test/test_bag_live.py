@@ -16,10 +16,10 @@ import pytest
 import torch
 from bag_helpers import BAGS, REPO, read_topic, stamp_ns
 
+from clidd_ros.bagtools import fixtures
+from clidd_ros.bagtools.process import process_bag
 from clidd_ros.model import build_model, get_config
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
-from clidd_ros.tools import fixtures
-from clidd_ros.tools.bag_process import process_bag
 from msg_adapters import image_to_numpy, pointcloud2_to_features, pointcloud2_to_matches
 
 BIN = REPO / ".venv" / "bin"

@@ -12,9 +12,9 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from clidd_ros.bagio.messages import matrix_from_message
+from clidd_ros.bagtools import fixtures
 from clidd_ros.model.weights import load_manifest
 from clidd_ros.render import apply_homography
-from clidd_ros.tools import fixtures
 from clidd_ros.tools.bag_cli import main
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches
 

@@ -20,7 +20,7 @@ from rosbags.highlevel import AnyReader
 
 from clidd_ros.bagio import BagError, BagReader, BagWriter, recover
 from clidd_ros.bagio import messages as m
-from clidd_ros.tools import fixtures
+from clidd_ros.bagtools import fixtures
 from clidd_ros.tools.bag_cli import main
 
 PLANAR = BAGS / "planar_flight"

@@ -79,7 +79,7 @@ def test_bars_report_met_and_not_met_with_figures():
 def test_fair_images_give_orb_its_budget():
     """Validation photos on which ORB finds >= 95 % of the budget, the same ones for every
     method; a budget no photo reaches falls back to the photos where ORB finds the most."""
-    from clidd_ros.tools.report import SHARED_VAL_IMAGES
+    from clidd_ros.report import SHARED_VAL_IMAGES
 
     if not SHARED_VAL_IMAGES.is_dir():
         pytest.skip("../shared/data/images/val is absent")

@@ -29,23 +29,18 @@ from rosbags.highlevel import AnyReader
 import clidd_ros
 from clidd_ros.bagio import BagReader, BagWriter
 from clidd_ros.bagio import messages as m
+from clidd_ros.bagtools import fixtures
+from clidd_ros.fleet import FleetSettings, InputRow, find_inputs, run_fleet
+from clidd_ros.fleet import resume as fleet_resume
+from clidd_ros.fleet.resume import input_digest
+from clidd_ros.fleet.tasks import ProgressBoard, plan_tasks
+from clidd_ros.fleet.workers import FleetWorker, RayFleetWorker
 from clidd_ros.model import build_model
 from clidd_ros.model import weights as weights_module
 from clidd_ros.model.config import VARIANTS, get_config
 from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
-from clidd_ros.tools import bag_fleet, fixtures
 from clidd_ros.tools.bag_cli import main
-from clidd_ros.tools.bag_fleet import (
-    FleetSettings,
-    FleetWorker,
-    ProgressBoard,
-    RayFleetWorker,
-    find_inputs,
-    input_digest,
-    plan_tasks,
-    run_fleet,
-)
 from msg_adapters import pointcloud2_to_features
 
 ray = pytest.importorskip("ray")
@@ -389,7 +384,7 @@ def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_p
     settings = FleetSettings(ExtractorSettings(device="cpu", max_keypoints=128),
                              MatchSettings(method="mnn", threshold=0.0), threads=1)
 
-    def resume() -> bag_fleet.InputRow:
+    def resume() -> InputRow:
         return run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
                          progress=False).rows[0]
 
@@ -402,7 +397,7 @@ def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_p
         f"it was made with other weights (sha256 {first[:12]}, these are {second[:12]})")
     assert messages(jobs[0].output) != made  # the new weights' features
     assert resume().state == "up to date"
-    monkeypatch.setattr(bag_fleet, "__version__", "99.0")
+    monkeypatch.setattr(fleet_resume, "__version__", "99.0")
     summary = run_fleet(jobs, tmp_path / "out", settings, "local", resume=True,
                         progress=False)
     assert summary.rows[0].redone == (

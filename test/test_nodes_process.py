@@ -256,7 +256,7 @@ def test_matcher_process_warns_once_on_mismatched_dimensions(ros, spawn):
 def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     """The demo end to end on a small generated planar bag (random weights: the shipped
     ones may not exist yet; `make demo` itself insists on them)."""
-    from clidd_ros.tools import fixtures
+    from clidd_ros.bagtools import fixtures
 
     bag = fixtures.generate("planar_flight", tmp_path / "bag", frames=6, rate_hz=5.0)
     out = tmp_path / "demo"

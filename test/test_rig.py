@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from clidd_ros.bagio.messages import TYPES
+from clidd_ros.bagtools import fixtures
 from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline, FrameResult, MalformedInput
 from clidd_ros.rig import (
     RigError,
@@ -15,7 +16,6 @@ from clidd_ros.rig import (
     parse_cameras,
     parse_pairs,
 )
-from clidd_ros.tools import fixtures
 from msg_adapters import numpy_to_image
 
 IMAGE = TYPES["sensor_msgs/msg/Image"]

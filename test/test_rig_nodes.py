@@ -30,9 +30,9 @@ from test_nodes import (  # noqa: E402
 from test_nodes_counting import exit_counts  # noqa: E402
 from test_rig import assert_same_features  # noqa: E402
 
+from clidd_ros.bagtools import fixtures  # noqa: E402
 from clidd_ros.nodes.common import StartupError  # noqa: E402
 from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline  # noqa: E402
-from clidd_ros.tools import fixtures  # noqa: E402
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 
 ros, spawn = test_nodes_process.ros, test_nodes_process.spawn  # that file's fixtures, shared
@@ -124,10 +124,10 @@ def test_bad_rig_parameters_refuse_to_start_naming_the_problem(ros, node, overri
 # ------------------------------------------------------------------------- bag replay
 
 def play(bag, tmp_path, rate: float):
-    """`clidd-bag play`'s player (clidd_ros.tools.bag_ros.play) in its own process, waiting
+    """`clidd-bag play`'s player (clidd_ros.rosio.bags.play) in its own process, waiting
     for the node's image subscriptions first."""
     log = open(tmp_path / f"play-{bag.name}.log", "w")
-    code = ("from clidd_ros.tools.bag_ros import play; "
+    code = ("from clidd_ros.rosio.bags import play; "
             f"play({str(bag)!r}, rate={rate}, wait_for_subscribers=60.0, start_delay=1.0)")
     return subprocess.Popen([sys.executable, "-c", code], stdout=log, stderr=subprocess.STDOUT)
 

@@ -186,7 +186,7 @@ def _add_info(sub) -> None:
 
 
 def _add_generate(sub) -> None:
-    from .fixtures import FIXTURES
+    from ..bagtools.fixtures import FIXTURES
 
     p = sub.add_parser("generate", help="render the fixture bags (bags/)",
                        description="Render a fixture bag with the exact ray-plane renderer: "
@@ -285,7 +285,7 @@ def _run_process(args, stop) -> int:
     if given or len(args.inputs) != 2:
         raise CliError(f"{' '.join(given) or f'{len(args.inputs)} paths'}: give INPUT_BAG "
                        "OUTPUT_BAG, or the inputs and --out DIR")
-    from .bag_process import process_bag
+    from ..bagtools.process import process_bag
 
     if args.threads:
         import torch
@@ -301,7 +301,7 @@ def _run_process(args, stop) -> int:
 
 
 def _run_fleet(args, stop, extractor, matching, encoding, vo) -> int:
-    from .bag_fleet import (
+    from ..fleet import (
         FleetError,
         FleetSettings,
         check_options,
@@ -335,12 +335,12 @@ def _run_fleet(args, stop, extractor, matching, encoding, vo) -> int:
 
 def _run_record(args, stop) -> int:
     if args.topics:
-        from .bag_ros import record_topics
+        from ..rosio.bags import record_topics
 
         counts = record_topics(args.output_bag, args.topics, args.duration, args.idle_timeout,
                                args.discovery_timeout, args.overwrite, stop=stop)
     else:
-        from .bag_record import RecordOptions, record_images
+        from ..bagtools.record import RecordOptions, record_images
 
         topic = args.topic or ("/camera/image_raw/compressed" if args.compressed
                                else "/camera/image_raw")
@@ -355,7 +355,7 @@ def _run_record(args, stop) -> int:
 
 
 def _run_play(args, stop) -> int:
-    from .bag_ros import play
+    from ..rosio.bags import play
 
     counts = play(args.bag, args.rate, args.loop, args.topics, args.remap,
                   args.wait_for_subscribers, args.start_delay, stop=stop)
@@ -366,7 +366,7 @@ def _run_play(args, stop) -> int:
 def _run_info(args, stop) -> int:
     import json
 
-    from .bag_info import bag_info, format_info
+    from ..bagtools.info import bag_info, format_info
 
     info = bag_info(args.bag)
     print(json.dumps(info, indent=2) if args.json else format_info(info))
@@ -381,7 +381,7 @@ def _run_recover(args, stop) -> int:
 
 
 def _run_generate(args, stop) -> int:
-    from .fixtures import generate
+    from ..bagtools.fixtures import generate
 
     generate(args.name, args.output_bag, args.frames, args.rate, args.width, args.height,
              args.overwrite)

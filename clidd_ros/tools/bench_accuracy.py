@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.config import VARIANTS
-from .report import SHARED_VAL_IMAGES, command_line, machine_lines, markdown_table, write_csv
+from ..report import SHARED_VAL_IMAGES, command_line, machine_lines, markdown_table, write_csv
 
 DEFAULT_OUT = Path("bench_output/accuracy")
 HPATCHES_TARGETS = range(2, 7)  # image k of the pairs (1, k)

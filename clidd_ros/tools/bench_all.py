@@ -17,8 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from ..report import SHARED_VAL_IMAGES, command_line, machine_lines
 from . import bench_accuracy, bench_extract, bench_match
-from .report import SHARED_VAL_IMAGES, command_line, machine_lines
 
 DEFAULT_OUT = Path("docs/bench")
 

@@ -51,8 +51,8 @@ import numpy as np
 import torch
 
 from ..model.config import PAPER_GFLOPS, PAPER_PARAMS_M, VARIANTS
+from ..report import command_line, machine_lines, markdown_table, read_csv, write_csv
 from ..timing import percentile, time_calls
-from .report import command_line, machine_lines, markdown_table, read_csv, write_csv
 
 DEFAULT_OUT = Path("bench_output/extract")
 SIZE = (480, 640)  # (H, W), the paper's runtime protocol
@@ -202,9 +202,9 @@ def benchmark_images(path: Path | None, keypoints: int,
     import cv2
 
     from ..evaluation.methods import opencv_method
+    from ..report import SHARED_VAL_IMAGES
     from ..training.data import list_images, load_rgb
     from ..variant_select import timing_image
-    from .report import SHARED_VAL_IMAGES
 
     height, width = size
 

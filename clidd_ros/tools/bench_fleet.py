@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from .fixtures import MONO_TOPIC
-from .report import command_line, machine_lines, markdown_table
+from ..bagtools.fixtures import MONO_TOPIC
+from ..report import command_line, machine_lines, markdown_table
 
 DEFAULT_OUT = Path("docs/bench")
 BAR = 1.6  # issue 17: 2 workers >= 1.6x one local process in frames/s

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 
 from ..matching import METHODS, match
+from ..report import command_line, machine_lines, markdown_table, write_csv
 from ..timing import percentile, time_in_turn
-from .report import command_line, machine_lines, markdown_table, write_csv
 
 DEFAULT_OUT = Path("bench_output/match")
 DEFAULT_BAG = Path(__file__).resolve().parents[2] / "bags" / "textured_room"
@@ -146,8 +146,8 @@ def _bag_features(bag: Path, keypoints: int) -> list[tuple]:
     from msg_adapters import image_msg_to_extractor_input
 
     from ..bagio.reader import open_bag
+    from ..bagtools.fixtures import MONO_TOPIC
     from ..extractor import Extractor
-    from .fixtures import MONO_TOPIC
 
     extractor = Extractor("A48", device="cpu", backend="torch", max_keypoints=keypoints)
     frames = []

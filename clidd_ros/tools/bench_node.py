@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
-from .report import command_line, machine_lines
+from ..report import command_line, machine_lines
 
 STARTUP_TIMEOUT_S = 90.0
 

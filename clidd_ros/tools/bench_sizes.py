@@ -24,6 +24,7 @@ import torch
 
 from ..extractor import network_size
 from ..model.config import VARIANTS
+from ..report import command_line, machine_lines, markdown_table, write_csv
 from .bench_extract import (
     available_targets,
     benchmark_images,
@@ -33,7 +34,6 @@ from .bench_extract import (
     parse_int_list,
     parse_targets,
 )
-from .report import command_line, machine_lines, markdown_table, write_csv
 
 DEFAULT_OUT = Path("bench_output/sizes")
 DEFAULT_SIZES = "320x240,640x480,1280x720,1920x1080"

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..report import command_line, machine_lines
 from .bench_node import (
     _image,
     _Probe,
@@ -41,7 +42,6 @@ from .bench_node import (
     add_pipeline_arguments,
     extractor_command,
 )
-from .report import command_line, machine_lines
 
 RSS_GROWTH_BAR = 0.05
 RECOVERY_BAR_S = 1.0

@@ -27,10 +27,10 @@ from msg_adapters import image_msg_to_extractor_input
 
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagio.messages import matrix_from_message
+from ..bagtools.fixtures import HOMOGRAPHY_TOPIC, MONO_TOPIC
 from ..model.weights import WeightsError, shipped_state_dict
 from ..pipeline import draw_matches
 from ..render import apply_homography
-from .fixtures import HOMOGRAPHY_TOPIC, MONO_TOPIC
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "planar_flight"

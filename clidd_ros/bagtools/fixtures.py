@@ -74,7 +74,7 @@ def _write_sequence(out: Path, scene, poses: list[Pose], camera: Camera, rate_hz
     """planar: also rgb8 images and the homography topic (the ground is scene.planes[0])."""
     intrinsics = _intrinsics(camera, rate_hz)
     image_cls = m.TYPES[IMAGE_TYPE]
-    custom = {"generator": "clidd-bag generate (clidd_ros.tools.fixtures)",
+    custom = {"generator": "clidd-bag generate (clidd_ros.bagtools.fixtures)",
               "description": description, "supersample": str(SUPERSAMPLE)}
     with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
         topics = {
@@ -156,7 +156,7 @@ def _write_rig(out: Path, name: str, frames: int, rate_hz: float, camera: Camera
     intrinsics = _intrinsics(camera, rate_hz)
     image_cls = m.TYPES[IMAGE_TYPE]
     scene = room_scene()
-    custom = {"generator": "clidd-bag generate (clidd_ros.tools.fixtures)",
+    custom = {"generator": "clidd-bag generate (clidd_ros.bagtools.fixtures)",
               "description": FIXTURES[name][0], "supersample": str(SUPERSAMPLE)}
     with BagWriter(out, overwrite=overwrite, custom_data=custom) as bag:
         rig_pose = bag.add_topic(RIG_POSE_TOPIC, POSE_TYPE)

@@ -1,4 +1,5 @@
-"""Output helpers shared by the `clidd-bench` extract / accuracy / all subcommands."""
+"""Result tables and files shared by the benchmarks and the fleet summary: what machine measured
+them, CSV and markdown tables."""
 from __future__ import annotations
 
 import csv
@@ -8,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"  # beside the checkout
 SHARED_VAL_IMAGES = SHARED / "data/images/val"
 
 

@@ -1,5 +1,5 @@
 """The DDS side of `clidd-bag`: ``play`` (bag -> topics) and ``record --topics`` (topics ->
-bag). The only module of the bag tools that imports rclpy.
+bag). The bag tools' rclpy side; the rest of them (:mod:`clidd_ros.bagtools`) never imports it.
 
 Messages travel serialized both ways (rclpy publishes and receives raw CDR), so nothing is
 deserialized: a bag message is published byte for byte and a received one written as is.
@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ..bagio import BagError, BagReader, BagWriter
-from .bag_record import SAVE_SECONDS, announce_partial
+from ..bagtools.record import SAVE_SECONDS, announce_partial
 
 SENSOR_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
                 "sensor_msgs/msg/CameraInfo")

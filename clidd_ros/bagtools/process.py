@@ -9,7 +9,7 @@ CameraInfo beside T). Every input message is copied unchanged, at its original l
 new messages take the log time of their image.
 
 :class:`BagProcessor` is the bag loop itself: over a whole bag here, or over one
-:class:`FrameRange` of its images on a fleet worker (:mod:`clidd_ros.tools.bag_fleet`), which
+:class:`FrameRange` of its images on a fleet worker (:mod:`clidd_ros.fleet`), which
 seeks to the range and keeps only the new messages (:class:`RecordedBag`) for the process that
 copies the input and writes the output.
 """
@@ -37,7 +37,7 @@ from ..pipeline import (
     decode_features,
 )
 from ..vo import MatchesOdometry, VOSettings, odometry_message
-from .bag_record import camera_info_topic
+from .record import camera_info_topic
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 ODOMETRY = "nav_msgs/msg/Odometry"

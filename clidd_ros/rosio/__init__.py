@@ -1,0 +1,3 @@
+"""The rclpy side of the tools: a bag played onto and recorded from live topics
+(:mod:`.bags`) and the demo's run of the nodes (:mod:`.demo`). Above :mod:`clidd_ros.bagtools`
+and the core; the command lines in :mod:`clidd_ros.tools` call it."""
