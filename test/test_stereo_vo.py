@@ -10,6 +10,7 @@ import pytest
 from test_vo import TYPES, K, header, motion
 
 from clidd_ros import stereo_vo
+from clidd_ros.evaluation import vo as vo_eval
 from clidd_ros.stereo_vo import (
     NO_STEREO_MATCHES,
     NOT_RECTIFIED,
@@ -353,11 +354,11 @@ def test_stereo_room_metric_scale_with_shipped_a48(monkeypatch):
     """bags/stereo_room through the nodes' objects. Measured (2-core CPU, `clidd-eval vo
     --stereo`): rotation 0.014 deg, direction 0.48 deg, step length 0.57 % (median), 1.58 %
     (p90), no failures; the monocular VO on the same matches 0.041 / 2.45 deg."""
-    if not eval_vo.shipped_weights_available("A48"):
+    if not vo_eval.shipped_weights_available("A48"):
         pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
-    frames = eval_vo.read_stereo_bag(eval_vo.DEFAULT_STEREO_BAG)
-    stereo, mono = eval_vo.evaluate_stereo("A48", frames, VOSettings())
-    print("\n".join(eval_vo.format_table([stereo, mono])))
+    frames = vo_eval.read_stereo_bag(vo_eval.DEFAULT_STEREO_BAG)
+    stereo, mono = vo_eval.evaluate_stereo("A48", frames, VOSettings())
+    print("\n".join(vo_eval.format_table([stereo, mono])))
     assert stereo.pairs == mono.pairs == len(frames.left) - 1
     assert stereo.failures == 0, stereo.failure_reasons
     assert stereo.scale_median < 1.0 and stereo.scale_p90 < 3.0
@@ -368,7 +369,7 @@ def test_stereo_room_metric_scale_with_shipped_a48(monkeypatch):
     real_covariance = stereo_vo.pnp_covariance
     monkeypatch.setattr(stereo_vo, "pnp_covariance",
                         lambda *args, **kwargs: 100 * real_covariance(*args, **kwargs))
-    inflated, _ = eval_vo.evaluate_stereo("A48", frames, VOSettings())
+    inflated, _ = vo_eval.evaluate_stereo("A48", frames, VOSettings())
     assert inflated.failures == 0
     assert not _stereo_nees_in_range(inflated), (inflated.translation_nees,
                                                  inflated.rotation_nees)

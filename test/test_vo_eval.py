@@ -5,12 +5,13 @@ import json
 
 import pytest
 
+from clidd_ros.evaluation import vo as vo_eval
 from clidd_ros.tools import eval_vo
 from clidd_ros.vo import VOSettings
 
 
 def test_textured_room_bars_with_shipped_a48():
-    if not eval_vo.shipped_weights_available("A48"):
+    if not vo_eval.shipped_weights_available("A48"):
         pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
     from clidd_ros.evaluation.methods import clidd_method, opencv_method
 
@@ -18,11 +19,11 @@ def test_textured_room_bars_with_shipped_a48():
     # by degrees (the A48 shipped until 2026-12-21 had 4.36 in match order, 5.8-8.3 in the 8
     # other orders, 6.25 pooled), so the bar is on the pooled median, at the level of the
     # file accepted under the earlier single-draw bar (5 degrees), and at most a third of ORB's.
-    frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
+    frames = vo_eval.read_bag(vo_eval.DEFAULT_BAG)
     trials = 9
-    a48 = eval_vo.evaluate(clidd_method("A48", subpixel=True), frames, VOSettings(), trials)
-    orb = eval_vo.evaluate(opencv_method("ORB"), frames, VOSettings(), trials)
-    print("\n".join(eval_vo.format_table([a48, orb])))
+    a48 = vo_eval.evaluate(clidd_method("A48", subpixel=True), frames, VOSettings(), trials)
+    orb = vo_eval.evaluate(opencv_method("ORB"), frames, VOSettings(), trials)
+    print("\n".join(vo_eval.format_table([a48, orb])))
     assert a48.pairs == len(frames.images) - 1 == orb.pairs
     assert a48.trials == trials
     assert a48.failures == 0, a48.failure_reasons
@@ -34,13 +35,13 @@ def test_textured_room_bars_with_shipped_a48():
 def test_ransac_trials_pool_other_orders_of_the_same_matches():
     from clidd_ros.evaluation.methods import opencv_method
 
-    frames = eval_vo.read_bag(eval_vo.DEFAULT_BAG)
+    frames = vo_eval.read_bag(vo_eval.DEFAULT_BAG)
     frames.images, frames.headers, frames.truth = (frames.images[:6], frames.headers[:6],
                                                    frames.truth[:6])
     orb = opencv_method("ORB")
-    one = eval_vo.evaluate(orb, frames, VOSettings())
-    again = eval_vo.evaluate(orb, frames, VOSettings())
-    pooled = eval_vo.evaluate(orb, frames, VOSettings(), trials=4)
+    one = vo_eval.evaluate(orb, frames, VOSettings())
+    again = vo_eval.evaluate(orb, frames, VOSettings())
+    pooled = vo_eval.evaluate(orb, frames, VOSettings(), trials=4)
     assert (one.pairs, one.trials, pooled.pairs, pooled.trials) == (5, 1, 5, 4)
     assert one.direction_median == again.direction_median  # one order: deterministic
     assert pooled.trajectory == one.trajectory  # the first trial runs in match order
@@ -48,7 +49,7 @@ def test_ransac_trials_pool_other_orders_of_the_same_matches():
     assert (pooled.direction_median, pooled.direction_p90) != (one.direction_median,
                                                               one.direction_p90)
     with pytest.raises(ValueError, match="trials"):
-        eval_vo.evaluate(orb, frames, VOSettings(), trials=0)
+        vo_eval.evaluate(orb, frames, VOSettings(), trials=0)
 
 
 def test_cli_on_the_bag_writes_table_json_and_plot(tmp_path, capsys):
@@ -78,7 +79,7 @@ def test_cli_skips_clidd_rows_without_weights_and_refuses_unknown_methods(tmp_pa
     empty.mkdir()
     monkeypatch.setattr(weights, "WEIGHTS_DIR", empty)
     monkeypatch.setattr(weights, "MANIFEST", empty / "manifest.json")
-    assert not eval_vo.shipped_weights_available("U128")
+    assert not vo_eval.shipped_weights_available("U128")
     assert eval_vo.main(["--methods", "U128", "--no-sequences", "--out", str(tmp_path)]) == 0
     assert "CLIDD-U128: no shipped weights" in capsys.readouterr().out
     assert eval_vo.main(["--methods", "FAST", "--out", str(tmp_path)]) == 2
