@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from clidd_ros.nodes.common import NewestWorker
+from clidd_ros.nodes.worker import NewestWorker
 
 
 def wait_until(predicate, timeout: float = 10.0) -> bool:

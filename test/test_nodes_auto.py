@@ -30,7 +30,7 @@ from test_nodes import (  # noqa: E402
 from test_variant_select import NO_MANIFEST, FakeMachine, linear_latencies  # noqa: E402
 
 from clidd_ros.model.config import VARIANTS  # noqa: E402
-from clidd_ros.nodes.common import StartupError  # noqa: E402
+from clidd_ros.nodes.body import StartupError  # noqa: E402
 from clidd_ros.variant_select import select_variant  # noqa: E402
 from msg_adapters import pointcloud2_to_features  # noqa: E402
 

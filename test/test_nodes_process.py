@@ -367,7 +367,7 @@ def test_sigint_during_first_image_timing_counts_a_drop_not_a_failure(ros, spawn
 HANGING_TEARDOWN = """
 import sys, threading
 import rclpy.node
-from clidd_ros.nodes.common import NodeBody
+from clidd_ros.nodes.body import NodeBody
 from clidd_ros.nodes.vo_node import main
 
 real_destroy = rclpy.node.Node.destroy_node

@@ -31,7 +31,7 @@ from test_nodes_counting import exit_counts  # noqa: E402
 from test_rig import assert_same_features  # noqa: E402
 
 from clidd_ros.bagtools import fixtures  # noqa: E402
-from clidd_ros.nodes.common import StartupError  # noqa: E402
+from clidd_ros.nodes.body import StartupError  # noqa: E402
 from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline  # noqa: E402
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 

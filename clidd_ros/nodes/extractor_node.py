@@ -1,7 +1,7 @@
 """clidd extractor node: sensor_msgs/Image (or CompressedImage) -> features PointCloud2.
 
 Thin rclpy glue over :class:`clidd_ros.pipeline.FeaturePipeline`. Subscription callbacks only
-hand the message to a :class:`~clidd_ros.nodes.common.NewestWorker`, which extracts on its own
+hand the message to a :class:`~clidd_ros.nodes.worker.NewestWorker`, which extracts on its own
 thread: when images come faster than they can be processed the newest wins and the ones it
 replaced are counted as dropped, so latency never builds up. The worker is the only thread
 that touches torch: models are built, warmed up and swapped there too (``worker.call``).
@@ -45,26 +45,13 @@ from ..pipeline import (
     draw_keypoints,
 )
 from ..rig import DEFAULT_CAMERAS, RigError, RigSync, parse_cameras
-from .common import (
-    DIAGNOSTICS_PARAMS,
-    MANAGED_PARAMS,
-    QOS_PARAMS,
-    Diagnostics,
-    Health,
-    LatencyWindow,
-    NewestWorker,
-    NodeBody,
-    Param,
-    RigInput,
-    SequenceGaps,
-    StartupError,
-    build_node,
-    check_params,
-    logged_matches,
-    qos_profile,
-    run_node,
-    usage,
-)
+from .body import NodeBody, StartupError, build_node
+from .diagnostics import Diagnostics, Health
+from .params import DIAGNOSTICS_PARAMS, MANAGED_PARAMS, QOS_PARAMS, Param, check_params, usage
+from .rig_input import RigInput
+from .run import run_node
+from .transport import SequenceGaps, logged_matches, qos_profile
+from .worker import LatencyWindow, NewestWorker
 
 NODE_NAME = "clidd_extractor"
 SUMMARY = ("CLIDD keypoints and descriptors for every image on `image` (or `image/compressed`), "

@@ -2,7 +2,7 @@
 
 ``mode: sequential`` matches each message on ``features`` with the previous one;
 ``mode: pair`` matches ``features0`` with ``features1`` (stereo, two cameras), paired by
-approximate time (``slop``). Matching runs on a :class:`~clidd_ros.nodes.common.NewestWorker`,
+approximate time (``slop``). Matching runs on a :class:`~clidd_ros.nodes.worker.NewestWorker`,
 so a slow match drops stale work (counted) instead of queueing it. Features messages lost
 inside DDS are counted per input topic from publication sequence gaps (in sequential mode each
 one widens the frame gap of a match). Thin glue over :class:`clidd_ros.pipeline.FrameMatcher`.
@@ -34,27 +34,13 @@ from ..pipeline import (
     stamp_seconds,
 )
 from ..rig import RigError, RigSync, parse_cameras, parse_pairs
-from .common import (
-    DIAGNOSTICS_PARAMS,
-    MANAGED_PARAMS,
-    QOS_PARAMS,
-    Counters,
-    Diagnostics,
-    Health,
-    LatencyWindow,
-    NewestWorker,
-    NodeBody,
-    Param,
-    RigInput,
-    SequenceGaps,
-    StartupError,
-    build_node,
-    check_params,
-    logged_matches,
-    qos_profile,
-    run_node,
-    usage,
-)
+from .body import NodeBody, StartupError, build_node
+from .diagnostics import Diagnostics, Health
+from .params import DIAGNOSTICS_PARAMS, MANAGED_PARAMS, QOS_PARAMS, Param, check_params, usage
+from .rig_input import RigInput
+from .run import run_node
+from .transport import SequenceGaps, logged_matches, qos_profile
+from .worker import Counters, LatencyWindow, NewestWorker
 
 NODE_NAME = "clidd_matcher"
 SUMMARY = ("Matches CLIDD features between consecutive frames (mode sequential) or between two "

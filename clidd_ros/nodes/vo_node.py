@@ -28,22 +28,11 @@ from ..vo import (
     pose_stamped_message,
     transform_message,
 )
-from .common import (
-    DIAGNOSTICS_PARAMS,
-    MANAGED_PARAMS,
-    QOS_PARAMS,
-    Diagnostics,
-    Health,
-    NodeBody,
-    Param,
-    StartupError,
-    build_node,
-    check_params,
-    logged_matches,
-    qos_profile,
-    run_node,
-    usage,
-)
+from .body import NodeBody, StartupError, build_node
+from .diagnostics import Diagnostics, Health
+from .params import DIAGNOSTICS_PARAMS, MANAGED_PARAMS, QOS_PARAMS, Param, check_params, usage
+from .run import run_node
+from .transport import logged_matches, qos_profile
 
 NODE_NAME = "clidd_vo"
 SUMMARY = ("Monocular visual odometry from CLIDD matches: essential matrix (USAC_MAGSAC) and "

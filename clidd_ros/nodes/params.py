@@ -1,0 +1,164 @@
+"""The nodes' parameter tables: :class:`Param` (declared with its range, choices and
+read-only flag; checked on set), the tables several nodes share, ``--help`` text, and the
+``--params-file`` check that runs before rcl."""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: default (which fixes the type), description and constraints.
+
+    ``int_range``/``float_range`` become IntegerRange/FloatingPointRange in the descriptor, so
+    rclpy rejects values outside them; ``choices`` are listed in the description and enforced
+    by :func:`check_params` from the node's on-set callback (the core's own checks, e.g.
+    ExtractorSettings.problem, cover the rest).
+    """
+
+    name: str
+    default: Any
+    description: str
+    choices: tuple[str, ...] = ()
+    int_range: tuple[int, int] | None = None
+    float_range: tuple[float, float] | None = None
+    read_only: bool = False
+
+    def full_description(self) -> str:
+        text = self.description
+        if self.choices:
+            text += f" One of: {', '.join(self.choices)}."
+        if self.read_only:
+            text += " Read-only: set it at start-up (--ros-args -p / --params-file)."
+        return text
+
+    def descriptor(self):
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+        descriptor = ParameterDescriptor(name=self.name, description=self.full_description(),
+                                         read_only=self.read_only)
+        if self.choices:
+            descriptor.additional_constraints = f"one of {', '.join(self.choices)}"
+        if self.int_range is not None:
+            descriptor.integer_range = [IntegerRange(from_value=self.int_range[0],
+                                                     to_value=self.int_range[1], step=1)]
+        if self.float_range is not None:
+            descriptor.floating_point_range = [FloatingPointRange(
+                from_value=self.float_range[0], to_value=self.float_range[1], step=0.0)]
+        return descriptor
+
+    def problem(self, value) -> str | None:
+        """Why ``value`` is not one of the choices, or None."""
+        if self.choices and value not in self.choices:
+            return f"{self.name}={value!r} is not one of {', '.join(self.choices)}"
+        return None
+
+
+def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
+    """Declare every parameter (overrides from --ros-args apply) and return the values.
+
+    A start-up value outside the choices raises ValueError: the node refuses to
+    start instead of running with a setting it would reject at run time.
+    A parameter already declared (a managed node configured before) keeps its current value.
+    """
+    values = {}
+    for param in params:
+        if node.has_parameter(param.name):
+            values[param.name] = node.get_parameter(param.name).value
+            continue
+        values[param.name] = node.declare_parameter(param.name, param.default,
+                                                    param.descriptor()).value
+    problems = [p.problem(values[p.name]) for p in params]
+    problems = [text for text in problems if text]
+    if problems:
+        raise ValueError("; ".join(problems))
+    return values
+
+
+def check_params(params: Sequence[Param], changes) -> str | None:
+    """The reason to reject a list of rclpy Parameters (a value outside the choices), or None."""
+    by_name = {p.name: p for p in params}
+    for change in changes:
+        spec = by_name.get(change.name)
+        reason = spec.problem(change.value) if spec is not None else None
+        if reason:
+            return reason
+    return None
+
+
+def _yaml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        if math.isinf(value):
+            return "-.inf" if value < 0 else ".inf"
+        return repr(value)
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_yaml_scalar(item) for item in value) + "]"
+    return str(value)
+
+
+def usage(prog: str, summary: str, params: Sequence[Param], topics: Sequence[str]) -> str:
+    lines = [f"usage: {prog} [--help] [--ros-args ...]", "", summary, "", "Topics:"]
+    lines += [f"  {topic}" for topic in topics]
+    lines += ["", "Parameters (--ros-args -p NAME:=VALUE, or --params-file FILE):"]
+    for param in params:
+        lines.append(f"  {param.name} (default {_yaml_scalar(param.default)})")
+        lines.append(f"      {param.full_description()}")
+    lines += ["", "Standard ROS arguments work: --ros-args -r image:=/camera/image_raw "
+              "-r __ns:=/robot -p variant:=N64 --params-file config.yaml",
+              "Exit status: 0 after SIGINT/SIGTERM or shutdown, 2 when the node cannot start "
+              "(bad parameter or --params-file, missing weights, unavailable device)."]
+    return "\n".join(lines)
+
+QOS_PARAMS = (
+    Param("qos_depth", 1, "Subscription history depth (keep last N). The default 1 with "
+          "best_effort is ROS's sensor-data QoS.", int_range=(1, 1000), read_only=True),
+    Param("qos_reliability", "best_effort", "Subscription reliability (a reliable "
+          "subscription does not receive from best-effort publishers).",
+          choices=("best_effort", "reliable"), read_only=True),
+)
+
+DIAGNOSTICS_PARAMS = (
+    Param("diagnostics_period", 1.0, "Seconds between /diagnostics messages.",
+          float_range=(0.1, 60.0), read_only=True),
+)
+
+MANAGED_PARAMS = (
+    Param("managed", False, "Run as a lifecycle (managed) node: start unconfigured and wait "
+          "for configure / activate on ~/change_state (README, Managed nodes); false = "
+          "configure and activate at start-up.", read_only=True),
+)
+
+def params_file_problem(args: Sequence[str]) -> str | None:
+    """Why a ``--params-file`` among the ROS arguments cannot be read or is not YAML, or None.
+    Checked before rcl, which logs its own error line and then only fails to initialise."""
+    from pathlib import Path
+
+    import yaml
+
+    ros_args = list(args[args.index("--ros-args"):]) if "--ros-args" in args else []
+    for flag, name in zip(ros_args, ros_args[1:]):
+        if flag != "--params-file":
+            continue
+        path = Path(name)
+        if not path.exists():
+            return f"--params-file {name}: no such file"
+        if path.is_dir():
+            return f"--params-file {name}: is a directory, not a parameters file"
+        try:
+            with path.open("rb") as handle:
+                yaml.safe_load(handle)
+        except OSError as exc:
+            return f"--params-file {name}: cannot be read ({exc.strerror})"
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}" if mark is not None else ""
+            what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+            return f"--params-file {name}: not valid YAML{where} ({what})"
+    return None

@@ -1,0 +1,52 @@
+"""How the nodes meet the wire: subscription QoS, logging when a publisher or subscription
+matches its other end, and messages lost between publisher and subscription."""
+from __future__ import annotations
+
+
+def qos_profile(depth: int, reliability: str):
+    """Sensor-data style QoS (keep last ``depth``, volatile) with the chosen reliability."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=depth, durability=DurabilityPolicy.VOLATILE,
+        reliability=(ReliabilityPolicy.RELIABLE if reliability == "reliable"
+                     else ReliabilityPolicy.BEST_EFFORT))
+
+
+def logged_matches(node, topic: str, publisher: bool):
+    """Event callbacks that log each change in how many peers ``topic`` is matched with.
+
+    DDS matches the two ends of a topic separately: a recorder whose reader already has our
+    writer may not be known to the writer yet, and what we publish meanwhile never reaches it.
+    These lines, not the graph, say when a peer is connected in both directions.
+    """
+    from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+
+    name = node.resolve_topic_name(topic)
+    peer = "subscriber" if publisher else "publisher"
+
+    def matched(status) -> None:
+        if not status.current_count_change:
+            return  # DDS also reports changes of the all-time total alone
+        count = status.current_count
+        node.get_logger().info(f"{name}: matched with {count} {peer}{'' if count == 1 else 's'}")
+
+    return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(matched=matched)
+
+class SequenceGaps:
+    """Messages lost before they reached the node, from DDS publication sequence numbers.
+
+    Assumes one publisher per topic (the usual camera driver): a jump forward counts the
+    skipped numbers, a jump back (a restarted or second publisher) restarts the count.
+    """
+
+    def __init__(self):
+        self._last: int | None = None
+
+    def lost(self, message_info) -> int:
+        number = (message_info or {}).get("publication_sequence_number")
+        if not number:
+            return 0
+        gap = number - self._last - 1 if self._last is not None and number > self._last else 0
+        self._last = number
+        return gap
