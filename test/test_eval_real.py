@@ -18,9 +18,10 @@ from clidd_ros.evaluation.pose import (
     pose_error,
     relative_pose,
 )
+from clidd_ros.evaluation.runs import gains_against_first, methods_from_args
 from clidd_ros.render import render, rotation_about, to_uint8
 from clidd_ros.render.scenes import default_camera, room_scene, room_trajectory
-from clidd_ros.tools.eval_cli import build_pose_parser, gains_against_first, methods_from_args
+from clidd_ros.tools.eval_cli import build_pose_parser
 from clidd_ros.tools.eval_cli import main as eval_main
 
 
