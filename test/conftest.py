@@ -38,3 +38,26 @@ def shared_dir() -> Path:
     if not SHARED.is_dir():
         pytest.skip("../shared is absent")
     return SHARED
+
+
+@pytest.fixture
+def ros(ros_domain_id):
+    """test_nodes.Ros: a private rclpy context on this test's domain, closed after it."""
+    from test_nodes import Ros
+
+    harness = Ros(ros_domain_id)
+    yield harness
+    harness.close()
+
+
+@pytest.fixture
+def weights_folder(tmp_path, monkeypatch) -> Path:
+    """An empty folder that stands in for clidd_ros/weights (and its manifest.json) for this
+    test: a checkout without shipped weights until the test puts some there."""
+    import clidd_ros.model.weights as weights
+
+    folder = tmp_path / "weights"
+    folder.mkdir()
+    monkeypatch.setattr(weights, "WEIGHTS_DIR", folder)
+    monkeypatch.setattr(weights, "MANIFEST", folder / "manifest.json")
+    return folder

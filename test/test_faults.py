@@ -29,7 +29,6 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
-    Ros,
     extractor,
     image_msg,
     next_features,
@@ -42,25 +41,14 @@ from test_nodes import (  # noqa: E402
 
 from msg_adapters import pointcloud2_to_features  # noqa: E402
 
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
-
-
 # ----------------------------------------------------------------------------- weights
 
 @pytest.fixture
-def shipped(tmp_path, monkeypatch):
+def shipped(weights_folder):
     """A private shipped-weights folder: A48.pt (random init) and a manifest entry for it;
     ``shipped(sha256)`` rewrites the manifest's hash."""
-    folder = tmp_path / "weights"
-    folder.mkdir()
+    folder = weights_folder
     torch.save(build_model("A48").state_dict(), folder / "A48.pt")
-    monkeypatch.setattr(weights, "WEIGHTS_DIR", folder)
-    monkeypatch.setattr(weights, "MANIFEST", folder / "manifest.json")
 
     def write_manifest(sha256: str) -> Path:
         (folder / "manifest.json").write_text(json.dumps({"variants": {"A48": {"sha256":

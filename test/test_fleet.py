@@ -36,7 +36,6 @@ from clidd_ros.fleet.resume import input_digest
 from clidd_ros.fleet.tasks import ProgressBoard, plan_tasks
 from clidd_ros.fleet.workers import FleetWorker, RayFleetWorker
 from clidd_ros.model import build_model
-from clidd_ros.model import weights as weights_module
 from clidd_ros.model.config import VARIANTS, get_config
 from clidd_ros.model.weights import sha256_of
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
@@ -373,12 +372,9 @@ def ship(folder: Path, seed: int) -> str:
 
 
 def test_resume_redoes_outputs_of_other_shipped_weights_or_version(inputs, tmp_path,
-                                                                  monkeypatch):
+                                                                  weights_folder, monkeypatch):
     """The shipped weights (weights ''), re-shipped between two runs, and a new version."""
-    shipped = tmp_path / "shipped"
-    shipped.mkdir()
-    monkeypatch.setattr(weights_module, "WEIGHTS_DIR", shipped)
-    monkeypatch.setattr(weights_module, "MANIFEST", shipped / "manifest.json")
+    shipped = weights_folder
     first = ship(shipped, 0)
     jobs, _ = find_inputs([inputs / "a"], tmp_path / "out")
     settings = FleetSettings(ExtractorSettings(device="cpu", max_keypoints=128),

@@ -40,7 +40,7 @@ from test_vo_node import camera_info, matches  # noqa: E402
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 
 SUCCESS = TransitionCallbackReturn.SUCCESS
-ros, spawn = test_nodes_process.ros, test_nodes_process.spawn  # that file's fixtures, shared
+spawn = test_nodes_process.spawn  # that file's fixture, shared
 MANAGED = ["-p", "managed:=true"]
 ATTEMPT_TIMEOUT = 10.0  # one service call's wait before it is asked again
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)  # the vo's `matches`

@@ -130,13 +130,6 @@ def features_msg(keypoints, descriptors, variant: str, sec: int, frame_id: str =
     return msg
 
 
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
-
-
 def extractor(ros: Ros, *overrides: Parameter, namespace: str = ""):
     from clidd_ros.nodes.extractor_node import make_node
 

@@ -19,7 +19,6 @@ from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
     RANDOM_CPU,
     TIMEOUT,
-    Ros,
     diagnostics_values,
     image_msg,
     next_features,
@@ -35,13 +34,6 @@ from clidd_ros.variant_select import select_variant  # noqa: E402
 from msg_adapters import pointcloud2_to_features  # noqa: E402
 
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
-
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
 
 
 class FakeSelect:

@@ -27,7 +27,7 @@ from test_nodes_process import RANDOM_CPU, NodeProcess  # noqa: E402
 from test_vo import correspondences, motion, with_nan_every_7th_float  # noqa: E402
 from test_vo_node import camera_info, matches  # noqa: E402
 
-ros, spawn = test_nodes_process.ros, test_nodes_process.spawn  # that file's fixtures, shared
+spawn = test_nodes_process.spawn  # that file's fixture, shared
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 # Every message published reaches the node's worker (a burst is then dropped there, counted).
 RELIABLE_ARGS = ["-p", "qos_reliability:=reliable", "-p", "qos_depth:=10",

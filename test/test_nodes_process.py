@@ -19,7 +19,6 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
-    Ros,
     image_msg,
     next_features,
     publish_until,
@@ -67,13 +66,6 @@ class NodeProcess:
                 self.proc.kill()
                 self.proc.wait()
             self._log_file.close()
-
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
 
 
 @pytest.fixture

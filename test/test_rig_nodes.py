@@ -35,7 +35,7 @@ from clidd_ros.nodes.body import StartupError  # noqa: E402
 from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline  # noqa: E402
 from msg_adapters import pointcloud2_to_features, pointcloud2_to_matches  # noqa: E402
 
-ros, spawn = test_nodes_process.ros, test_nodes_process.spawn  # that file's fixtures, shared
+spawn = test_nodes_process.spawn  # that file's fixture, shared
 CPU = [Parameter("device", value="cpu"), Parameter("max_keypoints", value=200),
        Parameter("diagnostics_period", value=0.2)]
 SHIPPED = ExtractorSettings(device="cpu", max_keypoints=200)  # what the nodes run here

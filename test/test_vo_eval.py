@@ -71,14 +71,7 @@ def test_cli_on_the_bag_writes_table_json_and_plot(tmp_path, capsys):
 
 
 def test_cli_skips_clidd_rows_without_weights_and_refuses_unknown_methods(tmp_path, capsys,
-                                                                           monkeypatch):
-    import clidd_ros.model.weights as weights
-
-    # An empty weights folder stands in for a checkout without shipped weights.
-    empty = tmp_path / "no_weights"
-    empty.mkdir()
-    monkeypatch.setattr(weights, "WEIGHTS_DIR", empty)
-    monkeypatch.setattr(weights, "MANIFEST", empty / "manifest.json")
+                                                                           weights_folder):
     assert not vo_eval.shipped_weights_available("U128")
     assert eval_vo.main(["--methods", "U128", "--no-sequences", "--out", str(tmp_path)]) == 0
     assert "CLIDD-U128: no shipped weights" in capsys.readouterr().out

@@ -19,7 +19,7 @@ from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, PointCloud2  # noqa: E402
-from test_nodes import Ros, wait_for_diagnostics, wait_until  # noqa: E402
+from test_nodes import wait_for_diagnostics, wait_until  # noqa: E402
 from test_stereo_vo import BASELINE, step_matches  # noqa: E402
 from test_vo import K, correspondences, motion, with_nan_every_7th_float  # noqa: E402
 
@@ -49,13 +49,6 @@ def camera_info() -> CameraInfo:
     msg.k = K.ravel().tolist()
     msg.d = [0.0] * 5
     return msg
-
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
 
 
 def test_matches_in_odometry_out_and_bad_messages_counted(ros):

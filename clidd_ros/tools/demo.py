@@ -1,13 +1,7 @@
 """`make demo`: a bag replayed over DDS into the extractor and matcher nodes, live.
 
-Starts ``clidd-extractor`` (A48, shipped weights, CPU) and ``clidd-matcher`` as separate
-processes under the ``/clidd_demo`` namespace, replays the bag's mono image topic into them
-at its recorded rate (``clidd-bag play``, a third process), prints a line per frame (keypoints,
-matches, latency, ground-truth accuracy when the bag carries homographies) and a summary, and
-writes an output bag (features + matches, MCAP), a PNG of one frame pair's matches and the
-node logs into one folder, which it names. Ends by itself; Ctrl-C ends it early and keeps
-what came in. Exit status: 0 when frames came out, 1 when none did, 2 for a setup problem
-(missing shipped weights, bad bag).
+What it starts, prints and writes: :mod:`clidd_ros.rosio.demo`. Exit status: 0 when frames
+came out, 1 when none did, 2 for a setup problem (missing shipped weights, bad bag).
 """
 from __future__ import annotations
 
