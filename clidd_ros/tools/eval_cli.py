@@ -71,13 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _real_data_parser(command: str, description: str, root: str) -> argparse.ArgumentParser:
+    """The parser of a subcommand over real data under ``--root`` (``root``: its help)."""
+    parser = argparse.ArgumentParser(prog=f"clidd-eval {command}", description=description,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--root", required=True, type=Path, help=root)
+    return parser
+
+
 def build_pose_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="clidd-eval pose", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Relative-pose AUC on real calibrated scenes (see "
-                    "clidd_ros/evaluation/pose.py for the protocol).")
-    parser.add_argument("--root", required=True, type=Path,
-                        help="a scene folder (images/, cameras.txt, pairs.txt) or a folder of them")
+    parser = _real_data_parser(
+        "pose", "Relative-pose AUC on real calibrated scenes (see clidd_ros/evaluation/pose.py "
+        "for the protocol).", "a scene folder (images/, cameras.txt, pairs.txt) or a folder "
+        "of them")
     parser.add_argument("--threshold-px", type=float, default=1.0,
                         help="essential-matrix RANSAC threshold in pixels (divided by the mean "
                              "focal length; default: %(default)s)")
@@ -90,11 +96,9 @@ def build_pose_parser() -> argparse.ArgumentParser:
 
 
 def build_real_homography_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="clidd-eval homography", formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="MHA@1/3/5/10 on real planar pairs: folders of 1.*, 2.*, H.txt "
-                    "(x2 ~ H x1) or HPatches sequences (1.ppm .. 6.ppm, H_1_k).")
-    parser.add_argument("--root", required=True, type=Path, help="folder of pair folders")
+    parser = _real_data_parser(
+        "homography", "MHA@1/3/5/10 on real planar pairs: folders of 1.*, 2.*, H.txt "
+        "(x2 ~ H x1) or HPatches sequences (1.ppm .. 6.ppm, H_1_k).", "folder of pair folders")
     _add_method_arguments(parser, 2048)
     return parser
 
