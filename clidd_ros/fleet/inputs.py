@@ -19,7 +19,7 @@ class Job:
 
 
 def find_inputs(paths: list[str | Path], out_dir: Path) -> tuple[list[Job], list[Path]]:
-    """Jobs for ``paths`` (see the module docstring), in a stable order, and the hidden
+    """Jobs for ``paths`` (see :mod:`clidd_ros.fleet`), in a stable order, and the hidden
     folders a search passed over (``.NAME.partial-*`` of killed runs). FleetError for a path
     that is not there, a file that is not a bag, a folder without bags, or two inputs that
     would write the same output."""

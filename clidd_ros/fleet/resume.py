@@ -49,7 +49,7 @@ class FleetSettings:
     def digest(self) -> str:
         """sha256 of what decides an output's content: the settings, the weights' sha256 and
         the package version (the shipped weights and the code change between versions).
-        Leaves out the engine, workers, chunking and threads (see the module docstring)."""
+        Leaves out the engine, workers, chunking and threads (see :mod:`clidd_ros.fleet`)."""
         described = {"extractor": dataclasses.asdict(self.extractor),
                      "matching": dataclasses.asdict(self.matching),
                      "descriptor_encoding": self.descriptor_encoding,
@@ -79,7 +79,7 @@ def fleet_custom_data(job: Job, settings: FleetSettings, settings_digest: str) -
 
 
 def why_outdated(job: Job, settings: FleetSettings, settings_digest: str) -> str | None:
-    """None when the output exists (so it was complete: see the module docstring) and was
+    """None when the output exists (so it was complete: see :mod:`clidd_ros.fleet`) and was
     made from this very input with these settings, weights and package version; else why
     not, for the summary."""
     metadata = job.output / "metadata.yaml"

@@ -83,7 +83,7 @@ def run_fleet(jobs: list[Job], out_dir: Path, settings: FleetSettings, engine: s
               stop: Callable[[], bool] = lambda: False,
               engine_ready: Callable[[object], None] = lambda engine: None,
               ray_worker_class: type | None = None) -> FleetSummary:
-    """Process ``jobs`` (see the module docstring; :func:`check_options` first), replacing
+    """Process ``jobs`` (see :mod:`clidd_ros.fleet`; :func:`check_options` first), replacing
     outputs that exist unless ``resume`` finds them up to date. FleetError for bad settings,
     before any output is written. ``engine_ready(engine)`` is called once the workers are up;
     ``ray_worker_class``: see :class:`RayEngine`."""
