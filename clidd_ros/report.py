@@ -28,7 +28,7 @@ def machine_lines() -> list[str]:
     import cv2
     import torch
 
-    from ..runtime import allocator_setting, gil_setting, openmp_setting
+    from .runtime import allocator_setting, gil_setting, openmp_setting
 
     lines = [f"CPU: {cpu_model()}, {os.cpu_count()} logical cores, torch threads "
              f"{torch.get_num_threads()}"]
