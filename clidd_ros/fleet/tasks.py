@@ -12,7 +12,7 @@ from ..bagtools.process import FrameRange, RecordedBag, TopicStats
 from .inputs import Job
 from .resume import FleetSettings
 
-PROGRESS_PERIOD_S = 0.25
+PROGRESS_PERIOD_S = 0.25  # how often a worker reports its frames and the Ray engine polls
 
 
 @dataclass(frozen=True)
