@@ -36,7 +36,7 @@ def shipped_rows() -> list[dict]:
 
 def main() -> int:
     sys.path.insert(0, str(REPO))
-    from clidd_ros.tools.eval_cli import plot_auc_vs_fps
+    from clidd_ros.evaluation.runs import plot_auc_vs_fps
 
     rows = shipped_rows()
     plot_auc_vs_fps(rows, OUT, "185 real pose pairs, 2048 keypoints, the shipped files")

@@ -19,7 +19,6 @@ from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
     RANDOM_CPU,
     TIMEOUT,
-    Ros,
     diagnostics_values,
     image_msg,
     next_features,
@@ -30,18 +29,11 @@ from test_nodes import (  # noqa: E402
 from test_variant_select import NO_MANIFEST, FakeMachine, linear_latencies  # noqa: E402
 
 from clidd_ros.model.config import VARIANTS  # noqa: E402
-from clidd_ros.nodes.common import StartupError  # noqa: E402
+from clidd_ros.nodes.body import StartupError  # noqa: E402
 from clidd_ros.variant_select import select_variant  # noqa: E402
 from msg_adapters import pointcloud2_to_features  # noqa: E402
 
 PRESETS = Path(__file__).resolve().parents[1] / "config" / "presets"
-
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
 
 
 class FakeSelect:

@@ -19,7 +19,6 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
-    Ros,
     image_msg,
     next_features,
     publish_until,
@@ -67,13 +66,6 @@ class NodeProcess:
                 self.proc.kill()
                 self.proc.wait()
             self._log_file.close()
-
-
-@pytest.fixture
-def ros(ros_domain_id):
-    harness = Ros(ros_domain_id)
-    yield harness
-    harness.close()
 
 
 @pytest.fixture
@@ -256,7 +248,7 @@ def test_matcher_process_warns_once_on_mismatched_dimensions(ros, spawn):
 def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     """The demo end to end on a small generated planar bag (random weights: the shipped
     ones may not exist yet; `make demo` itself insists on them)."""
-    from clidd_ros.tools import fixtures
+    from clidd_ros.bagtools import fixtures
 
     bag = fixtures.generate("planar_flight", tmp_path / "bag", frames=6, rate_hz=5.0)
     out = tmp_path / "demo"
@@ -367,7 +359,7 @@ def test_sigint_during_first_image_timing_counts_a_drop_not_a_failure(ros, spawn
 HANGING_TEARDOWN = """
 import sys, threading
 import rclpy.node
-from clidd_ros.nodes.common import NodeBody
+from clidd_ros.nodes.body import NodeBody
 from clidd_ros.nodes.vo_node import main
 
 real_destroy = rclpy.node.Node.destroy_node
