@@ -25,7 +25,7 @@ configure_openmp()
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from clidd_ros.engines import installed_engines  # noqa: E402
+from clidd_ros.backends import installed_engines  # noqa: E402
 from clidd_ros.engines.export import DENSE_GRAPHS, DenseGraph, trace_to_onnx  # noqa: E402
 from clidd_ros.engines.runners import open_runner  # noqa: E402
 from clidd_ros.extractor import Extractor  # noqa: E402

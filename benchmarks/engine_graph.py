@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
-from clidd_ros.engines import installed_engines  # noqa: E402
+from clidd_ros.backends import installed_engines  # noqa: E402
 from clidd_ros.engines.export import (  # noqa: E402
     DENSE_GRAPHS,
     DenseGraph,

@@ -36,8 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .engines import ENGINES
-from .kernels import resolve_backend
+from .backends import ENGINES, resolve_backend
 from .model import build_model, fuse_bn, get_config
 from .model.postprocess import keypoints_from_top_k, select_keypoints
 from .model.weights import (

@@ -38,9 +38,9 @@ from msg_adapters import (
     pointcloud2_to_features,
 )
 
+from .backends import BACKENDS
 from .engines.auto import BackendDecision
 from .extractor import Extractor, Features, network_size
-from .kernels import BACKENDS
 from .matching import METHODS, match
 from .model.config import VARIANTS
 from .rig import BatchInput, batch_input, extract_batch

@@ -304,8 +304,8 @@ def select_variant(
     order, order_source = accuracy_order(
         list(candidates) if candidates else default_candidates(manifest), manifest)
     if make_runner is None or key is None:
+        from .backends import resolve_backend
         from .extractor import resolve_device
-        from .kernels import resolve_backend
 
         resolved = resolve_device(device)
         backend = resolve_backend(backend, resolved)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import clidd_ros.engines.auto as auto
-from clidd_ros.engines import EngineUnavailable, installed_engines
+from clidd_ros.backends import EngineUnavailable, installed_engines
 from clidd_ros.engines.cache import CACHE_ENV as ENGINE_CACHE_ENV
 from clidd_ros.extractor import Extractor
 from clidd_ros.pipeline import ExtractorSettings, FeaturePipeline

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 import torch
 
+import clidd_ros.backends as backends
 import clidd_ros.engines as engines
 import clidd_ros.engines.cache as cache_module
-from clidd_ros.engines import EngineUnavailable, installed_engines
+from clidd_ros.backends import BACKENDS, EngineUnavailable, installed_engines, resolve_backend
 from clidd_ros.engines.cache import CACHE_ENV, cache_dir
 from clidd_ros.engines.export import Selection, parameters_sha256
 from clidd_ros.engines.runners import RUNNERS
 from clidd_ros.extractor import Extractor, image_to_tensor
-from clidd_ros.kernels import BACKENDS, resolve_backend
 from clidd_ros.model.config import VARIANTS
 from clidd_ros.render import procedural_texture
 
@@ -355,8 +355,8 @@ def test_cache_folder_follows_the_user_cache_convention(monkeypatch, tmp_path):
 
 
 def test_missing_engine_is_a_clear_error(monkeypatch):
-    monkeypatch.setattr(engines, "engine_installed", lambda name: False)
-    for engine in engines.ENGINES:
+    monkeypatch.setattr(backends, "engine_installed", lambda name: False)
+    for engine in backends.ENGINES:
         assert engine in BACKENDS
         with pytest.raises(EngineUnavailable, match=r"pip install \.\[engines\]"):
             Extractor("A48", weights="random", backend=engine)

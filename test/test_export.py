@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from clidd_ros.engines import engine_installed
+from clidd_ros.backends import engine_installed
 from clidd_ros.engines.export import (
     DENSE_GRAPHS,
     DENSE_OUTPUTS,

@@ -39,15 +39,15 @@ from dataclasses import asdict, dataclass, field
 from importlib import metadata
 from pathlib import Path
 
-from ..timing import Clock, percentile, read_json_cache, user_cache_dir, write_json_cache
-from . import (
+from ..backends import (
     ENGINES,
     INSTALL_HINT,
     EngineUnavailable,
     engine_installed,
-    export_code_sha256,
     installed_engines,
 )
+from ..timing import Clock, percentile, read_json_cache, user_cache_dir, write_json_cache
+from . import export_code_sha256
 
 PIN_ENV = "CLIDD_CPU_BACKEND"
 CACHE_ENV = "CLIDD_BACKEND_CACHE"

@@ -322,7 +322,7 @@ def check_onnx(paths: dict[str, Path]) -> None:
     try:
         import onnx
     except ImportError as exc:
-        from . import INSTALL_HINT
+        from ..backends import INSTALL_HINT
         raise RuntimeError(f"checking the graphs needs the 'onnx' package: {INSTALL_HINT}"
                            ) from exc
     for part in GRAPHS:

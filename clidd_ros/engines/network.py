@@ -15,7 +15,7 @@ from collections import OrderedDict
 import numpy as np
 import torch
 
-from . import require_engine
+from ..backends import require_engine
 from .cache import cached_graphs
 from .export import DENSE_OUTPUTS, Selection
 from .runners import RUNNERS, open_runner

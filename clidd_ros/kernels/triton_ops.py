@@ -46,7 +46,7 @@ import triton
 import triton.language as tl
 from torch.autograd.function import once_differentiable
 
-from . import interpreter_mode
+from ..backends import interpreter_mode
 from .torch_ops import DEFAULT_CHUNK, describe_torch
 
 LEVELS = 3

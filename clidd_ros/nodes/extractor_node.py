@@ -34,7 +34,7 @@ from __future__ import annotations
 import threading
 import time
 
-from ..kernels import BACKENDS
+from ..backends import BACKENDS
 from ..model.config import VARIANTS
 from ..pipeline import (
     AUTO_VARIANT,

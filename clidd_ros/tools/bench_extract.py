@@ -240,8 +240,7 @@ def cycling(images: list[np.ndarray]) -> Callable[[], np.ndarray]:
 
 
 def available_targets() -> list[tuple[str, str]]:
-    from ..engines import installed_engines
-    from ..kernels import triton_available
+    from ..backends import installed_engines, triton_available
 
     targets = [("cpu", "torch"), *(("cpu", engine) for engine in installed_engines())]
     if torch.cuda.is_available():
