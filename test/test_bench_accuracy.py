@@ -8,7 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from clidd_ros.tools import bench_accuracy, bench_all
+from clidd_ros.benchmarks import accuracy as bench_accuracy
+from clidd_ros.benchmarks import suite
+from clidd_ros.tools.bench_cli import main
 
 
 def procedural_image(height: int = 240, width: int = 320, seed: int = 0) -> np.ndarray:
@@ -122,7 +124,7 @@ def test_synthetic_and_dense_settings(tmp_path, monkeypatch):
     photos = tmp_path / "photos"
     photos.mkdir()
     cv2.imwrite(str(photos / "a.png"), procedural_image(480, 640, seed=1))
-    monkeypatch.setattr("clidd_ros.tools.bench_extract.shipped_available", lambda v: False)
+    monkeypatch.setattr("clidd_ros.benchmarks.extract.shipped_available", lambda v: False)
     args = _args(tmp_path, "--images", str(photos), "--variants", "A48,N64", "--baselines", "",
                  "--random-weights", "--dense", "--dense-variants", "A48")
     assert bench_accuracy.run(args) == 0
@@ -141,14 +143,15 @@ def test_variants_without_shipped_weights_are_skipped_with_a_note(tmp_path, monk
     photos = tmp_path / "photos"
     photos.mkdir()
     cv2.imwrite(str(photos / "a.png"), procedural_image(seed=2))
-    monkeypatch.setattr("clidd_ros.tools.bench_extract.shipped_available", lambda v: False)
+    monkeypatch.setattr("clidd_ros.benchmarks.extract.shipped_available", lambda v: False)
     args = _args(tmp_path, "--images", str(photos), "--variants", "A48", "--baselines", "ORB")
     assert bench_accuracy.run(args) == 0
     assert [r["method"] for r in _rows(tmp_path)] == ["ORB"]
     assert "CLIDD-A48: skipped, no shipped weights" in (tmp_path / "out/accuracy.md").read_text()
     capsys.readouterr()
-    assert bench_accuracy.run(_args(tmp_path, "--images", "none", "--baselines", "ORB")) == 2
-    assert "nothing to evaluate" in capsys.readouterr().err
+    assert main(["accuracy", "--out", str(tmp_path / "out"), "--images", "none",
+                 "--baselines", "ORB"]) == 2
+    assert "clidd-bench accuracy: nothing to evaluate" in capsys.readouterr().err
 
 
 def test_all_renders_the_benchmarks_page(tmp_path):
@@ -156,7 +159,7 @@ def test_all_renders_the_benchmarks_page(tmp_path):
                    "backend": "torch", "weights": "random", "keypoints": 1024, "fps": 10.0}
     accuracy_row = {"method": "ORB", "weights": "", "dataset": "synthetic",
                     "setting": "default", "keypoints": 1024, "MHA@3": 50.0, "pairs": 3}
-    page = bench_all.render(tmp_path / "docs/benchmarks.md", tmp_path / "docs/bench",
+    page = suite.render(tmp_path / "docs/benchmarks.md", tmp_path / "docs/bench",
                             "clidd-bench all --out docs/bench", ["CPU: test"], 90.0,
                             {"rows": [accuracy_row], "notes": ["a note"]},
                             {"rows": [extract_row], "flops": [], "bars": ["bar line"],

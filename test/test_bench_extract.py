@@ -4,17 +4,17 @@ Structure and arithmetic only; nothing here asserts a speed.
 """
 from __future__ import annotations
 
-import argparse
 import csv
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from clidd_ros.benchmarks import extract as bench_extract
+from clidd_ros.benchmarks.measure import SHARED_VAL_IMAGES, parse_int_list
 from clidd_ros.model import build_model, fuse_bn
 from clidd_ros.model.config import PAPER_GFLOPS, VARIANTS
-from clidd_ros.tools import bench_extract
-from clidd_ros.tools.bench_cli import SUBCOMMANDS, build_parser
+from clidd_ros.tools.bench_cli import SUBCOMMANDS, build_parser, main
 
 
 def test_count_ops_counts_conv_matmul_and_sampling_exactly():
@@ -79,7 +79,6 @@ def test_bars_report_met_and_not_met_with_figures():
 def test_fair_images_give_orb_its_budget():
     """Validation photos on which ORB finds >= 95 % of the budget, the same ones for every
     method; a budget no photo reaches falls back to the photos where ORB finds the most."""
-    from clidd_ros.tools.report import SHARED_VAL_IMAGES
 
     if not SHARED_VAL_IMAGES.is_dir():
         pytest.skip("../shared/data/images/val is absent")
@@ -100,10 +99,10 @@ def test_fair_images_give_orb_its_budget():
 def test_target_and_list_parsing():
     assert bench_extract.parse_targets("cpu/torch,cuda") == [("cpu", "torch"), ("cuda", "auto")]
     assert bench_extract.parse_targets("auto")[0] == ("cpu", "torch")
-    assert bench_extract.parse_int_list("1024, 4096") == [1024, 4096]
+    assert parse_int_list("1024, 4096") == [1024, 4096]
     for bad in ("", "10,x", "0"):
         with pytest.raises(ValueError):
-            bench_extract.parse_int_list(bad)
+            parse_int_list(bad)
 
 
 def test_plots_are_written(tmp_path):
@@ -142,11 +141,7 @@ def test_end_to_end_tiny_run(tmp_path, capsys):
 
 
 def test_bad_arguments_are_clear_errors(tmp_path, capsys):
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--out")
-    bench_extract.add_arguments(parser)
-    args = parser.parse_args(["--out", str(tmp_path), "--baselines", "FAST",
-                              "--variants", "A48", "--keypoints", "32", "--repeat", "1",
-                              "--row-seconds", "0", "--no-flops", "--devices", "cpu/torch"])
-    assert bench_extract.run(args) == 2
-    assert "unknown baseline 'FAST'" in capsys.readouterr().err
+    assert main(["extract", "--out", str(tmp_path), "--baselines", "FAST", "--variants", "A48",
+                 "--keypoints", "32", "--repeat", "1", "--row-seconds", "0", "--no-flops",
+                 "--devices", "cpu/torch"]) == 2
+    assert "clidd-bench extract: unknown baseline 'FAST'" in capsys.readouterr().err

@@ -8,7 +8,7 @@ import re
 
 import pytest
 
-from clidd_ros.tools import bench_match
+from clidd_ros.benchmarks import match as bench_match
 from clidd_ros.tools.bench_cli import build_parser
 
 

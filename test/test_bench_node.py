@@ -11,7 +11,7 @@ import re
 
 import pytest
 
-from clidd_ros.tools import bench_node
+from clidd_ros.benchmarks import node as bench_node
 from clidd_ros.tools.bench_cli import build_parser
 
 pytestmark = pytest.mark.usefixtures("ros_domain_id")
@@ -48,7 +48,7 @@ def test_bench_node_reports_every_phase(tmp_path):
 
 
 def test_bench_soak_accounts_for_every_frame(tmp_path):
-    from clidd_ros.tools import bench_soak
+    from clidd_ros.benchmarks import soak as bench_soak
 
     args = build_parser().parse_args([
         "soak", *SMALL, "--rate", "10", "--seconds", "2", "--warmup", "1", "--window", "1",

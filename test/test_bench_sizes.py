@@ -8,14 +8,16 @@ import csv
 
 import pytest
 
-from clidd_ros.tools import bench_sizes
+from clidd_ros.benchmarks import sizes as bench_sizes
+from clidd_ros.benchmarks.measure import parse_sizes
+from clidd_ros.tools.bench_cli import main
 
 
 def test_sizes_and_caps_parsing():
-    assert bench_sizes.parse_sizes("640x480, 1280X720") == [(480, 640), (720, 1280)]
+    assert parse_sizes("640x480, 1280X720") == [(480, 640), (720, 1280)]
     for bad in ("", "640", "640x", "16x480", "axb"):
         with pytest.raises(ValueError):
-            bench_sizes.parse_sizes(bad)
+            parse_sizes(bad)
     # no cap first, then only caps that shrink the image, largest first
     assert bench_sizes.caps_below([320, 960, 640, 1280], (480, 640)) == [None, 320]
     assert bench_sizes.caps_below([640, 960], (720, 1280)) == [None, 960, 640]
@@ -68,10 +70,7 @@ def test_tiny_end_to_end_run(tmp_path, capsys):
 
 
 def test_bad_arguments_are_clear_errors(tmp_path, capsys):
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--out")
-    bench_sizes.add_arguments(parser)
     for bad, words in ((["--sizes", "640"], "WxH"), (["--variants", "Z9"], "unknown variant"),
                        (["--baselines", "FAST"], "ORB and/or SIFT")):
-        assert bench_sizes.run(parser.parse_args(["--out", str(tmp_path), *bad])) == 2
-        assert words in capsys.readouterr().err
+        assert main(["sizes", "--out", str(tmp_path), *bad]) == 2
+        assert words in capsys.readouterr().err.splitlines()[-1]

@@ -8,10 +8,10 @@ import torch
 from kernel_inputs import MAX_OFFSET, make_inputs
 
 from clidd_ros.backends import resolve_backend
+from clidd_ros.benchmarks.kernel import make_inputs as bench_inputs
+from clidd_ros.benchmarks.measure import peak_bytes
 from clidd_ros.kernels import describe, describe_torch, describe_unfused
 from clidd_ros.model.config import VARIANTS, get_config
-from clidd_ros.tools.bench_kernel import make_inputs as bench_inputs
-from clidd_ros.tools.bench_kernel import peak_bytes
 
 CPU = torch.device("cpu")
 

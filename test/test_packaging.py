@@ -96,12 +96,13 @@ def test_pip_installed_command_answers_help(command):
 def test_bench_help_imports_no_benchmark():
     """`clidd-bench --help` lists the benchmarks without importing them (they import torch);
     a subcommand imports its own module only."""
-    probe = ("import sys\nfrom clidd_ros.tools.bench_cli import SUBCOMMANDS, build_parser\n"
+    probe = ("import sys\nfrom clidd_ros.tools.bench_cli import MODULES, SUBCOMMANDS, "
+             "build_parser\n"
              "parser = build_parser()\n"
              "for argv in ([], ['adapters']):\n"
              "    parser.parse_args(argv)\n"
-             "    print(sorted(n for n in SUBCOMMANDS if f'clidd_ros.tools.bench_{n}' in "
-             "sys.modules))\n")
+             "    print(sorted(n for n in SUBCOMMANDS\n"
+             "                 if f'clidd_ros.benchmarks.{MODULES.get(n, n)}' in sys.modules))\n")
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
                             cwd=REPO, timeout=120)
     assert result.returncode == 0, result.stderr

@@ -222,7 +222,7 @@ def test_stereo_bag_through_the_rig_extractor_and_the_rig_matcher(ros, spawn, tm
 def test_bench_node_cameras_runs_the_rig_and_the_single_camera_processes(tmp_path, ros_domain_id):
     """`clidd-bench node --cameras 2`, tiny: both configurations ran, every image accounted
     for (processed, or counted as not processed), the report written. No speed is asserted."""
-    from clidd_ros.tools import bench_node
+    from clidd_ros.benchmarks import node as bench_node
     from clidd_ros.tools.bench_cli import build_parser
 
     args = build_parser().parse_args([

@@ -60,6 +60,7 @@ from tqdm import tqdm
 from .. import __version__
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagio.messages import TYPES
+from ..benchmarks.measure import markdown_table
 from ..model.weights import load_manifest, sha256_of
 from ..pipeline import (
     AUTO_VARIANT,
@@ -84,7 +85,6 @@ from .bag_process import (
     matches_topic,
     output_custom_data,
 )
-from .report import markdown_table
 
 BAG_FILE_SUFFIXES = (".mcap", ".db3")
 INPUT_SHA256_KEY, SETTINGS_SHA256_KEY = "clidd_input_sha256", "clidd_settings_sha256"

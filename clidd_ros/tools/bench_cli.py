@@ -1,8 +1,9 @@
 """`clidd-bench`: one CLI, one subcommand per benchmark module.
 
-Each benchmark lives in its own module ``clidd_ros.tools.bench_<name>`` exposing
+Each benchmark lives in its own module of :mod:`clidd_ros.benchmarks` exposing
 ``add_arguments(parser)`` and ``run(args) -> int``; a module is imported only when its
 subcommand is parsed, so ``clidd-bench --help`` stays fast (the benchmarks import torch).
+A benchmark's ValueError, FileNotFoundError or RuntimeError is printed as one line (exit 2).
 """
 from __future__ import annotations
 
@@ -24,8 +25,11 @@ SUBCOMMANDS = {
 }
 
 
+MODULES = {"all": "suite"}  # the subcommands whose module is not named after them
+
+
 def _module(name: str):
-    return importlib.import_module(f"clidd_ros.tools.bench_{name}")
+    return importlib.import_module(f"clidd_ros.benchmarks.{MODULES.get(name, name)}")
 
 
 class _BenchmarkParser(argparse.ArgumentParser):
@@ -66,7 +70,11 @@ def main(argv: list[str] | None = None) -> int:
 
     tune_allocator()  # as the nodes do, so that timings match what they run (machine lines)
     shorten_gil_switch_interval()
-    return int(_module(args.command).run(args) or 0)
+    try:
+        return int(_module(args.command).run(args) or 0)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"clidd-bench {args.command}: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ ALIKED-T16/N16/N32 (kornia with the teacher weights in ../shared/weights/teacher
 when absent).
 
 Peak memory: bytes torch allocates during one call above what was allocated before it
-(``bench_kernel.peak_bytes``: CUDA allocator statistics, or the CPU profiler's allocation
+(:func:`.measure.peak_bytes`: CUDA allocator statistics, or the CPU profiler's allocation
 events), so blank for OpenCV. Parameters: deployment form (BatchNorm folded).
 
 Counted operations (``count_ops``): ``torch.utils.flop_counter.FlopCounterMode`` counts
@@ -41,7 +41,6 @@ import argparse
 import copy
 import itertools
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -52,14 +51,30 @@ import torch
 
 from ..model.config import PAPER_GFLOPS, PAPER_PARAMS_M, VARIANTS
 from ..timing import percentile, time_calls
-from .report import command_line, machine_lines, markdown_table, read_csv, write_csv
+from .measure import (
+    ALIKED_MODELS,
+    OPENCV_BASELINES,
+    RUNTIME_SIZE,
+    SHARED_VAL_IMAGES,
+    line_plot,
+    markdown_table,
+    names,
+    parse_int_list,
+    peak_bytes,
+    pyplot,
+    read_csv,
+    run_header,
+    save_figure,
+    unknown_baseline,
+    variant_list,
+    write_csv,
+    write_report,
+)
 
 DEFAULT_OUT = Path("bench_output/extract")
-SIZE = (480, 640)  # (H, W), the paper's runtime protocol
 FAIR_IMAGES = 8
 FAIR_SHARE = 0.95
 STAGES = ("preprocess", "backbone", "detect", "postprocess", "describe")
-ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n32")
 PAPER_FPS = {"A48": 881.1, "N64": 842.7, "T64": 803.5, "S64": 746.4, "M64": 625.1,
              "L64": 591.4, "G128": 475.4, "E128": 431.3, "U128": 281.4,
              "ALIKED-T16": 52.5, "ALIKED-N16": 31.4, "ALIKED-N32": 29.7}
@@ -141,7 +156,8 @@ def count_ops(fn: Callable[[], object]) -> dict[str, float]:
 
 
 @torch.no_grad()  # not inference_mode: under it upsampling bypasses the counter
-def count_clidd_ops(model, n_keypoints: int, size: tuple[int, int] = SIZE) -> dict[str, float]:
+def count_clidd_ops(model, n_keypoints: int,
+                    size: tuple[int, int] = RUNTIME_SIZE) -> dict[str, float]:
     """Per-part multiply-accumulates of a CLIDD network at ``size`` with ``n_keypoints``.
 
     Runs on the meta device (shapes only, no arithmetic); the count does not depend on
@@ -195,7 +211,7 @@ class BenchImages:
 
 
 def benchmark_images(path: Path | None, keypoints: int,
-                     size: tuple[int, int] = SIZE) -> BenchImages:
+                     size: tuple[int, int] = RUNTIME_SIZE) -> BenchImages:
     """``path`` resized to ``size`` (H, W); else the validation photos, resized, on which ORB
     finds >= FAIR_SHARE of ``keypoints`` (at most FAIR_IMAGES, in name order; the photos
     closest to it when none does); else, without ../shared, a synthetic texture."""
@@ -204,7 +220,6 @@ def benchmark_images(path: Path | None, keypoints: int,
     from ..evaluation.methods import opencv_method
     from ..training.data import list_images, load_rgb
     from ..variant_select import timing_image
-    from .report import SHARED_VAL_IMAGES
 
     height, width = size
 
@@ -254,7 +269,7 @@ def parse_targets(spec: str) -> list[tuple[str, str]]:
     if spec == "auto":
         return available_targets()
     targets = []
-    for item in filter(None, (s.strip() for s in spec.split(","))):
+    for item in names(spec):
         device, _, backend = item.partition("/")
         targets.append((device, backend or "auto"))
     return targets
@@ -308,13 +323,13 @@ def aliked_subject(name: str, keypoints: int, images: list[np.ndarray], weights_
                    sum(p.numel() for p in model.parameters()), torch.device("cpu"))
 
 
-def baseline_subjects(names: list[str], keypoints: int, images: list[np.ndarray],
+def baseline_subjects(baselines: list[str], keypoints: int, images: list[np.ndarray],
                       notes: list[str]) -> list[Subject]:
     from ..evaluation.methods import SHARED_TEACHERS
 
     subjects = []
-    for name in names:
-        if name.upper() in ("ORB", "SIFT"):
+    for name in baselines:
+        if name.upper() in OPENCV_BASELINES:
             subjects.append(opencv_subject(name.upper(), keypoints, images))
         elif name.lower() in ALIKED_MODELS:
             subject = aliked_subject(name.lower(), keypoints, images, SHARED_TEACHERS)
@@ -325,14 +340,14 @@ def baseline_subjects(names: list[str], keypoints: int, images: list[np.ndarray]
             else:
                 subjects.append(subject)
         else:
-            raise ValueError(f"unknown baseline {name!r}; choose among ORB, SIFT, "
-                             f"{', '.join(ALIKED_MODELS)}")
+            raise unknown_baseline(name)
     return subjects
 
 
 # ------------------------------------------------------------------------------ measuring
 
-def measure(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -> dict:
+def measure_row(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -> dict:
+    """One table row: the subject timed (see the module docstring), with what it found."""
     counts, stages = [], []
 
     def collect(result):
@@ -353,17 +368,14 @@ def measure(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -
         values = [t[stage] for t in stages if stage in t]
         row[f"{stage}_ms"] = statistics.median(values) if values else None
     if subject.memory_device is not None:
-        from .bench_kernel import peak_bytes
-
         row["peak_mib"] = peak_bytes(subject.call, subject.memory_device) / 2**20
     return row
 
 
 def collect_rows(args, notes: list[str], progress: Callable[[dict], None]) -> list[dict]:
-    variants = list(VARIANTS) if args.variants == "all" else \
-        [v.strip().upper() for v in args.variants.split(",") if v.strip()]
+    variants = variant_list(args.variants)
     budgets = parse_int_list(args.keypoints)
-    baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
+    baselines = names(args.baselines)
     rows = []
     for keypoints in budgets:
         chosen = benchmark_images(args.image, keypoints)
@@ -372,22 +384,12 @@ def collect_rows(args, notes: list[str], progress: Callable[[dict], None]) -> li
             for variant in variants:
                 subject = clidd_subject(variant, device, backend, keypoints, chosen.images,
                                         args.random_weights)
-                rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
+                rows.append(measure_row(subject, keypoints, args.repeat, args.row_seconds))
                 progress(rows[-1])
         for subject in baseline_subjects(baselines, keypoints, chosen.images, notes):
-            rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
+            rows.append(measure_row(subject, keypoints, args.repeat, args.row_seconds))
             progress(rows[-1])
     return rows
-
-
-def parse_int_list(spec: str) -> list[int]:
-    try:
-        values = [int(s) for s in spec.split(",") if s.strip()]
-    except ValueError as exc:
-        raise ValueError(f"expected comma-separated integers, got {spec!r}") from exc
-    if not values or min(values) < 1:
-        raise ValueError(f"expected positive integers, got {spec!r}")
-    return values
 
 
 # ------------------------------------------------------------------------------ reporting
@@ -479,30 +481,12 @@ def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
 
 
 def plot_throughput(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    lines = {}
+    lines: dict[str, list[tuple[float, float]]] = {}
     for row in rows:
-        key = (row["method"], f"{row['device']}/{row['backend']}")
-        lines.setdefault(key, []).append((int(row["keypoints"]), float(row["fps"])))
-    for (method, target), points in lines.items():
-        points.sort()
-        style = "-o" if method.startswith("CLIDD") else "--s"
-        ax.plot(*zip(*points), style, label=f"{method} ({target})", markersize=4)
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log", base=2)
-    ax.set_xlabel("keypoints (budget)")
-    ax.set_ylabel("FPS (480x640, full extraction)")
-    ax.set_title("Throughput vs keypoints")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        label = f"{row['method']} ({row['device']}/{row['backend']})"
+        lines.setdefault(label, []).append((int(row["keypoints"]), float(row["fps"])))
+    line_plot(lines, path, xlabel="keypoints (budget)",
+              ylabel="FPS (480x640, full extraction)", title="Throughput vs keypoints", base=2)
 
 
 def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> bool:
@@ -514,12 +498,7 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
               and r["method"] in scores]
     if not points:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = pyplot().subplots(figsize=(7, 5))
     for fps, mha, method, weights in points:
         colour = "tab:red" if method.startswith("CLIDD") else "tab:blue"
         ax.scatter(fps, mha, color=colour)
@@ -531,9 +510,7 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
     ax.set_ylabel("MHA@3 (%), synthetic homographies")
     ax.set_title("Accuracy vs speed")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
 
 
@@ -544,8 +521,7 @@ def execute(args: argparse.Namespace) -> dict:
     notes: list[str] = []
     if args.threads:
         torch.set_num_threads(args.threads)
-    header = [f"`{command_line()}`", *machine_lines()]
-    print("\n".join(header), flush=True)
+    header = run_header()
 
     def progress(row):
         print(f"{row['method']:<12} {row['device']}/{row['backend']:<11} kp {row['keypoints']:>5}"
@@ -567,14 +543,13 @@ def execute(args: argparse.Namespace) -> dict:
     if not plotted:
         notes.append(f"accuracy_vs_fps.png not drawn: no accuracy rows in {accuracy_path}")
     bars = check_bars(rows, accuracy)
-    sections = ["# clidd-bench extract", "", *[f"- {line}" for line in header], "",
-                extract_table(rows), ""]
+    sections = [extract_table(rows), ""]
     if flops:
         sections += ["Counted multiply-accumulates (480x640, deployment form):", "",
                      flop_table(flops), ""]
     sections += ["Bars (CPU, 1024 keypoints, this run):", "", *[f"- {b}" for b in bars], ""]
     sections += [f"- {n}" for n in notes]
-    (out / "extract.md").write_text("\n".join(sections) + "\n")
+    write_report(out / "extract.md", "clidd-bench extract", header, sections)
     print("\n" + extract_table(rows))
     if flops:
         print("\n" + flop_table(flops))
@@ -586,9 +561,5 @@ def execute(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        execute(args)
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        print(f"clidd-bench extract: {exc}", file=sys.stderr)
-        return 2
+    execute(args)
     return 0

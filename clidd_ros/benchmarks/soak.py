@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench_node import (
+from .measure import bullets, run_header, write_report
+from .node import (
     _image,
     _Probe,
     _spin,
@@ -41,7 +42,6 @@ from .bench_node import (
     add_pipeline_arguments,
     extractor_command,
 )
-from .report import command_line, machine_lines
 
 RSS_GROWTH_BAR = 0.05
 RECOVERY_BAR_S = 1.0
@@ -361,7 +361,7 @@ class _Bench:
 def run(args) -> int:
     import rclpy
 
-    machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
+    header = run_header()  # the load before we add any
     weights = _weights(args)
     source = "random weights" if weights == "random" else f"weights {weights or 'shipped'}"
     title = (f"soak: {args.width}x{args.height} at {args.rate:g} Hz, {args.variant} ({source}), "
@@ -388,9 +388,7 @@ def run(args) -> int:
         bench.say(f"  [{'held' if held else 'FAILED'}] {name}")
     if args.out:
         folder = Path(args.out)
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "soak.md").write_text("\n".join([
-            "# clidd-bench soak", "", *[f"- {line}" for line in machine], "", f"- {title}",
-            *[f"- {line}" for line in bench.lines]]) + "\n")
+        write_report(folder / "soak.md", "clidd-bench soak", header,
+                     bullets([title, *bench.lines]))
         (folder / "soak_latency.csv").write_text("\n".join(bench.csv) + "\n")
     return 0 if all(bench.bars.values()) else 1

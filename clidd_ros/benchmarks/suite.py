@@ -13,12 +13,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 from pathlib import Path
 
-from . import bench_accuracy, bench_extract, bench_match
-from .report import SHARED_VAL_IMAGES, command_line, machine_lines
+from . import accuracy, extract, match
+from .measure import SHARED_VAL_IMAGES, bullets, command_line, machine_lines
 
 DEFAULT_OUT = Path("docs/bench")
 
@@ -48,12 +47,9 @@ def _sub_args(module, argv: list[str]) -> argparse.Namespace:
 
 
 def render(doc: Path, out: Path, command: str, machine: list[str], seconds: float,
-           accuracy: dict, extract: dict) -> str:
-    from .bench_accuracy import PROTOCOL, accuracy_table
-    from .bench_extract import extract_table, flop_table
-
+           accuracy_run: dict, extract_run: dict) -> str:
     link = Path(os.path.relpath(out, doc.parent)).as_posix()
-    weights = sorted({r["weights"] for r in extract["rows"] if r["family"] == "CLIDD"})
+    weights = sorted({r["weights"] for r in extract_run["rows"] if r["family"] == "CLIDD"})
     lines = [
         "# Benchmarks",
         "",
@@ -63,7 +59,7 @@ def render(doc: Path, out: Path, command: str, machine: list[str], seconds: floa
         "## Machine and command",
         "",
         f"- command: `{command}` ({seconds / 60:.1f} min)",
-        *[f"- {line}" for line in machine],
+        *bullets(machine),
         "",
         "## Extraction speed, 480x640",
         "",
@@ -74,12 +70,12 @@ def render(doc: Path, out: Path, command: str, machine: list[str], seconds: floa
         f"{' / '.join(weights)} weights (speed does not depend on their values). "
         "The paper's FPS is a Jetson Orin NX with TensorRT, for scale only.",
         "",
-        extract_table(extract["rows"]),
+        extract.extract_table(extract_run["rows"]),
         "",
         f"![throughput vs keypoints]({link}/throughput_vs_keypoints.png)",
         "",
     ]
-    if extract["flops"]:
+    if extract_run["flops"]:
         lines += [
             "## Counted operations vs the paper's GFLOPs column",
             "",
@@ -89,24 +85,24 @@ def render(doc: Path, out: Path, command: str, machine: list[str], seconds: floa
             "Bilinear sampling (grid_sample, upsampling; 4 MACs per output value) is listed "
             "apart; element-wise ops, NMS and top-k are not counted.",
             "",
-            flop_table(extract["flops"]),
+            extract.flop_table(extract_run["flops"]),
             "",
         ]
     lines += [
         "## Accuracy",
         "",
-        f"{PROTOCOL}.",
+        f"{accuracy.PROTOCOL}.",
         "",
-        accuracy_table(accuracy["rows"]) if accuracy["rows"] else "(no rows)",
+        accuracy.accuracy_table(accuracy_run["rows"]) if accuracy_run["rows"] else "(no rows)",
         "",
     ]
-    if extract["accuracy_plot"]:
+    if extract_run["accuracy_plot"]:
         lines += [f"![accuracy vs FPS]({link}/accuracy_vs_fps.png)", ""]
-    lines += bench_match.section(out)
-    lines += ["## Bars", "", *[f"- {b}" for b in extract["bars"]], ""]
-    notes = accuracy["notes"] + extract["notes"]
+    lines += match.section(out)
+    lines += ["## Bars", "", *bullets(extract_run["bars"]), ""]
+    notes = accuracy_run["notes"] + extract_run["notes"]
     if notes:
-        lines += ["## Notes", "", *[f"- {n}" for n in notes], ""]
+        lines += ["## Notes", "", *bullets(notes), ""]
     lines += [f"Raw data: `{out.as_posix()}/` (extract.csv, flops.csv, accuracy.csv).", ""]
     return "\n".join(lines)
 
@@ -124,18 +120,14 @@ def run(args: argparse.Namespace) -> int:
         accuracy_argv += ["--dense", "--dense-variants", args.dense_variants]
     extract_argv = [*shared, "--keypoints", args.keypoints, "--repeat", str(args.repeat),
                     "--row-seconds", str(args.row_seconds)]
-    try:
-        if SHARED_VAL_IMAGES.is_dir():
-            accuracy = bench_accuracy.execute(_sub_args(bench_accuracy, accuracy_argv))
-        else:
-            accuracy = {"rows": [], "notes": [f"accuracy skipped: no photos at "
+    if SHARED_VAL_IMAGES.is_dir():
+        accuracy_run = accuracy.execute(_sub_args(accuracy, accuracy_argv))
+    else:
+        accuracy_run = {"rows": [], "notes": [f"accuracy skipped: no photos at "
                                               f"{SHARED_VAL_IMAGES}"]}
-        extract = bench_extract.execute(_sub_args(bench_extract, extract_argv))
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        print(f"clidd-bench all: {exc}", file=sys.stderr)
-        return 2
+    extract_run = extract.execute(_sub_args(extract, extract_argv))
     seconds = time.perf_counter() - started
     doc.parent.mkdir(parents=True, exist_ok=True)
-    doc.write_text(render(doc, out, command, machine, seconds, accuracy, extract))
+    doc.write_text(render(doc, out, command, machine, seconds, accuracy_run, extract_run))
     print(f"\nclidd-bench all: {seconds / 60:.1f} min; wrote {doc} and {out}/")
     return 0

@@ -8,16 +8,17 @@ Targets (issue 11): < 5 ms per 10k-feature message; zero copies for contiguous m
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
-import time
 import tracemalloc
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 import msg_adapters as ma
+
+from ..timing import time_calls
+from .measure import markdown_table, write_csv
 
 FEATURE_TARGET_MS = 5.0
 
@@ -56,13 +57,9 @@ def _message_classes(flavour: str) -> dict[str, type]:
 
 
 def _measure(case: str, call, repeat: int, shares_with=None, must_be_view=False) -> Result:
-    """Time ``call`` ``repeat`` times, then measure one more call's allocations."""
-    call()  # warm-up: first-call imports and caches are not the steady state
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        call()
-        times.append((time.perf_counter() - start) * 1e3)
+    """Time ``call`` ``repeat`` times after a warm-up (first-call imports and caches are not
+    the steady state), then measure one more call's allocations."""
+    times = time_calls(call, repeat)
     tracemalloc.start()
     result = call()
     allocated = tracemalloc.get_traced_memory()[1]
@@ -116,23 +113,12 @@ def _image_cases(args, classes) -> list[Result]:
     return results
 
 
-def _write(results: list[Result], header: str, out: Path) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "adapters.csv", "w", newline="") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(["case", "median_ms", "best_ms", "allocated_bytes", "view"])
-        for r in results:
-            writer.writerow([r.case, f"{r.median_ms:.3f}", f"{r.best_ms:.3f}",
-                             r.allocated_bytes, r.view])
-    (out / "adapters.md").write_text(header + "\n\n" + _table(results) + "\n")
+COLUMNS = (("case", "case", ""), ("median ms", "median_ms", ".3f"), ("best ms", "best_ms", ".3f"),
+           ("allocated (copied) bytes", "allocated_bytes", ",d"), ("view of msg", "view", ""))
 
 
 def _table(results: list[Result]) -> str:
-    lines = ["| case | median ms | best ms | allocated (copied) bytes | view of msg |",
-             "|---|---:|---:|---:|:---:|"]
-    lines += [f"| {r.case} | {r.median_ms:.3f} | {r.best_ms:.3f} | {r.allocated_bytes:,} | "
-              f"{r.view} |" for r in results]
-    return "\n".join(lines)
+    return markdown_table([asdict(r) for r in results], COLUMNS)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -149,5 +135,8 @@ def run(args: argparse.Namespace) -> int:
                     + [f"copies: {case}" for case in copied]):
         print(f"target missed, {problem}")
     if args.out:
-        _write(results, header, Path(args.out))
+        out = Path(args.out)
+        write_csv(out / "adapters.csv", [asdict(r) for r in results],
+                  ("case", "median_ms", "best_ms", "allocated_bytes", "view"))
+        (out / "adapters.md").write_text(header + "\n\n" + _table(results) + "\n")
     return 0

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
-from .report import command_line, machine_lines
+from .measure import bullets, load_average, run_header, write_report
 
 STARTUP_TIMEOUT_S = 90.0
 
@@ -418,7 +418,7 @@ def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
             log.close()
 
 
-def run_rig(args, machine: list[str], weights: str) -> int:
+def run_rig(args, header: list[str], weights: str) -> int:
     size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
             f"{args.device}/{args.backend}, {args.cameras} cameras at {args.camera_rate:g} Hz each")
     lines = []
@@ -432,21 +432,17 @@ def run_rig(args, machine: list[str], weights: str) -> int:
                      f"{r['latency_p99']:.1f} ms")
         print(lines[-1], flush=True)
     if hasattr(os, "getloadavg"):
-        lines.append("load average (1/5/15 min) at the end: "
-                     + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
+        lines.append(f"load average (1/5/15 min) at the end: {load_average()}")
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / f"rig{args.cameras}.md").write_text("\n".join([
-            f"# clidd-bench node --cameras {args.cameras}", "", *[f"- {line}" for line in machine],
-            "", *[f"- {line}" for line in lines]]) + "\n")
+        write_report(Path(args.out) / f"rig{args.cameras}.md",
+                     f"clidd-bench node --cameras {args.cameras}", header, bullets(lines))
     return 0
 
 
 def run(args) -> int:
-    machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
+    header = run_header()  # the load before we add any
     if args.cameras:
-        return run_rig(args, machine, _weights(args))
+        return run_rig(args, header, _weights(args))
     weights = _weights(args)
     size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
             f"{args.device}/{args.backend}")
@@ -479,8 +475,5 @@ def run(args) -> int:
                  f"{diag.get('latency_p50_ms', '?')} ms p99 {diag.get('latency_p99_ms', '?')} ms)")
     print(*lines[-2:], sep="\n", flush=True)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "node.md").write_text("\n".join(["# clidd-bench node", "", *[
-            f"- {line}" for line in machine], "", *[f"- {line}" for line in lines]]) + "\n")
+        write_report(Path(args.out) / "node.md", "clidd-bench node", header, bullets(lines))
     return 0

@@ -17,23 +17,25 @@ fps_vs_size.png (FPS against the pixels the method processes, log axes).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import torch
 
 from ..extractor import network_size
-from ..model.config import VARIANTS
-from .bench_extract import (
-    available_targets,
-    benchmark_images,
-    clidd_subject,
-    measure,
-    opencv_subject,
+from .extract import benchmark_images, clidd_subject, measure_row, opencv_subject, parse_targets
+from .measure import (
+    OPENCV_BASELINES,
+    bullets,
+    line_plot,
+    markdown_table,
+    names,
     parse_int_list,
-    parse_targets,
+    parse_sizes,
+    run_header,
+    variant_list,
+    write_csv,
+    write_report,
 )
-from .report import command_line, machine_lines, markdown_table, write_csv
 
 DEFAULT_OUT = Path("bench_output/sizes")
 DEFAULT_SIZES = "320x240,640x480,1280x720,1920x1080"
@@ -66,19 +68,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
 
 
-def parse_sizes(spec: str) -> list[tuple[int, int]]:
-    """'640x480,1280x720' -> [(480, 640), (720, 1280)] as (H, W)."""
-    sizes = []
-    for item in filter(None, (s.strip() for s in spec.split(","))):
-        width, _, height = item.lower().partition("x")
-        if not (width.isdigit() and height.isdigit()) or min(int(width), int(height)) < 32:
-            raise ValueError(f"a size is WxH with both sides >= 32, got {item!r}")
-        sizes.append((int(height), int(width)))
-    if not sizes:
-        raise ValueError(f"no sizes in {spec!r}")
-    return sizes
-
-
 def caps_below(caps: list[int], size: tuple[int, int]) -> list[int | None]:
     """None (no cap) then every cap smaller than the image's longer side, largest first."""
     return [None, *sorted({c for c in caps if c < max(size)}, reverse=True)]
@@ -92,21 +81,18 @@ def _with_size(row: dict, camera: tuple[int, int], cap: int | None,
 
 
 def collect_rows(args, progress) -> tuple[list[dict], list[str]]:
-    variants = [v.strip().upper() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in variants if v not in VARIANTS]
-    if unknown:
-        raise ValueError(f"unknown variant(s) {', '.join(unknown)}")
-    baselines = [b.strip().upper() for b in args.baselines.split(",") if b.strip()]
-    if any(b not in ("ORB", "SIFT") for b in baselines):
+    variants = variant_list(args.variants)
+    baselines = [b.upper() for b in names(args.baselines)]
+    if any(b not in OPENCV_BASELINES for b in baselines):
         raise ValueError(f"baselines are ORB and/or SIFT, got {args.baselines!r}")
-    targets = available_targets() if args.devices == "auto" else parse_targets(args.devices)
+    targets = parse_targets(args.devices)
     caps = parse_int_list(args.caps) if args.caps else []
     rows, notes = [], []
     for camera in parse_sizes(args.sizes):
         chosen = benchmark_images(None, args.keypoints, camera)
         notes.append(f"{camera[1]}x{camera[0]}: {chosen.source}")
         for name in baselines:
-            row = measure(opencv_subject(name, args.keypoints, chosen.images), args.keypoints,
+            row = measure_row(opencv_subject(name, args.keypoints, chosen.images), args.keypoints,
                           args.repeat, args.row_seconds)
             rows.append(_with_size(row, camera, None, camera))
             progress(rows[-1])
@@ -115,7 +101,7 @@ def collect_rows(args, progress) -> tuple[list[dict], list[str]]:
                 for cap in caps_below(caps, camera):
                     subject = clidd_subject(variant, device, backend, args.keypoints,
                                             chosen.images, args.random_weights, cap)
-                    row = measure(subject, args.keypoints, args.repeat, args.row_seconds)
+                    row = measure_row(subject, args.keypoints, args.repeat, args.row_seconds)
                     rows.append(_with_size(row, camera, cap, network_size(*camera, cap)))
                     progress(rows[-1])
     return rows, notes
@@ -151,31 +137,13 @@ def orb_like_caps(rows: list[dict], baseline: str = "ORB") -> list[str]:
 
 
 def plot_fps_vs_size(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    lines: dict[str, list[tuple[int, float]]] = {}
+    lines: dict[str, list[tuple[float, float]]] = {}
     for row in rows:
         label = row["method"] if not row["method"].startswith("CLIDD-") else \
             f"{row['method']} ({row['device']}/{row['backend']})"
         lines.setdefault(label, []).append((int(row["pixels"]), float(row["fps"])))
-    for label, points in lines.items():
-        points.sort()
-        ax.plot(*zip(*points), "-o" if label.startswith("CLIDD") else "--s", label=label,
-                markersize=4)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("pixels processed (network input for CLIDD, full image for OpenCV)")
-    ax.set_ylabel("FPS (full extraction)")
-    ax.set_title("Speed against image size")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    line_plot(lines, path, xlabel="pixels processed (network input for CLIDD, full image "
+              "for OpenCV)", ylabel="FPS (full extraction)", title="Speed against image size")
 
 
 def execute(args: argparse.Namespace) -> dict:
@@ -183,8 +151,7 @@ def execute(args: argparse.Namespace) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     if args.threads:
         torch.set_num_threads(args.threads)
-    header = [f"`{command_line()}`", *machine_lines()]
-    print("\n".join(header), flush=True)
+    header = run_header()
 
     def progress(row):
         print(f"{row['camera']:>9} {row['method']:<10} {row['backend']:<11} cap "
@@ -196,20 +163,14 @@ def execute(args: argparse.Namespace) -> dict:
     plot_fps_vs_size(rows, out / "fps_vs_size.png")
     caps = orb_like_caps(rows)
     table = markdown_table(rows, COLUMNS)
-    sections = ["# clidd-bench sizes", "", *[f"- {line}" for line in header], "", table, "",
-                "Largest max_image_size at ORB's speed or better (this run):", "",
-                *[f"- {line}" for line in caps], "", "Images:", "",
-                *[f"- {note}" for note in notes], ""]
-    (out / "sizes.md").write_text("\n".join(sections))
+    write_report(out / "sizes.md", "clidd-bench sizes", header, [
+        table, "", "Largest max_image_size at ORB's speed or better (this run):", "",
+        *bullets(caps), "", "Images:", "", *bullets(notes)])
     print("\n" + table + "\n\n" + "\n".join(caps))
     print(f"\nwrote {out}/ (sizes.csv, sizes.md, fps_vs_size.png)")
     return {"rows": rows, "caps": caps, "notes": notes}
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        execute(args)
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        print(f"clidd-bench sizes: {exc}", file=sys.stderr)
-        return 2
+    execute(args)
     return 0

@@ -1,7 +1,8 @@
 """`clidd-bench kernel`: the description head, fused/chunked vs unfused, over keypoint counts.
 
-For every variant and N = 1024 ... 16384 (log2 steps) it measures latency (median of
-``--repeat`` timed calls after a warm-up), keypoints/s and peak memory, writes
+For every variant and N = 1024 ... 16384 (log2 steps) it measures latency
+(:func:`.measure.median_ms` of ``--repeat`` timed calls after a warm-up), keypoints/s and peak
+memory (:func:`.measure.peak_bytes`), writes
 ``kernel.csv`` and ``kernel.png`` (log2 axes, like the paper's kernel-fusion figure) into
 ``--out`` (default bench_output/kernel).
 
@@ -13,18 +14,11 @@ autotuner keeps does not fit or spills.
 Implementations: ``unfused`` (describe_unfused: every level's samples for all N keypoints in
 one tensor, then one matmul), ``chunked`` (describe_torch, the CPU path) and, on CUDA,
 ``fused`` (the Triton kernels).
-
-Peak memory is the high-water mark of the bytes allocated during one call, above what was
-allocated before it. On CUDA it is torch.cuda.max_memory_allocated(); on the CPU it is
-replayed from the allocation and free events that torch.profiler records with
-``profile_memory=True`` (every tensor allocation of the call, inputs excluded).
 """
 from __future__ import annotations
 
 import argparse
 import csv
-import statistics
-import sys
 import time
 from collections.abc import Callable
 from functools import partial
@@ -32,49 +26,13 @@ from pathlib import Path
 
 import torch
 
+from ..backends import interpreter_mode
 from ..kernels import describe_torch, describe_unfused
 from ..model.config import VARIANTS, get_config
+from .measure import median_ms, peak_bytes, pyplot, save_figure
 
 DEFAULT_OUT = Path("bench_output/kernel")
 FIELDS = ("variant", "impl", "device", "n", "latency_ms", "keypoints_per_s", "peak_mib")
-
-
-def peak_bytes(fn: Callable[[], object], device: torch.device) -> int:
-    """Peak bytes allocated while ``fn()`` runs, above the allocation before the call."""
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-        torch.cuda.reset_peak_memory_stats(device)
-        before = torch.cuda.memory_allocated(device)
-        fn()
-        torch.cuda.synchronize(device)
-        return torch.cuda.max_memory_allocated(device) - before
-    from torch.profiler import ProfilerActivity, profile
-    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
-        fn()
-    events = sorted((e for e in prof.profiler.kineto_results.events() if e.name() == "[memory]"
-                     and e.device_type() == torch.autograd.DeviceType.CPU),
-                    key=lambda e: e.start_ns())
-    current = peak = 0
-    for event in events:
-        current += event.nbytes()
-        peak = max(peak, current)
-    return peak
-
-
-def latency_s(fn: Callable[[], object], device: torch.device, repeat: int) -> float:
-    """Median wall time of ``repeat`` calls after one warm-up call."""
-    def sync():
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
-    fn()
-    sync()
-    times = []
-    for _ in range(repeat):
-        start = time.perf_counter()
-        fn()
-        sync()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def make_inputs(variant: str, count: int, image_size: tuple[int, int], device: torch.device,
@@ -136,11 +94,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    fig, axes = pyplot().subplots(1, 2, figsize=(12, 4.5))
     for (variant, impl) in dict.fromkeys((r["variant"], r["impl"]) for r in rows):
         sel = [r for r in rows if r["variant"] == variant and r["impl"] == impl]
         style = {"unfused": "--", "chunked": "-", "fused": "-"}.get(impl, ":")
@@ -157,27 +111,21 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.grid(True, which="both", alpha=0.3)
     axes[1].legend(fontsize=6, ncol=2)
     fig.suptitle(f"CLIDD description head on {rows[0]['device']}")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def run_aot(args: argparse.Namespace) -> int:
     """The ahead-of-time fit check: table on stdout, exit 1 when a kept config fails."""
-    import os
-    if os.environ.get("TRITON_INTERPRET", "0") == "1":
-        print("clidd-bench kernel --aot compiles the kernels: unset TRITON_INTERPRET",
-              file=sys.stderr)
-        return 2
+    if interpreter_mode():
+        raise ValueError("--aot compiles the kernels: unset TRITON_INTERPRET")
     import triton
 
     from ..kernels import triton_aot
     targets = [t for t in triton_aot.TARGETS if args.targets is None or t.name in args.targets]
     unknown = set(args.targets or ()) - {t.name for t in targets}
     if unknown:
-        print(f"clidd-bench kernel: unknown --targets {sorted(unknown)}; choose from "
-              f"{list(triton_aot.TARGET_NAMES)}", file=sys.stderr)
-        return 2
+        raise ValueError(f"unknown --targets {sorted(unknown)}; choose from "
+                         f"{list(triton_aot.TARGET_NAMES)}")
     started = time.perf_counter()
     jobs = triton_aot.jobs(args.variants, targets, getattr(torch, args.dtype))
     fits = triton_aot.check(jobs, args.jobs)
@@ -201,12 +149,9 @@ def run(args: argparse.Namespace) -> int:
     impls = args.impl or list(available)
     unknown = [name for name in impls if name not in available]
     if unknown:
-        print(f"clidd-bench kernel: {unknown} unavailable on {device}; choose from "
-              f"{list(available)}", file=sys.stderr)
-        return 2
+        raise ValueError(f"{unknown} unavailable on {device}; choose from {list(available)}")
     if dtype == torch.float16 and impls != ["fused"]:
-        print("clidd-bench kernel: --dtype float16 needs --impl fused", file=sys.stderr)
-        return 2
+        raise ValueError("--dtype float16 needs --impl fused")
     out = Path(args.out) if args.out else DEFAULT_OUT
     out.mkdir(parents=True, exist_ok=True)
     label = torch.cuda.get_device_name(device) if device.type == "cuda" else \
@@ -222,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
                 for impl in impls:
                     call = partial(available[impl], *inputs, max_offset=max_offset)
                     with torch.no_grad():
-                        seconds = latency_s(call, device, args.repeat)
+                        seconds = median_ms(call, device, args.repeat) / 1e3
                         peak = peak_bytes(call, device)
                     row = {"variant": get_config(variant).name, "impl": impl, "device": label,
                            "n": count, "latency_ms": round(seconds * 1e3, 3),

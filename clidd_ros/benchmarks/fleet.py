@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from .fixtures import MONO_TOPIC
-from .report import command_line, machine_lines, markdown_table
+from ..tools.fixtures import MONO_TOPIC
+from .measure import command_line, load_average, machine_lines, markdown_table
 
 DEFAULT_OUT = Path("docs/bench")
 BAR = 1.6  # issue 17: 2 workers >= 1.6x one local process in frames/s
@@ -98,7 +98,6 @@ def run(args: argparse.Namespace) -> int:
     overhead_processing = (one_worker["processing_s"] - local["processing_s"]) / args.bags
     ratio = per_core["speedup_wall"]
     verdict = "met" if ratio >= BAR else "not met"
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
     table = markdown_table(rows, [
         ("configuration", "configuration", ""), ("frames", "frames", "d"),
         ("wall s", "wall_s", ".1f"), ("start-up s", "startup_s", ".1f"),
@@ -110,9 +109,9 @@ def run(args: argparse.Namespace) -> int:
         f"`{command_line()}`: {args.bags} bags x {args.frames} frames (textured_room, "
         f"{args.width}x{args.height}, mono topic), {args.variant} shipped weights, CPU; each "
         "configuration is one `clidd-bag process DIR --out ...` process (see "
-        "clidd_ros/tools/bench_fleet.py).", "",
+        "clidd_ros/benchmarks/fleet.py).", "",
         *[f"* {line}" for line in header],
-        f"* load average (1/5/15 min) at the end: {load}", "",
+        f"* load average (1/5/15 min) at the end: {load_average()}", "",
         table, "",
         f"Ray overhead per bag (1 worker vs local, same threads): {overhead:+.2f} s of wall "
         f"time ({overhead_processing:+.2f} s after start-up; Ray's start and the worker's "

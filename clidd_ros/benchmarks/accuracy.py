@@ -21,14 +21,25 @@ Writes accuracy.csv and accuracy.md into ``--out`` (default bench_output/accurac
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..model.config import VARIANTS
-from .report import SHARED_VAL_IMAGES, command_line, machine_lines, markdown_table, write_csv
+from .measure import (
+    ALIKED_MODELS,
+    OPENCV_BASELINES,
+    SHARED_VAL_IMAGES,
+    bullets,
+    markdown_table,
+    names,
+    run_header,
+    unknown_baseline,
+    variant_list,
+    write_csv,
+    write_report,
+)
 
 DEFAULT_OUT = Path("bench_output/accuracy")
 HPATCHES_TARGETS = range(2, 7)  # image k of the pairs (1, k)
@@ -122,23 +133,11 @@ def evaluate_hpatches(method, root: Path) -> dict[str, dict]:
 
 # ------------------------------------------------------------------------------ methods
 
-def _names(spec: str | None) -> list[str]:
-    return [s.strip() for s in (spec or "").split(",") if s.strip()]
-
-
-def variant_list(spec: str | None) -> list[str]:
-    names = list(VARIANTS) if spec == "all" else [v.upper() for v in _names(spec)]
-    unknown = [v for v in names if v not in VARIANTS]
-    if unknown:
-        raise ValueError(f"unknown variant(s) {unknown}; choose among {', '.join(VARIANTS)}")
-    return names
-
-
 def clidd_methods(variants: list[str], random_weights: bool, keypoints: int, nms_radius: int,
                   notes: list[str]) -> list[tuple[object, str]]:
     """(Method named CLIDD-V, weights label) per variant that has usable weights."""
     from ..evaluation.methods import clidd_method
-    from .bench_extract import shipped_available
+    from .extract import shipped_available
 
     methods = []
     for variant in variants:
@@ -157,14 +156,13 @@ def clidd_methods(variants: list[str], random_weights: bool, keypoints: int, nms
     return methods
 
 
-def baseline_methods(names: list[str], keypoints: int, notes: list[str]
+def baseline_methods(baselines: list[str], keypoints: int, notes: list[str]
                      ) -> list[tuple[object, str]]:
     from ..evaluation.methods import SHARED_TEACHERS, aliked_method, opencv_method
-    from .bench_extract import ALIKED_MODELS
 
     methods = []
-    for name in names:
-        if name.upper() in ("ORB", "SIFT"):
+    for name in baselines:
+        if name.upper() in OPENCV_BASELINES:
             methods.append((opencv_method(name.upper(), keypoints), ""))
         elif name.lower() in ALIKED_MODELS:
             path = SHARED_TEACHERS / f"{name.lower()}.pth"
@@ -173,8 +171,7 @@ def baseline_methods(names: list[str], keypoints: int, notes: list[str]
             else:
                 notes.append(f"{name}: skipped, no weights at {path}")
         else:
-            raise ValueError(f"unknown baseline {name!r}; choose among ORB, SIFT, "
-                             f"{', '.join(ALIKED_MODELS)}")
+            raise unknown_baseline(name)
     return methods
 
 
@@ -202,7 +199,7 @@ def collect_rows(args, notes: list[str], progress) -> list[dict]:
     methods = [(m, w, "default", args.keypoints, 2) for m, w in
                clidd_methods(variants, args.random_weights, args.keypoints, 2, notes)]
     methods += [(m, w, "default", args.keypoints, None)
-                for m, w in baseline_methods(_names(args.baselines), args.keypoints, notes)]
+                for m, w in baseline_methods(names(args.baselines), args.keypoints, notes)]
     rows = []
 
     def add(method, weights, dataset, setting, keypoints, nms, result):
@@ -256,8 +253,7 @@ def execute(args: argparse.Namespace) -> dict:
     """Evaluate, write the outputs into ``args.out`` and print; raises on bad arguments."""
     out = Path(args.out or DEFAULT_OUT)
     notes: list[str] = []
-    header = [f"`{command_line()}`", *machine_lines()]
-    print("\n".join(header), flush=True)
+    header = run_header()
 
     def progress(row):
         print(f"{row['method']:<12} {row['dataset']:<13} {row['setting']:<15} "
@@ -266,10 +262,8 @@ def execute(args: argparse.Namespace) -> dict:
 
     rows = collect_rows(args, notes, progress)
     write_csv(out / "accuracy.csv", rows, FIELDS)
-    text = "\n".join(["# clidd-bench accuracy", "", *[f"- {h}" for h in header],
-                      f"- {PROTOCOL}", "", accuracy_table(rows), "",
-                      *[f"- {n}" for n in notes]])
-    (out / "accuracy.md").write_text(text + "\n")
+    write_report(out / "accuracy.md", "clidd-bench accuracy", [*header, PROTOCOL],
+                 [accuracy_table(rows), "", *bullets(notes)])
     print("\n" + accuracy_table(rows))
     print("\n".join(notes))
     print(f"\nwrote {out}/ (accuracy.csv, accuracy.md)")
@@ -277,9 +271,5 @@ def execute(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        execute(args)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"clidd-bench accuracy: {exc}", file=sys.stderr)
-        return 2
+    execute(args)
     return 0

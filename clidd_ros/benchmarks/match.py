@@ -35,7 +35,7 @@ import torch
 
 from ..matching import METHODS, match
 from ..timing import percentile, time_in_turn
-from .report import command_line, machine_lines, markdown_table, write_csv
+from .measure import bullets, command_line, machine_lines, markdown_table, write_csv
 
 DEFAULT_OUT = Path("bench_output/match")
 DEFAULT_BAG = Path(__file__).resolve().parents[2] / "bags" / "textured_room"
@@ -90,7 +90,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _reference_call(variant: str, size: tuple[int, int], keypoints: int):
     from ..model.weights import WeightsError, shipped_state_dict
-    from .bench_extract import benchmark_images, clidd_subject
+    from .extract import benchmark_images, clidd_subject
 
     try:
         shipped_state_dict(variant)
@@ -147,7 +147,7 @@ def _bag_features(bag: Path, keypoints: int) -> list[tuple]:
 
     from ..bagio.reader import open_bag
     from ..extractor import Extractor
-    from .fixtures import MONO_TOPIC
+    from ..tools.fixtures import MONO_TOPIC
 
     extractor = Extractor("A48", device="cpu", backend="torch", max_keypoints=keypoints)
     frames = []
@@ -267,8 +267,7 @@ def phase_node(args) -> dict:
 def report(rows: list[dict], notes: list[str], node: dict | None, args) -> str:
     matching = [r for r in rows if r["subject"] == "match"]
     references = [r for r in rows if r["subject"] != "match"]
-    lines = [TITLE, "", f"- command: `{command_line()}`",
-             *[f"- {line}" for line in machine_lines()]]
+    lines = [TITLE, "", *bullets([f"command: `{command_line()}`", *machine_lines()])]
     if hasattr(os, "getloadavg") and os.getloadavg()[0] > (os.cpu_count() or 1):
         lines.append("- the machine was loaded by other work (load above its core count at the "
                      "end): "
