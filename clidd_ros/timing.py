@@ -65,6 +65,18 @@ def time_in_turn(calls: dict[str, Callable[[int], object]], rounds: int,
     return latencies
 
 
+def wait_until(predicate: Callable[[], object], timeout: float = 10.0,
+               period: float = 0.01) -> bool:
+    """Poll ``predicate`` every ``period`` s until it is true (True) or ``timeout`` s pass
+    (False)."""
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(period)
+    return True
+
+
 def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 

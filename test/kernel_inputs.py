@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import torch
 
+from clidd_ros.kernels import HeadWeights
 from clidd_ros.model.config import CliddConfig
 
 IMAGE = (64, 64)  # input pixels (H, W): levels 32x32, 8x8, 2x2
@@ -21,10 +22,9 @@ def border_points(height: int, width: int) -> torch.Tensor:
 def make_inputs(cfg: CliddConfig, batch: int, count: int, *, seed: int = 0,
                 image: tuple[int, int] = IMAGE, dtype: torch.dtype = torch.float32,
                 device: str | torch.device = "cpu"):
-    """(features, keypoints, image_size, predictor_weight, predictor_bias, aggregation_weight,
-    aggregation_bias) for ``describe_*``; the first keypoints of every image are on the border
-    and the predictor bias spreads offsets over about +-2 max_offset (so some are clamped and
-    many samples fall outside the maps)."""
+    """(features, keypoints, image_size, HeadWeights) for ``describe_*``; the first keypoints
+    of every image are on the border and the predictor bias spreads offsets over about
+    +-2 max_offset (so some are clamped and many samples fall outside the maps)."""
     gen = torch.Generator().manual_seed(seed)
     height, width = image
     features = [torch.randn(batch, c, height // s, width // s, generator=gen)
@@ -41,5 +41,5 @@ def make_inputs(cfg: CliddConfig, batch: int, count: int, *, seed: int = 0,
     tensors = [*features, keypoints, pred_w, pred_b, agg_w, agg_b]
     tensors = [t.to(device) for t in tensors]
     features = [f.to(dtype) for f in tensors[:3]]
-    keypoints, pred_w, pred_b, agg_w, agg_b = tensors[3:]
-    return features, keypoints, image, pred_w, pred_b, agg_w, agg_b
+    keypoints, *weights = tensors[3:]
+    return features, keypoints, image, HeadWeights(*weights)

@@ -27,7 +27,7 @@ from kernel_inputs import MAX_OFFSET, make_inputs  # noqa: E402
 from triton.runtime.interpreter import InterpretedFunction  # noqa: E402
 
 import clidd_ros.kernels.triton_ops as kernels  # noqa: E402
-from clidd_ros.kernels import describe, describe_torch  # noqa: E402
+from clidd_ros.kernels import HeadWeights, describe, describe_torch  # noqa: E402
 from clidd_ros.model.config import VARIANTS, get_config  # noqa: E402
 from clidd_ros.model.network import build_model  # noqa: E402
 
@@ -131,12 +131,11 @@ def test_unnormalised():
 def test_samples_outside_every_map_give_the_bias():
     """Offsets clamped to +max_offset push every sample off the maps: zeros, then the bias."""
     cfg = get_config("N64")
-    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 2, 40,
-                                                                           device=DEVICE)
-    pred_b = torch.full_like(pred_b, 1e4)
-    fused = kernels.describe_triton(features, keypoints.clamp(0, 63), image, pred_w, pred_b,
-                                    agg_w, agg_b, max_offset=100.0, normalize=False)
-    assert max_diff(fused, agg_b.expand_as(fused)) <= 1e-6
+    features, keypoints, image, weights = make_inputs(cfg, 2, 40, device=DEVICE)
+    weights = weights._replace(predictor_bias=torch.full_like(weights.predictor_bias, 1e4))
+    fused = kernels.describe_triton(features, keypoints.clamp(0, 63), image, weights,
+                                    max_offset=100.0, normalize=False)
+    assert max_diff(fused, weights.aggregation_bias.expand_as(fused)) <= 1e-6
 
 
 @pytest.mark.parametrize("variant", ["T64", "L64", "U128"])
@@ -184,19 +183,16 @@ def test_weights_changed_in_place_are_laid_out_again():
     """The kernels' weight layouts are cached per parameter version: a second call reuses
     them, a weight changed in place (an optimiser step) is laid out again."""
     cfg = get_config("A48")
-    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 20,
-                                                                           device=DEVICE)
-    first = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    inputs = make_inputs(cfg, 1, 20, device=DEVICE)
+    first = kernels.describe_triton(*inputs)
     cached = dict(kernels._LAYOUTS)
-    assert torch.equal(kernels.describe_triton(features, keypoints, image, pred_w, pred_b,
-                                               agg_w, agg_b), first)
+    assert torch.equal(kernels.describe_triton(*inputs), first)
     assert kernels._LAYOUTS.keys() == cached.keys()
     with torch.no_grad():
-        agg_w.mul_(-1.0)
-        pred_b.add_(3.0)
-    moved = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
-    assert max_diff(moved, describe_torch(features, keypoints, image, pred_w, pred_b, agg_w,
-                                          agg_b)) <= TOL
+        inputs[3].aggregation_weight.mul_(-1.0)
+        inputs[3].predictor_bias.add_(3.0)
+    moved = kernels.describe_triton(*inputs)
+    assert max_diff(moved, describe_torch(*inputs)) <= TOL
     assert max_diff(moved, first) > 0.1
 
 
@@ -204,10 +200,9 @@ def test_backward_is_marked_once_differentiable():
     """The backward is a torch recompute whose own graph is not kept: a second derivative is
     a clear error, not a silent zero."""
     cfg = get_config("A48")
-    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 8,
-                                                                           device=DEVICE)
-    agg_w.requires_grad_(True)
-    out = kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+    inputs = make_inputs(cfg, 1, 8, device=DEVICE)
+    agg_w = inputs[3].aggregation_weight.requires_grad_(True)
+    out = kernels.describe_triton(*inputs)
     (grad,) = torch.autograd.grad(out.square().sum(), [agg_w], create_graph=True)
     with pytest.raises(RuntimeError, match="once_differentiable"):
         grad.sum().backward()
@@ -233,15 +228,14 @@ def test_gradients(variant, monkeypatch):
     """Backward (chunked torch recompute) == torch autograd, chunk boundaries included."""
     monkeypatch.setattr(kernels, "DEFAULT_CHUNK", 16)
     cfg = get_config(variant)
-    features, *rest = make_inputs(cfg, 2, 40, device=DEVICE)
-    leaves = [*features, *rest[:1]] + rest[2:]  # maps, keypoints, weights and biases
+    features, keypoints, image, weights = make_inputs(cfg, 2, 40, device=DEVICE)
+    leaves = [*features, keypoints, *weights]  # maps, keypoints, weights and biases
     for t in leaves:
         t.requires_grad_(True)
-    keypoints, image, pred_w, pred_b, agg_w, agg_b = rest
     grad_out = torch.randn(2, 40, cfg.c_desc, device=DEVICE)
     grads = []
     for fn in (kernels.describe_triton, describe_torch):
-        out = fn(features, keypoints, image, pred_w, pred_b, agg_w, agg_b, max_offset=MAX_OFFSET)
+        out = fn(features, keypoints, image, weights, max_offset=MAX_OFFSET)
         grads.append(torch.autograd.grad(out, leaves, grad_out))
     for fused, reference in zip(*grads, strict=True):
         torch.testing.assert_close(fused, reference, atol=1e-4, rtol=1e-4)
@@ -252,15 +246,15 @@ def test_backward_is_the_derivative_of_the_fused_forward():
     along a random v: the recompute differentiates what the kernels compute, not only what
     torch computes."""
     cfg = get_config("T64")
-    leaves = list(make_inputs(cfg, 2, 40, device=DEVICE))
-    image = leaves.pop(2)
-    leaves = [*leaves.pop(0), *leaves]  # maps, keypoints, weights and biases
+    features, keypoints, image, weights = make_inputs(cfg, 2, 40, device=DEVICE)
+    leaves = [*features, keypoints, *weights]  # maps, keypoints, weights and biases
     gen = torch.Generator().manual_seed(5)
     grad_out = torch.randn(2, 40, cfg.c_desc, generator=gen).to(DEVICE)
 
     def loss(tensors):
         *maps, kp, pw, pb, aw, ab = tensors
-        out = kernels.describe_triton(maps, kp, image, pw, pb, aw, ab, max_offset=MAX_OFFSET)
+        out = kernels.describe_triton(maps, kp, image, HeadWeights(pw, pb, aw, ab),
+                                      max_offset=MAX_OFFSET)
         return (out.double() * grad_out).sum()
 
     variables = [t.clone().requires_grad_(True) for t in leaves]
@@ -321,46 +315,44 @@ def test_tf32x3_products_are_needed_for_the_tolerance(tensor_core_dots):
 
 def test_gradients_of_some_inputs_only():
     cfg = get_config("A48")
-    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 20,
-                                                                           device=DEVICE)
-    agg_w.requires_grad_(True)
-    out = kernels.describe_triton(features, keypoints, image, pred_w, None, agg_w, None,
-                                  max_offset=MAX_OFFSET)
+    features, keypoints, image, weights = make_inputs(cfg, 1, 20, device=DEVICE)
+    agg_w = weights.aggregation_weight.requires_grad_(True)
+    unbiased = weights._replace(predictor_bias=None, aggregation_bias=None)
+    out = kernels.describe_triton(features, keypoints, image, unbiased, max_offset=MAX_OFFSET)
     (fused,) = torch.autograd.grad(out.sum(), [agg_w])
-    out = describe_torch(features, keypoints, image, pred_w, None, agg_w, None,
-                         max_offset=MAX_OFFSET)
+    out = describe_torch(features, keypoints, image, unbiased, max_offset=MAX_OFFSET)
     (reference,) = torch.autograd.grad(out.sum(), [agg_w])
     torch.testing.assert_close(fused, reference, atol=1e-4, rtol=1e-4)
 
 
 def test_shape_errors():
     cfg = get_config("A48")
-    features, keypoints, image, pred_w, pred_b, agg_w, agg_b = make_inputs(cfg, 1, 5,
-                                                                           device=DEVICE)
+    features, keypoints, image, weights = make_inputs(cfg, 1, 5, device=DEVICE)
+    pred_w, pred_b, agg_w, agg_b = weights
+
+    def describe_with(**changed):
+        return kernels.describe_triton(features, keypoints, image, weights._replace(**changed))
+
     with pytest.raises(ValueError, match="predictor_weight rows"):
-        kernels.describe_triton(features, keypoints, image, pred_w[:-2], pred_b[:-2], agg_w,
-                                agg_b)
+        describe_with(predictor_weight=pred_w[:-2], predictor_bias=pred_b[:-2])
     with pytest.raises(ValueError, match="predictor_weight reads 5 channels"):
-        kernels.describe_triton(features, keypoints, image, pred_w[:, :5], pred_b, agg_w,
-                                agg_b)
+        describe_with(predictor_weight=pred_w[:, :5])
     with pytest.raises(ValueError, match="3 feature levels"):
-        kernels.describe_triton(features[:2], keypoints, image, pred_w, pred_b, agg_w, agg_b)
+        kernels.describe_triton(features[:2], keypoints, image, weights)
     with pytest.raises(TypeError, match="float32 or float16"):
-        kernels.describe_triton([f.double() for f in features], keypoints, image, pred_w,
-                                pred_b, agg_w, agg_b)
+        kernels.describe_triton([f.double() for f in features], keypoints, image, weights)
     # A bias shorter than its weight's rows would be read out of bounds by the kernels.
     with pytest.raises(ValueError, match=r"predictor_bias must have shape \(24,\), got \(23,\)"):
-        kernels.describe_triton(features, keypoints, image, pred_w, pred_b[:-1], agg_w, agg_b)
+        describe_with(predictor_bias=pred_b[:-1])
     with pytest.raises(ValueError, match=r"aggregation_bias must have shape \(48,\)"):
-        kernels.describe_triton(features, keypoints, image, pred_w, pred_b, agg_w, agg_b[:5])
+        describe_with(aggregation_bias=agg_b[:5])
     empty = [features[0], features[1], features[2][:, :, :0]]
     with pytest.raises(ValueError, match="level 3 is empty"):
-        kernels.describe_triton(empty, keypoints, image, pred_w, pred_b, agg_w, agg_b)
+        kernels.describe_triton(empty, keypoints, image, weights)
     with pytest.raises(ValueError, match="image_size must be"):
-        kernels.describe_triton(features, keypoints, (0, 64), pred_w, pred_b, agg_w, agg_b)
+        kernels.describe_triton(features, keypoints, (0, 64), weights)
     with pytest.raises(ValueError, match="aggregation_weight is on meta"):
-        kernels.describe_triton(features, keypoints, image, pred_w, pred_b,
-                                agg_w.to("meta"), agg_b)
+        describe_with(aggregation_weight=agg_w.to("meta"))
 
 
 class _FailingLaunch:

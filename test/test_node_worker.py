@@ -2,20 +2,11 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import pytest
 
 from clidd_ros.nodes.common import NewestWorker
-
-
-def wait_until(predicate, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
+from clidd_ros.timing import wait_until
 
 
 @pytest.fixture

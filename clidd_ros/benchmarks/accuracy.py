@@ -31,10 +31,11 @@ from .measure import (
     ALIKED_MODELS,
     OPENCV_BASELINES,
     SHARED_VAL_IMAGES,
+    add_baselines_argument,
     bullets,
     markdown_table,
     names,
-    run_header,
+    start_run,
     unknown_baseline,
     variant_list,
     write_csv,
@@ -53,9 +54,7 @@ FIELDS = ("method", "weights", "dataset", "setting", "keypoints", "nms_radius", 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", default="all",
                         help=f"comma-separated CLIDD variants, 'all' or '' ({', '.join(VARIANTS)})")
-    parser.add_argument("--baselines", default="ORB,SIFT,aliked-t16,aliked-n16,aliked-n32",
-                        help="comma-separated baselines among ORB, SIFT, aliked-t16, "
-                             "aliked-n16, aliked-n32 ('' for none)")
+    add_baselines_argument(parser)
     parser.add_argument("--images", default=None,
                         help="photo folder for synthetic pairs (default ../shared/data/images/"
                              "val when present; 'none' to skip)")
@@ -251,9 +250,8 @@ PROTOCOL = ("MNN matching, USAC_MAGSAC (3 px), MHA@t = % of pairs with mean corn
 
 def execute(args: argparse.Namespace) -> dict:
     """Evaluate, write the outputs into ``args.out`` and print; raises on bad arguments."""
-    out = Path(args.out or DEFAULT_OUT)
+    out, header = start_run(args, DEFAULT_OUT)
     notes: list[str] = []
-    header = run_header()
 
     def progress(row):
         print(f"{row['method']:<12} {row['dataset']:<13} {row['setting']:<15} "

@@ -56,6 +56,7 @@ from .measure import (
     OPENCV_BASELINES,
     RUNTIME_SIZE,
     SHARED_VAL_IMAGES,
+    add_baselines_argument,
     line_plot,
     markdown_table,
     names,
@@ -63,8 +64,8 @@ from .measure import (
     peak_bytes,
     pyplot,
     read_csv,
-    run_header,
     save_figure,
+    start_run,
     unknown_baseline,
     variant_list,
     write_csv,
@@ -117,9 +118,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeat", type=int, default=20, help="most timed calls per row")
     parser.add_argument("--row-seconds", type=float, default=6.0,
                         help="stop timing a row after this long (at least 3 calls)")
-    parser.add_argument("--baselines", default="ORB,SIFT," + ",".join(ALIKED_MODELS),
-                        help="comma-separated baselines among ORB, SIFT, aliked-t16, "
-                             "aliked-n16, aliked-n32 ('' for none)")
+    add_baselines_argument(parser)
     parser.add_argument("--random-weights", action="store_true",
                         help="time random CLIDD weights even where shipped ones exist "
                              "(speed does not depend on the values)")
@@ -438,17 +437,23 @@ def accuracy_by_method(accuracy: list[dict]) -> dict[str, dict]:
             if r.get("dataset") == "synthetic" and r.get("setting") == "default"}
 
 
+def _speedup_bar(claim: str, fast: dict, slow: dict, slow_label: str, bar: float,
+                 ratio_format: str) -> str:
+    """'claim: met (F[ on backend] vs S label = Rx)', NOT met below ``bar``."""
+    ratio = float(fast["fps"]) / float(slow["fps"])
+    return (f"{claim}: {'met' if ratio >= bar else 'NOT met'} ({float(fast['fps']):.1f}"
+            f"{_target(fast)} vs {float(slow['fps']):.1f}{slow_label} = "
+            f"{format(ratio, ratio_format)}x)")
+
+
 def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
     """The issue's bars at 1024 keypoints on the CPU, as 'met' / 'NOT met' lines with figures;
     each CLIDD variant at its fastest backend."""
     lines = []
     a48, n32, orb = (_fastest(rows, m, 1024) for m in ("CLIDD-A48", "ALIKED-N32", "ORB"))
     if a48 and n32:
-        ratio = float(a48["fps"]) / float(n32["fps"])
-        lines.append(f"A48 >= {BAR_ALIKED_RATIO:g}x the FPS of ALIKED-N32: "
-                     f"{'met' if ratio >= BAR_ALIKED_RATIO else 'NOT met'} "
-                     f"({float(a48['fps']):.1f}{_target(a48)} vs {float(n32['fps']):.1f} FPS "
-                     f"= {ratio:.1f}x)")
+        lines.append(_speedup_bar(f"A48 >= {BAR_ALIKED_RATIO:g}x the FPS of ALIKED-N32", a48,
+                                  n32, " FPS", BAR_ALIKED_RATIO, ".1f"))
     else:
         lines.append("A48 vs ALIKED-N32: not measured (row missing)")
     if a48 and orb:
@@ -470,11 +475,8 @@ def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
     m64, m64_torch = _fastest(rows, "CLIDD-M64", 1024), _fastest(rows, "CLIDD-M64", 1024,
                                                                  backend="torch")
     if m64 and m64_torch and m64 is not m64_torch:
-        ratio = float(m64["fps"]) / float(m64_torch["fps"])
-        lines.append(f"M64 >= {BAR_ENGINE_SPEEDUP:g}x its torch FPS: "
-                     f"{'met' if ratio >= BAR_ENGINE_SPEEDUP else 'NOT met'} "
-                     f"({float(m64['fps']):.1f}{_target(m64)} vs {float(m64_torch['fps']):.1f} "
-                     f"on torch = {ratio:.2f}x)")
+        lines.append(_speedup_bar(f"M64 >= {BAR_ENGINE_SPEEDUP:g}x its torch FPS", m64,
+                                  m64_torch, " on torch", BAR_ENGINE_SPEEDUP, ".2f"))
     else:
         lines.append("M64 engine vs torch: not measured (no faster backend row, or rows missing)")
     return lines
@@ -516,12 +518,8 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
 
 def execute(args: argparse.Namespace) -> dict:
     """Measure, write the outputs into ``args.out`` and print; raises on bad arguments."""
-    out = Path(args.out or DEFAULT_OUT)
-    out.mkdir(parents=True, exist_ok=True)
+    out, header = start_run(args, DEFAULT_OUT)
     notes: list[str] = []
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    header = run_header()
 
     def progress(row):
         print(f"{row['method']:<12} {row['device']}/{row['backend']:<11} kp {row['keypoints']:>5}"

@@ -159,7 +159,7 @@ def check(run: Run, torch) -> int:
                                    max_offset=max_offset), FP16_TOLERANCE)
 
     def backward() -> None:
-        (features, keypoints, size, *weights), max_offset = make_inputs(
+        (features, keypoints, size, weights), max_offset = make_inputs(
             "A48", 33 if smoke else 300, image, device, batch=2, border=True)
         leaves = [*features, keypoints, *weights]
         for leaf in leaves:
@@ -168,7 +168,7 @@ def check(run: Run, torch) -> int:
         grads = []
         for describe, extra in ((triton_ops.describe_triton, {"blocks": CHECK_BLOCKS}),
                                 (describe_torch, {})):
-            out = describe(features, keypoints, size, *weights, max_offset=max_offset, **extra)
+            out = describe(features, keypoints, size, weights, max_offset=max_offset, **extra)
             grads.append(torch.autograd.grad(out, leaves, grad_out))
         worst = max(((a - b).abs().max() / (b.abs().max() + 1e-6)).item()
                     for a, b in zip(*grads, strict=True))

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from ..backends import interpreter_mode
-from ..kernels import describe_torch, describe_unfused
+from ..kernels import HeadWeights, describe_torch, describe_unfused
 from ..model.config import VARIANTS, get_config
 from .measure import median_ms, peak_bytes, pyplot, save_figure
 
@@ -59,7 +59,8 @@ def make_inputs(variant: str, count: int, image_size: tuple[int, int], device: t
     agg_w = (torch.randn(cfg.c_desc, cfg.c_sum, cfg.m, generator=gen)
              / (cfg.c_sum * cfg.m) ** 0.5).to(device)
     agg_b = torch.zeros(cfg.c_desc).to(device)
-    return (features, keypoints, image_size, pred_w, pred_b, agg_w, agg_b), cfg.max_offset
+    return (features, keypoints, image_size, HeadWeights(pred_w, pred_b, agg_w, agg_b)), \
+        cfg.max_offset
 
 
 def implementations(device: torch.device) -> dict[str, Callable]:

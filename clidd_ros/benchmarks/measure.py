@@ -108,9 +108,18 @@ def variant_list(spec: str | None) -> list[str]:
     return chosen
 
 
+BASELINES = (*OPENCV_BASELINES, *ALIKED_MODELS)
+
+
+def add_baselines_argument(parser) -> None:
+    """``--baselines``, every one by default (accuracy and extract compare the same ones)."""
+    parser.add_argument("--baselines", default=",".join(BASELINES),
+                        help=f"comma-separated baselines among {', '.join(BASELINES)} "
+                             "('' for none)")
+
+
 def unknown_baseline(name: str) -> ValueError:
-    return ValueError(f"unknown baseline {name!r}; choose among "
-                      f"{', '.join((*OPENCV_BASELINES, *ALIKED_MODELS))}")
+    return ValueError(f"unknown baseline {name!r}; choose among {', '.join(BASELINES)}")
 
 
 def parse_sizes(spec: str) -> list[tuple[int, int]]:
@@ -171,6 +180,18 @@ def run_header() -> list[str]:
     header = [f"command: `{command_line()}`", *machine_lines()]
     print("\n".join(header), flush=True)
     return header
+
+
+def start_run(args, default_out: Path) -> tuple[Path, list[str]]:
+    """The output folder (``--out`` or ``default_out``, created) and the run header, after
+    applying ``--threads`` where the benchmark has it (the header records the count)."""
+    import torch
+
+    out = Path(args.out or default_out)
+    out.mkdir(parents=True, exist_ok=True)
+    if getattr(args, "threads", None):
+        torch.set_num_threads(args.threads)
+    return out, run_header()
 
 
 def bullets(lines: Sequence[str]) -> list[str]:

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
+from ..timing import wait_until
 from .measure import bullets, load_average, run_header, write_report
 
 STARTUP_TIMEOUT_S = 90.0
@@ -139,19 +140,10 @@ def _spin(context, *nodes):
     return executor
 
 
-def _wait(predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def _one_at_a_time(probe: _Probe, image, frames: int, warmup: int = 10) -> dict[int, float]:
     """Send ``warmup + frames`` images, each after the previous features arrived (or 2 s);
     returns the send times of the measured ones by index."""
-    if not _wait(lambda: probe.publisher.get_subscription_count() > 0, 30):
+    if not wait_until(lambda: probe.publisher.get_subscription_count() > 0, 30):
         raise RuntimeError("nothing subscribed to the probe's images")
     sent: dict[int, float] = {}
     for index in range(1, warmup + frames + 1):
@@ -221,7 +213,7 @@ def overhead(args, weights: str, warmup: int = 10) -> dict[str, float]:
         probe = _Probe(context)
         echo_probe = _Probe(context, "image_echo", "features_echo")
         executor = _spin(context, node, echo, probe.node, echo_probe.node)
-        if not _wait(lambda: probe.publisher.get_subscription_count() > 0
+        if not wait_until(lambda: probe.publisher.get_subscription_count() > 0
                      and echo_probe.publisher.get_subscription_count() > 0, 30):
             raise RuntimeError("nothing subscribed to the probe's images")
         image = _image(args)
@@ -384,11 +376,11 @@ def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
                                    + logs[0].read().decode(errors="replace")[-2000:])
             index += 1
             probe.publish_set(image, index)
-            _wait(lambda i=index: probe.answered(i), 1.0)
+            wait_until(lambda i=index: probe.answered(i), 1.0)
         warm_up = range(index + 1, index + 11)  # sets one at a time
         for index in warm_up:
             probe.publish_set(image, index)
-            _wait(lambda i=index: probe.answered(i), 2.0)
+            wait_until(lambda i=index: probe.answered(i), 2.0)
         first = warm_up[-1] + 1
         frames = int(args.seconds * args.camera_rate)
         sent = {}

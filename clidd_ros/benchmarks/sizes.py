@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
-
 from ..extractor import network_size
 from .extract import benchmark_images, clidd_subject, measure_row, opencv_subject, parse_targets
 from .measure import (
@@ -31,7 +29,7 @@ from .measure import (
     names,
     parse_int_list,
     parse_sizes,
-    run_header,
+    start_run,
     variant_list,
     write_csv,
     write_report,
@@ -147,11 +145,7 @@ def plot_fps_vs_size(rows: list[dict], path: Path) -> None:
 
 
 def execute(args: argparse.Namespace) -> dict:
-    out = Path(args.out or DEFAULT_OUT)
-    out.mkdir(parents=True, exist_ok=True)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    header = run_header()
+    out, header = start_run(args, DEFAULT_OUT)
 
     def progress(row):
         print(f"{row['camera']:>9} {row['method']:<10} {row['backend']:<11} cap "

@@ -32,12 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..timing import wait_until
 from .measure import bullets, run_header, write_report
 from .node import (
     _image,
     _Probe,
     _spin,
-    _wait,
     _weights,
     add_pipeline_arguments,
     extractor_command,
@@ -101,7 +101,7 @@ class _SoakProbe(_Probe):
 
     def report_after(self, task: str, moment: float, timeout: float = 10.0) -> dict[str, str]:
         """The first /diagnostics values of ``task`` published after ``moment``."""
-        if not _wait(lambda: self.reports[task] and self.reports[task][-1][0] > moment,
+        if not wait_until(lambda: self.reports[task] and self.reports[task][-1][0] > moment,
                      timeout):
             raise RuntimeError(f"no /diagnostics from the {task} for {timeout:.0f} s")
         return next(values for t, values in self.reports[task] if t > moment)
@@ -230,7 +230,7 @@ class _Bench:
 
     def warm_up(self) -> dict[str, int]:
         """First frame through (model loaded, DDS matched), then --warmup s at the rate."""
-        if not _wait(lambda: self.probe.publisher.get_subscription_count() > 0, 120):
+        if not wait_until(lambda: self.probe.publisher.get_subscription_count() > 0, 120):
             raise RuntimeError("the extractor process never subscribed")
         started = time.perf_counter()
         while not self.probe.arrivals:
@@ -339,7 +339,7 @@ class _Bench:
                               args=(args.subscribers, args.slow_delay, stop))
         child.start()
         try:
-            if not _wait(lambda: probe.node.count_subscribers("/features")
+            if not wait_until(lambda: probe.node.count_subscribers("/features")
                          >= present + args.subscribers + 1, 60):
                 raise RuntimeError("the extra subscribers never appeared")
             self.send(args.rate, 2.0)  # matched and flowing

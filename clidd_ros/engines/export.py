@@ -158,12 +158,9 @@ class DescribeGraph(nn.Module):
         self.net_size = (int(net_size[0]), int(net_size[1]))
 
     def forward(self, level1, level2, level3, keypoints) -> torch.Tensor:
-        cfg = self.model.config
-        return describe_torch(
-            [level1, level2, level3], keypoints, self.net_size,
-            self.model.dcn.weight.flatten(1), self.model.dcn.bias,
-            self.model.post_conv.weight.flatten(1, 2).view(cfg.c_desc, cfg.c_sum, cfg.m),
-            self.model.post_conv.bias, max_offset=cfg.max_offset, chunk_size=_ONE_CHUNK)
+        return describe_torch([level1, level2, level3], keypoints, self.net_size,
+                              self.model.head_weights(), max_offset=self.model.config.max_offset,
+                              chunk_size=_ONE_CHUNK)
 
 
 def parameters_sha256(model: nn.Module) -> str:

@@ -11,35 +11,25 @@ from collections.abc import Sequence
 import torch
 
 from ..backends import resolve_backend
-from .torch_ops import describe_torch, describe_unfused
+from .torch_ops import HeadWeights, describe_torch, describe_unfused
 
 
-def describe(
-    features: Sequence[torch.Tensor],
-    keypoints: torch.Tensor,
-    image_size: tuple[int, int],
-    predictor_weight: torch.Tensor,
-    predictor_bias: torch.Tensor | None,
-    aggregation_weight: torch.Tensor,
-    aggregation_bias: torch.Tensor | None,
-    *,
-    max_offset: float = 128.0,
-    normalize: bool = True,
-    backend: str = "auto",
-) -> torch.Tensor:
+def describe(features: Sequence[torch.Tensor], keypoints: torch.Tensor,
+             image_size: tuple[int, int], weights: HeadWeights, *, max_offset: float = 128.0,
+             normalize: bool = True, backend: str = "auto") -> torch.Tensor:
     """CLIDD descriptors (B, N, C_desc) for keypoints (B, N, 2) on three (B, C_l, H_l, W_l) levels.
 
-    predictor_weight: (S*M*2, C_in), aggregation_weight: (C_desc, C_sum, M); see torch_ops for
-    the exact semantics, which every backend reproduces.
+    ``weights``: the head's tensors (:class:`HeadWeights`); see torch_ops for the exact
+    semantics, which every backend reproduces.
     """
     chosen = resolve_backend(backend, keypoints.device)
-    args = (features, keypoints, image_size, predictor_weight, predictor_bias,
-            aggregation_weight, aggregation_bias)
     # An engine computes this head as describe_torch does (same graph, traced from it).
     if chosen == "triton":
         from .triton_ops import describe_triton
-        return describe_triton(*args, max_offset=max_offset, normalize=normalize)
-    return describe_torch(*args, max_offset=max_offset, normalize=normalize)
+        return describe_triton(features, keypoints, image_size, weights, max_offset=max_offset,
+                               normalize=normalize)
+    return describe_torch(features, keypoints, image_size, weights, max_offset=max_offset,
+                          normalize=normalize)
 
 
-__all__ = ["describe", "describe_torch", "describe_unfused"]
+__all__ = ["HeadWeights", "describe", "describe_torch", "describe_unfused"]

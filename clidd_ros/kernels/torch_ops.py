@@ -18,11 +18,27 @@ the autograd path used for training.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
 DEFAULT_CHUNK = 2048
+
+
+class HeadWeights(NamedTuple):
+    """The description head's learned tensors, as every backend takes them.
+
+    predictor_weight: (S*M*2, C_in), the cross-layer predictor; predictor_bias: (S*M*2,);
+    aggregation_weight: (C_desc, C_sum, M), the layer-independent sampler's projection;
+    aggregation_bias: (C_desc,). Either bias may be None. ``CLIDD.head_weights()`` builds it
+    from a model's parameters (views, no copies).
+    """
+
+    predictor_weight: torch.Tensor
+    predictor_bias: torch.Tensor | None
+    aggregation_weight: torch.Tensor
+    aggregation_bias: torch.Tensor | None
 
 
 def to_grid(points: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
@@ -65,13 +81,13 @@ def predict_offsets(
     return offsets.clamp(-max_offset, max_offset)
 
 
-def _describe_chunk(features, keypoints, image_size, predictor_weight, predictor_bias,
-                    aggregation_weight, aggregation_bias, m, max_offset):
+def _describe_chunk(features, keypoints, image_size, weights: HeadWeights, m, max_offset):
     batch, count, _ = keypoints.shape
-    offsets = predict_offsets(features, keypoints, image_size, predictor_weight, predictor_bias,
-                              max_offset)
+    offsets = predict_offsets(features, keypoints, image_size, weights.predictor_weight,
+                              weights.predictor_bias, max_offset)
     offsets = offsets.view(batch, count, -1, m, 2)
     shared = offsets.shape[2] == 1
+    aggregation_weight = weights.aggregation_weight
     c_desc = aggregation_weight.shape[0]
     descriptors = None
     start = 0
@@ -86,32 +102,23 @@ def _describe_chunk(features, keypoints, image_size, predictor_weight, predictor
         descriptors = partial if descriptors is None else descriptors + partial
         start += channels
     descriptors = descriptors.transpose(1, 2).contiguous()
-    if aggregation_bias is not None:
-        descriptors = descriptors + aggregation_bias
+    if weights.aggregation_bias is not None:
+        descriptors = descriptors + weights.aggregation_bias
     return descriptors
 
 
-def describe_torch(
-    features: Sequence[torch.Tensor],
-    keypoints: torch.Tensor,
-    image_size: tuple[int, int],
-    predictor_weight: torch.Tensor,
-    predictor_bias: torch.Tensor | None,
-    aggregation_weight: torch.Tensor,
-    aggregation_bias: torch.Tensor | None,
-    *,
-    max_offset: float = 128.0,
-    normalize: bool = True,
-    chunk_size: int = DEFAULT_CHUNK,
-) -> torch.Tensor:
-    """Descriptors (B, N, C_desc), computed chunk by chunk of keypoints."""
+def describe_torch(features: Sequence[torch.Tensor], keypoints: torch.Tensor,
+                   image_size: tuple[int, int], weights: HeadWeights, *,
+                   max_offset: float = 128.0, normalize: bool = True,
+                   chunk_size: int = DEFAULT_CHUNK) -> torch.Tensor:
+    """Descriptors (B, N, C_desc) for keypoints (B, N, 2) on three (B, C_l, H_l, W_l) levels,
+    computed chunk by chunk of keypoints."""
     batch, count, _ = keypoints.shape
-    c_desc, _, m = aggregation_weight.shape
+    c_desc, _, m = weights.aggregation_weight.shape
     if count == 0:
         return keypoints.new_zeros(batch, 0, c_desc)
     chunks = [
-        _describe_chunk(features, keypoints[:, start:start + chunk_size], image_size,
-                        predictor_weight, predictor_bias, aggregation_weight, aggregation_bias,
+        _describe_chunk(features, keypoints[:, start:start + chunk_size], image_size, weights,
                         m, max_offset)
         for start in range(0, count, chunk_size)
     ]
@@ -119,26 +126,17 @@ def describe_torch(
     return F.normalize(descriptors, p=2, dim=-1) if normalize else descriptors
 
 
-def describe_unfused(
-    features: Sequence[torch.Tensor],
-    keypoints: torch.Tensor,
-    image_size: tuple[int, int],
-    predictor_weight: torch.Tensor,
-    predictor_bias: torch.Tensor | None,
-    aggregation_weight: torch.Tensor,
-    aggregation_bias: torch.Tensor | None,
-    *,
-    max_offset: float = 128.0,
-    normalize: bool = True,
-) -> torch.Tensor:
+def describe_unfused(features: Sequence[torch.Tensor], keypoints: torch.Tensor,
+                     image_size: tuple[int, int], weights: HeadWeights, *,
+                     max_offset: float = 128.0, normalize: bool = True) -> torch.Tensor:
     """The ordinary implementation, kept as the benchmark baseline: every level's samples for
     all N keypoints go into one (B, C_sum, N, M) tensor, then one aggregation matmul."""
     batch, count, _ = keypoints.shape
-    c_desc, c_sum, m = aggregation_weight.shape
+    c_desc, c_sum, m = weights.aggregation_weight.shape
     if count == 0:
         return keypoints.new_zeros(batch, 0, c_desc)
-    offsets = predict_offsets(features, keypoints, image_size, predictor_weight, predictor_bias,
-                              max_offset).view(batch, count, -1, m, 2)
+    offsets = predict_offsets(features, keypoints, image_size, weights.predictor_weight,
+                              weights.predictor_bias, max_offset).view(batch, count, -1, m, 2)
     shared = offsets.shape[2] == 1
     sampled = torch.cat([
         sample_level(feature, to_grid(keypoints[:, :, None, :]
@@ -146,7 +144,7 @@ def describe_unfused(
         for level, feature in enumerate(features)
     ], dim=1)
     flat = sampled.permute(0, 2, 1, 3).reshape(batch, count, c_sum * m)
-    descriptors = flat @ aggregation_weight.reshape(c_desc, c_sum * m).t()
-    if aggregation_bias is not None:
-        descriptors = descriptors + aggregation_bias
+    descriptors = flat @ weights.aggregation_weight.reshape(c_desc, c_sum * m).t()
+    if weights.aggregation_bias is not None:
+        descriptors = descriptors + weights.aggregation_bias
     return F.normalize(descriptors, p=2, dim=-1) if normalize else descriptors

@@ -47,7 +47,7 @@ import triton.language as tl
 from torch.autograd.function import once_differentiable
 
 from ..backends import interpreter_mode
-from .torch_ops import DEFAULT_CHUNK, describe_torch
+from .torch_ops import DEFAULT_CHUNK, HeadWeights, describe_torch
 
 LEVELS = 3
 # Fixed when the kernels are decorated (import time), as Triton itself does.
@@ -407,9 +407,9 @@ def _pad(value: int) -> int:
     return max(16, triton.next_power_of_2(value))
 
 
-def _check(features, keypoints, image_size, predictor_weight, predictor_bias,
-           aggregation_weight, aggregation_bias) -> tuple[int, int]:
+def _check(features, keypoints, image_size, weights: HeadWeights) -> tuple[int, int]:
     """Validate shapes, dtypes and devices; returns (offset sets, predictor levels)."""
+    predictor_weight, predictor_bias, aggregation_weight, aggregation_bias = weights
     if len(features) != LEVELS:
         raise ValueError(f"the Triton kernel takes {LEVELS} feature levels, got {len(features)}")
     if keypoints.ndim != 3 or keypoints.shape[-1] != 2:
@@ -429,9 +429,7 @@ def _check(features, keypoints, image_size, predictor_weight, predictor_bias,
             raise ValueError(f"level {level} is on {feature.device}, the keypoints on {device}")
     if len({feature.dtype for feature in features}) != 1:
         raise TypeError("all feature levels must share one dtype")
-    weights = {"predictor_weight": predictor_weight, "predictor_bias": predictor_bias,
-               "aggregation_weight": aggregation_weight, "aggregation_bias": aggregation_bias}
-    for name, tensor in weights.items():
+    for name, tensor in weights._asdict().items():
         if tensor is not None and tensor.device != device:
             raise ValueError(f"{name} is on {tensor.device}, the keypoints on {device}")
     channels = [feature.shape[1] for feature in features]
@@ -504,11 +502,10 @@ def launch_plan(channels: Sequence[int], m: int, c_desc: int, sets: int, pred_le
                         **shape))
 
 
-def _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
-             aggregation_weight, aggregation_bias, max_offset, normalize, blocks,
-             precision) -> torch.Tensor:
-    sets, pred_levels = _check(features, keypoints, image_size, predictor_weight,
-                               predictor_bias, aggregation_weight, aggregation_bias)
+def _forward(features, keypoints, image_size, weights: HeadWeights, max_offset, normalize,
+             blocks, precision) -> torch.Tensor:
+    sets, pred_levels = _check(features, keypoints, image_size, weights)
+    predictor_weight, predictor_bias, aggregation_weight, aggregation_bias = weights
     batch, count, _ = keypoints.shape
     c_desc, c_sum, m = aggregation_weight.shape
     device = keypoints.device
@@ -573,8 +570,9 @@ class _DescribeTriton(torch.autograd.Function):
         ctx.settings = (image_size, max_offset, normalize)
         ctx.save_for_backward(keypoints, predictor_weight, predictor_bias, aggregation_weight,
                               aggregation_bias, *features)
-        return _forward(features, keypoints, image_size, predictor_weight, predictor_bias,
-                        aggregation_weight, aggregation_bias, max_offset, normalize, blocks,
+        weights = HeadWeights(predictor_weight, predictor_bias, aggregation_weight,
+                              aggregation_bias)
+        return _forward(features, keypoints, image_size, weights, max_offset, normalize, blocks,
                         precision)
 
     @staticmethod
@@ -593,7 +591,7 @@ class _DescribeTriton(torch.autograd.Function):
             kp = keypoints[:, start:start + DEFAULT_CHUNK].detach().to(torch.float32)
             kp.requires_grad_(needs_kp)
             with torch.enable_grad():
-                out = describe_torch(leaves[4:], kp, image_size, *leaves[:4],
+                out = describe_torch(leaves[4:], kp, image_size, HeadWeights(*leaves[:4]),
                                      max_offset=max_offset, normalize=normalize)
             inputs = [kp, *trainable] if needs_kp else trainable
             chunk = torch.autograd.grad(out, inputs, grad_out[:, start:start + DEFAULT_CHUNK],
@@ -614,20 +612,11 @@ class _DescribeTriton(torch.autograd.Function):
         return (None, None, None, None, None, kp_grad, *grads)
 
 
-def describe_triton(
-    features: Sequence[torch.Tensor],
-    keypoints: torch.Tensor,
-    image_size: tuple[int, int],
-    predictor_weight: torch.Tensor,
-    predictor_bias: torch.Tensor | None,
-    aggregation_weight: torch.Tensor,
-    aggregation_bias: torch.Tensor | None,
-    *,
-    max_offset: float = 128.0,
-    normalize: bool = True,
-    blocks: Sequence[int] | None = None,
-    precision: str = DEFAULT_PRECISION,
-) -> torch.Tensor:
+def describe_triton(features: Sequence[torch.Tensor], keypoints: torch.Tensor,
+                    image_size: tuple[int, int], weights: HeadWeights, *,
+                    max_offset: float = 128.0, normalize: bool = True,
+                    blocks: Sequence[int] | None = None,
+                    precision: str = DEFAULT_PRECISION) -> torch.Tensor:
     """Descriptors (B, N, C_desc) fp32 from the fused kernels; same semantics as describe_torch.
 
     Differentiable with respect to the feature maps, keypoints and weights (backward through
@@ -638,8 +627,7 @@ def describe_triton(
     """
     return _DescribeTriton.apply(tuple(image_size), float(max_offset), bool(normalize),
                                  None if blocks is None else Blocks(*blocks), precision,
-                                 keypoints, predictor_weight, predictor_bias,
-                                 aggregation_weight, aggregation_bias, *features)
+                                 keypoints, *weights, *features)
 
 
 # Max abs difference of unit descriptors; the tests hold sound kernels to 1e-4, so only a

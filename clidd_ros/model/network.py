@@ -11,7 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..kernels import describe
+from ..kernels import HeadWeights, describe
 from .config import CliddConfig, get_config
 
 
@@ -97,18 +97,19 @@ class CLIDD(nn.Module):
         fused = self.conv1(x1) + up(fused)
         return self.score_head(fused)
 
+    def head_weights(self) -> HeadWeights:
+        """The description head's parameters in the kernels' layout (views, no copies)."""
+        cfg = self.config
+        return HeadWeights(self.dcn.weight.flatten(1), self.dcn.bias,
+                           self.post_conv.weight.flatten(1, 2).view(cfg.c_desc, cfg.c_sum, cfg.m),
+                           self.post_conv.bias)
+
     def describe(self, levels: list[torch.Tensor], keypoints: torch.Tensor,
                  image_size: tuple[int, int], backend: str = "auto",
                  normalize: bool = True) -> torch.Tensor:
         """Descriptors (B, N, C_desc) at (B, N, 2) keypoints in network-input pixels."""
-        cfg = self.config
-        return describe(
-            levels, keypoints, image_size,
-            self.dcn.weight.flatten(1), self.dcn.bias,
-            self.post_conv.weight.flatten(1, 2).view(cfg.c_desc, cfg.c_sum, cfg.m),
-            self.post_conv.bias,
-            max_offset=cfg.max_offset, normalize=normalize, backend=backend,
-        )
+        return describe(levels, keypoints, image_size, self.head_weights(),
+                        max_offset=self.config.max_offset, normalize=normalize, backend=backend)
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         levels = self.backbone(image)
