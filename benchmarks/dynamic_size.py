@@ -26,11 +26,11 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from clidd_ros.backends import installed_engines  # noqa: E402
-from clidd_ros.benchmarks.measure import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.engines.export import DENSE_GRAPHS, DenseGraph, trace_to_onnx  # noqa: E402
 from clidd_ros.engines.runners import open_runner  # noqa: E402
 from clidd_ros.extractor import Extractor  # noqa: E402
 from clidd_ros.render import procedural_texture  # noqa: E402
+from clidd_ros.report import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.timing import time_in_turn  # noqa: E402
 
 SIZES = ((480, 640), (704, 1280))

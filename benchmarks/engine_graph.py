@@ -51,7 +51,6 @@ import torch.nn as nn  # noqa: E402
 
 from clidd_ros.backends import installed_engines  # noqa: E402
 from clidd_ros.benchmarks.extract import benchmark_images  # noqa: E402
-from clidd_ros.benchmarks.measure import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.engines.export import (  # noqa: E402
     DENSE_GRAPHS,
     DenseGraph,
@@ -66,6 +65,7 @@ from clidd_ros.model.postprocess import (  # noqa: E402
     nms_mask,
     select_keypoints,
 )
+from clidd_ros.report import machine_lines, markdown_table  # noqa: E402
 
 SIZE = (480, 640)
 KEYPOINTS = 1024

@@ -35,10 +35,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from clidd_ros.benchmarks.extract import benchmark_images  # noqa: E402
-from clidd_ros.benchmarks.measure import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.engines.cache import cached_graphs  # noqa: E402
 from clidd_ros.extractor import Extractor, image_to_tensor  # noqa: E402
 from clidd_ros.model.postprocess import select_keypoints  # noqa: E402
+from clidd_ros.report import machine_lines, markdown_table  # noqa: E402
 from clidd_ros.timing import time_in_turn  # noqa: E402
 
 SIZE = (480, 640)

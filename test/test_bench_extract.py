@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from clidd_ros.benchmarks import extract as bench_extract
-from clidd_ros.benchmarks.measure import SHARED_VAL_IMAGES, parse_int_list
+from clidd_ros.benchmarks.measure import parse_int_list
 from clidd_ros.model import build_model, fuse_bn
 from clidd_ros.model.config import PAPER_GFLOPS, VARIANTS
 from clidd_ros.tools.bench_cli import SUBCOMMANDS, build_parser, main
@@ -79,6 +79,7 @@ def test_bars_report_met_and_not_met_with_figures():
 def test_fair_images_give_orb_its_budget():
     """Validation photos on which ORB finds >= 95 % of the budget, the same ones for every
     method; a budget no photo reaches falls back to the photos where ORB finds the most."""
+    from clidd_ros.report import SHARED_VAL_IMAGES
 
     if not SHARED_VAL_IMAGES.is_dir():
         pytest.skip("../shared/data/images/val is absent")

@@ -20,27 +20,27 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("wire (ROS messages <-> numpy, no torch)", ("msg_adapters",)),
     ("settings, registries and data formats", (
         "clidd_ros.runtime", "clidd_ros.timing", "clidd_ros.backends", "clidd_ros.weights",
-        "clidd_ros.model.config", "clidd_ros.render", "clidd_ros.bagio")),
+        "clidd_ros.model.config", "clidd_ros.render", "clidd_ros.bagio", "clidd_ros.report")),
     ("description-head kernels", ("clidd_ros.kernels",)),
     ("the network", ("clidd_ros.model",)),
     ("CPU engines", ("clidd_ros.engines",)),
     ("extraction, matching, odometry", (
         "clidd_ros.extractor", "clidd_ros.matching", "clidd_ros.rig",
         "clidd_ros.variant_select", "clidd_ros.vo", "clidd_ros.stereo_vo")),
+    ("the per-frame pipeline", ("clidd_ros.pipeline",)),
     ("training data and teachers", (
         "clidd_ros.training.data", "clidd_ros.training.teacher", "clidd_ros.training.losses",
         "clidd_ros.training.parallax")),
     ("evaluation", ("clidd_ros.evaluation",)),
     ("training and shipping", ("clidd_ros.training",)),
-    ("the per-frame pipeline", ("clidd_ros.pipeline",)),
     ("ROS nodes (rclpy)", ("clidd_ros.nodes",)),
     ("benchmarks and command lines", ("clidd_ros.tools", "clidd_ros.benchmarks")),
 )
 # The package's own __init__ (lazy names only) sits on the lowest clidd_ros floor; as a
 # prefix it would cover every module and hide the unplaced ones.
 ROOTS = {"clidd_ros": 1}
-CORE = range(1, 10)  # the floors that must never import rclpy (LAYERS indices)
-NODES = 10
+NODES = [name for name, _ in LAYERS].index("ROS nodes (rclpy)")
+CORE = range(1, NODES)  # the floors between the wire and the nodes: never rclpy
 
 
 def modules() -> dict[str, tuple[Path, bool]]:

@@ -27,18 +27,17 @@ from pathlib import Path
 import numpy as np
 
 from ..model.config import VARIANTS
+from ..report import SHARED_VAL_IMAGES, markdown_table, write_csv
 from .measure import (
     ALIKED_MODELS,
     OPENCV_BASELINES,
-    SHARED_VAL_IMAGES,
     add_baselines_argument,
     bullets,
-    markdown_table,
     names,
+    row_printer,
     start_run,
     unknown_baseline,
     variant_list,
-    write_csv,
     write_report,
 )
 
@@ -244,6 +243,8 @@ def accuracy_table(rows: list[dict]) -> str:
     return markdown_table(rows, COLUMNS)
 
 
+PROGRESS = ("{method:<12} {dataset:<13} {setting:<15} MHA@3 {MHA@3:5.1f}  "
+            "prec@3 {precision@3:5.1f}  {pairs} pairs")
 PROTOCOL = ("MNN matching, USAC_MAGSAC (3 px), MHA@t = % of pairs with mean corner error "
             "<= t px")
 
@@ -252,13 +253,7 @@ def execute(args: argparse.Namespace) -> dict:
     """Evaluate, write the outputs into ``args.out`` and print; raises on bad arguments."""
     out, header = start_run(args, DEFAULT_OUT)
     notes: list[str] = []
-
-    def progress(row):
-        print(f"{row['method']:<12} {row['dataset']:<13} {row['setting']:<15} "
-              f"MHA@3 {row['MHA@3']:5.1f}  prec@3 {row['precision@3']:5.1f}  "
-              f"{row['pairs']} pairs", flush=True)
-
-    rows = collect_rows(args, notes, progress)
+    rows = collect_rows(args, notes, row_printer(PROGRESS))
     write_csv(out / "accuracy.csv", rows, FIELDS)
     write_report(out / "accuracy.md", "clidd-bench accuracy", [*header, PROTOCOL],
                  [accuracy_table(rows), "", *bullets(notes)])

@@ -17,8 +17,8 @@ import numpy as np
 
 import msg_adapters as ma
 
+from ..report import markdown_table, write_csv
 from ..timing import time_calls
-from .measure import markdown_table, write_csv
 
 FEATURE_TARGET_MS = 5.0
 

@@ -50,25 +50,23 @@ import numpy as np
 import torch
 
 from ..model.config import PAPER_GFLOPS, PAPER_PARAMS_M, VARIANTS
+from ..report import SHARED_VAL_IMAGES, markdown_table, read_csv, write_csv
 from ..timing import percentile, time_calls
 from .measure import (
     ALIKED_MODELS,
     OPENCV_BASELINES,
     RUNTIME_SIZE,
-    SHARED_VAL_IMAGES,
     add_baselines_argument,
     line_plot,
-    markdown_table,
     names,
     parse_int_list,
     peak_bytes,
     pyplot,
-    read_csv,
+    row_printer,
     save_figure,
     start_run,
     unknown_baseline,
     variant_list,
-    write_csv,
     write_report,
 )
 
@@ -516,18 +514,15 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
     return True
 
 
+PROGRESS = ("{method:<12} {device}/{backend:<11} kp {keypoints:>5} found {keypoints_mean:6.0f}"
+            "  {fps:8.1f} FPS  p50 {p50_ms:8.1f} ms  n {runs}")
+
+
 def execute(args: argparse.Namespace) -> dict:
     """Measure, write the outputs into ``args.out`` and print; raises on bad arguments."""
     out, header = start_run(args, DEFAULT_OUT)
     notes: list[str] = []
-
-    def progress(row):
-        print(f"{row['method']:<12} {row['device']}/{row['backend']:<11} kp {row['keypoints']:>5}"
-              f" found {row['keypoints_mean']:6.0f}  {row['fps']:8.1f} FPS  p50 "
-              f"{row['p50_ms']:8.1f} ms  n {row['runs']}",
-              flush=True)
-
-    rows = collect_rows(args, notes, progress)
+    rows = collect_rows(args, notes, row_printer(PROGRESS))
     variants = sorted({r["method"].removeprefix("CLIDD-") for r in rows
                        if r["family"] == "CLIDD"}, key=list(VARIANTS).index)
     flops = [] if args.no_flops else flop_rows(variants, parse_int_list(args.keypoints))

@@ -21,8 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from ..report import command_line, machine_lines, markdown_table
 from ..tools.fixtures import MONO_TOPIC
-from .measure import command_line, load_average, machine_lines, markdown_table
+from .measure import load_average
 
 DEFAULT_OUT = Path("docs/bench")
 BAR = 1.6  # issue 17: 2 workers >= 1.6x one local process in frames/s

@@ -34,8 +34,9 @@ import numpy as np
 import torch
 
 from ..matching import METHODS, match
+from ..report import command_line, machine_lines, markdown_table, write_csv
 from ..timing import percentile, time_in_turn
-from .measure import bullets, command_line, machine_lines, markdown_table, write_csv
+from .measure import bullets
 
 DEFAULT_OUT = Path("bench_output/match")
 DEFAULT_BAG = Path(__file__).resolve().parents[2] / "bags" / "textured_room"

@@ -5,24 +5,22 @@ GPU, the wall clock on the CPU) and :func:`peak_bytes` (the high-water mark of t
 torch allocates during one call); the deadline-bounded loops of :mod:`clidd_ros.timing` for
 the rows that must fit a time budget. Parsing: comma-separated lists of integers, variants,
 baselines and camera sizes (W x H), with one-line errors naming the bad item. Reporting: the
-machine and command lines every report starts with, markdown tables, CSV files and plots.
+run header (command and machine, from :mod:`clidd_ros.report`, which also has the markdown
+tables and CSV files), report files and plots.
 
 Imports only the standard library at import time (``gpu_check`` runs where torch and triton
 are all there is); torch, OpenCV and matplotlib are imported by the functions that use them.
 """
 from __future__ import annotations
 
-import csv
 import os
-import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-SHARED_VAL_IMAGES = SHARED / "data/images/val"
+from ..report import command_line, machine_lines
+
 RUNTIME_SIZE = (480, 640)  # (H, W): the paper's runtime protocol
 ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n32")
 OPENCV_BASELINES = ("ORB", "SIFT")
@@ -137,41 +135,8 @@ def parse_sizes(spec: str) -> list[tuple[int, int]]:
 
 # ------------------------------------------------------------------------------ reporting
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine_lines() -> list[str]:
-    """What the figures were measured on, including the load at the time."""
-    import cv2
-    import torch
-
-    from ..runtime import allocator_setting, gil_setting, openmp_setting
-
-    lines = [f"CPU: {cpu_model()}, {os.cpu_count()} logical cores, torch threads "
-             f"{torch.get_num_threads()}"]
-    if hasattr(os, "getloadavg"):
-        lines.append(f"load average (1/5/15 min) at start: {load_average()}")
-    if torch.cuda.is_available():
-        lines.append(f"GPU: {torch.cuda.get_device_name(0)}")
-    lines.append(f"Python {platform.python_version()}, torch {torch.__version__}, "
-                 f"OpenCV {cv2.__version__}, {platform.system()} {platform.release()}")
-    lines.append(f"allocator: {allocator_setting()}; {openmp_setting()}; {gil_setting()}")
-    return lines
-
-
 def load_average() -> str:
     return ", ".join(f"{x:.2f}" for x in os.getloadavg())
-
-
-def command_line() -> str:
-    return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
 
 
 def run_header() -> list[str]:
@@ -194,37 +159,13 @@ def start_run(args, default_out: Path) -> tuple[Path, list[str]]:
     return out, run_header()
 
 
+def row_printer(line: str) -> Callable[[dict], None]:
+    """A progress callback printing each row as it is measured: ``line.format(**row)``."""
+    return lambda row: print(line.format(**row), flush=True)
+
+
 def bullets(lines: Sequence[str]) -> list[str]:
     return [f"- {line}" for line in lines]
-
-
-def fmt(value, spec: str = "") -> str:
-    """A table cell: blank for None / NaN, else ``format(value, spec)``."""
-    if value is None or value == "" or (isinstance(value, float) and value != value):
-        return ""
-    return format(value, spec) if spec else str(value)
-
-
-def markdown_table(rows: Sequence[dict], columns: Sequence[tuple[str, str, str]]) -> str:
-    """``columns``: (header, row key, format spec); numeric columns (spec given) align right."""
-    head = "| " + " | ".join(h for h, _, _ in columns) + " |"
-    rule = "|" + "|".join("---:" if spec else "---" for _, _, spec in columns) + "|"
-    body = ["| " + " | ".join(fmt(row.get(key), spec) for _, key, spec in columns) + " |"
-            for row in rows]
-    return "\n".join([head, rule, *body])
-
-
-def write_csv(path: Path, rows: Sequence[dict], fields: Sequence[str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w", newline="") as stream:
-        writer = csv.DictWriter(stream, list(fields), extrasaction="ignore")
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def read_csv(path: Path) -> list[dict]:
-    with open(path, newline="") as stream:
-        return list(csv.DictReader(stream))
 
 
 def write_report(path: Path, title: str, header: Sequence[str], body: Sequence[str]) -> None:

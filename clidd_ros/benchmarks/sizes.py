@@ -20,18 +20,18 @@ import argparse
 from pathlib import Path
 
 from ..extractor import network_size
+from ..report import markdown_table, write_csv
 from .extract import benchmark_images, clidd_subject, measure_row, opencv_subject, parse_targets
 from .measure import (
     OPENCV_BASELINES,
     bullets,
     line_plot,
-    markdown_table,
     names,
     parse_int_list,
     parse_sizes,
+    row_printer,
     start_run,
     variant_list,
-    write_csv,
     write_report,
 )
 
@@ -144,15 +144,13 @@ def plot_fps_vs_size(rows: list[dict], path: Path) -> None:
               "for OpenCV)", ylabel="FPS (full extraction)", title="Speed against image size")
 
 
+PROGRESS = ("{camera:>9} {method:<10} {backend:<11} cap {cap_label!s:>5} net {network:>9} "
+            "found {keypoints_mean:6.0f} {fps:8.1f} FPS")
+
+
 def execute(args: argparse.Namespace) -> dict:
     out, header = start_run(args, DEFAULT_OUT)
-
-    def progress(row):
-        print(f"{row['camera']:>9} {row['method']:<10} {row['backend']:<11} cap "
-              f"{row['cap_label']!s:>5} net {row['network']:>9} found "
-              f"{row['keypoints_mean']:6.0f} {row['fps']:8.1f} FPS", flush=True)
-
-    rows, notes = collect_rows(args, progress)
+    rows, notes = collect_rows(args, row_printer(PROGRESS))
     write_csv(out / "sizes.csv", rows, FIELDS)
     plot_fps_vs_size(rows, out / "fps_vs_size.png")
     caps = orb_like_caps(rows)

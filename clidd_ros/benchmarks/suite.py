@@ -16,8 +16,9 @@ import os
 import time
 from pathlib import Path
 
+from ..report import SHARED_VAL_IMAGES, command_line, machine_lines
 from . import accuracy, extract, match
-from .measure import SHARED_VAL_IMAGES, bullets, command_line, machine_lines
+from .measure import bullets
 
 DEFAULT_OUT = Path("docs/bench")
 

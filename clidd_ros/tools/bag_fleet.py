@@ -60,7 +60,6 @@ from tqdm import tqdm
 from .. import __version__
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagio.messages import TYPES
-from ..benchmarks.measure import markdown_table
 from ..model.weights import load_manifest, sha256_of
 from ..pipeline import (
     AUTO_VARIANT,
@@ -72,6 +71,7 @@ from ..pipeline import (
     MatchSettings,
     decode_features,
 )
+from ..report import markdown_table
 from ..runtime import SPIN_COUNT, tune_allocator
 from ..vo import VOSettings
 from .bag_process import (
