@@ -18,6 +18,7 @@ never imports rclpy:
 """
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -43,6 +44,7 @@ from .engines.auto import BackendDecision
 from .extractor import Extractor, Features, network_size
 from .matching import METHODS, match
 from .model.config import VARIANTS
+from .model.weights import load_manifest
 from .rig import BatchInput, batch_input, extract_batch
 from .variant_select import PAPER_ORDER, Decision, select_variant, timing_image
 
@@ -375,16 +377,28 @@ class SetResult:
     total_ms: float  # the whole set's extraction time (0 when no image was good)
 
 
+AUTO_METHOD = "auto"
+
+
 @dataclass(frozen=True)
 class MatchSettings:
-    method: str = "dual_softmax"
+    """How two frames' features are matched (:func:`clidd_ros.matching.match`).
+
+    ``method: auto`` (the default) takes, per variant, the settings measured for its shipped
+    weights on real pairs: the manifest's ``matcher`` entry (``clidd-train record --matchers``,
+    chosen by :func:`clidd_ros.evaluation.matchers.choose_settings`); the temperature,
+    threshold and ratio given here then serve only a variant without that entry, which is
+    matched by dual-softmax with them. Any other method uses exactly the values given."""
+
+    method: str = AUTO_METHOD
     temperature: float = 20.0
     threshold: float = 0.01
     ratio: float = 0.0  # Lowe ratio for mnn; 0 disables
 
-    def problem(self) -> str | None:
-        if self.method not in METHODS:
-            return f"method {self.method!r} is not one of {', '.join(METHODS)}"
+    def problem(self, allow_auto: bool = True) -> str | None:
+        methods = (*METHODS, AUTO_METHOD) if allow_auto else METHODS
+        if self.method not in methods:
+            return f"method {self.method!r} is not one of {', '.join(methods)}"
         if not self.temperature > 0:
             return f"temperature must be > 0, got {self.temperature}"
         if not 0.0 <= self.ratio <= 1.0:
@@ -394,6 +408,40 @@ class MatchSettings:
     def updated(self, values: dict[str, Any]) -> MatchSettings:
         names = self.__dataclass_fields__
         return replace(self, **{key: value for key, value in values.items() if key in names})
+
+    def resolved(self, variant: str) -> MatchSettings:
+        """The settings that match ``variant``'s features (``auto`` looked up, see above)."""
+        if self.method != AUTO_METHOD:
+            return self
+        measured = _measured_matchers().get(variant)
+        return measured if measured is not None else replace(self, method="dual_softmax")
+
+    def describe(self) -> str:
+        if self.method == "mnn":
+            words = [f"threshold {self.threshold:g}" if self.threshold > 0 else "",
+                     f"ratio {self.ratio:g}" if self.ratio else ""]
+        else:
+            words = [f"temperature {self.temperature:g}", f"threshold {self.threshold:g}"]
+        return " ".join([self.method, *filter(None, words)])
+
+    def match(self, descriptors0, descriptors1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(idx0, idx1, confidence) of two descriptor sets; ``auto`` must be resolved first."""
+        if self.method == AUTO_METHOD:
+            raise ValueError("method auto is resolved per variant first (MatchSettings.resolved)")
+        return match(descriptors0, descriptors1, method=self.method,
+                     temperature=self.temperature, threshold=self.threshold,
+                     ratio=self.ratio or None)
+
+
+@functools.lru_cache(maxsize=1)
+def _measured_matchers() -> dict[str, MatchSettings]:
+    """{variant: measured MatchSettings} from the shipped manifest, read once per process."""
+    measured = {}
+    for variant, entry in load_manifest().get("variants", {}).items():
+        settings = entry.get("matcher", {}).get("settings")
+        if settings:
+            measured[variant] = MatchSettings(**settings)
+    return measured
 
 
 def decode_features(msg) -> FeaturesMessage:
@@ -433,6 +481,7 @@ class FrameMatcher:
         self.settings = settings
         self._matches_cls = matches_cls
         self._last_refusal: str | None = None
+        self.last_used: str | None = None  # the settings that matched the last pair, in words
 
     def match(self, frame0: FeaturesMessage, frame1: FeaturesMessage) -> MatchResult | Incompatible:
         reason = _incompatibility(frame0, frame1)
@@ -441,12 +490,10 @@ class FrameMatcher:
             self._last_refusal = reason
             return Incompatible(reason, warn)
         self._last_refusal = None
-        settings = self.settings
+        settings = self.settings.resolved(frame0.variant)
+        self.last_used = settings.describe()
         start = time.perf_counter()
-        idx0, idx1, confidence = match(
-            frame0.descriptors, frame1.descriptors, method=settings.method,
-            temperature=settings.temperature, threshold=settings.threshold,
-            ratio=settings.ratio or None)
+        idx0, idx1, confidence = settings.match(frame0.descriptors, frame1.descriptors)
         match_ms = (time.perf_counter() - start) * 1e3
         message = matches_to_pointcloud2(
             frame0.keypoints[idx0], frame1.keypoints[idx1], confidence, idx0, idx1,
@@ -550,21 +597,58 @@ def draw_keypoints(image: np.ndarray, keypoints: np.ndarray) -> np.ndarray:
     return canvas
 
 
+INLIER_BGR = (0, 200, 0)
+OUTLIER_BGR = (0, 0, 230)
+UNCHECKED_BGR = (0, 215, 255)  # too few matches to fit a fundamental matrix
+
+
+def match_inliers(points0: np.ndarray, points1: np.ndarray) -> np.ndarray | None:
+    """Inlier mask of a fundamental matrix fitted by USAC_MAGSAC at 1 px (epipolar
+    consistency: right for any rigid scene); None with fewer than 8 matches or no fit."""
+    if len(points0) < 8:
+        return None
+    _, mask = cv2.findFundamentalMat(np.float32(points0), np.float32(points1), cv2.USAC_MAGSAC,
+                                     1.0, 0.999, 1000)
+    return None if mask is None else mask.ravel().astype(bool)
+
+
 def draw_matches(image0: np.ndarray, image1: np.ndarray, points0: np.ndarray,
-                 points1: np.ndarray, max_lines: int = 300) -> np.ndarray:
-    """Side-by-side images with a line per match (an evenly spaced subset past max_lines)."""
+                 points1: np.ndarray, max_lines: int = 150, *,
+                 inliers: np.ndarray | None = None) -> np.ndarray:
+    """The two images side by side (image0 left) with a line per match: inliers green,
+    outliers red, yellow when fewer than 8 matches leave nothing to check against.
+
+    ``inliers``: a boolean mask per match; None fits a fundamental matrix
+    (:func:`match_inliers`). Past ``max_lines`` matches an evenly spaced subset is drawn; a
+    caption on the top left gives the counts of all matches. Returns BGR uint8 of
+    height max(h0, h1) and width w0 + w1.
+    """
+    points0, points1 = np.asarray(points0, np.float32), np.asarray(points1, np.float32)
+    if inliers is None:
+        inliers = match_inliers(points0, points1)
     left, right = to_bgr8(image0), to_bgr8(image1)
     height = max(left.shape[0], right.shape[0])
     canvas = np.zeros((height, left.shape[1] + right.shape[1], 3), np.uint8)
     canvas[:left.shape[0], :left.shape[1]] = left
     canvas[:right.shape[0], left.shape[1]:] = right
-    step = max(1, len(points0) // max_lines)
+    shown = np.linspace(0, len(points0) - 1, min(len(points0), max_lines)).round().astype(int)
     offset = np.array([left.shape[1], 0], np.float32)
-    for index, (p0, p1) in enumerate(zip(points0[::step], points1[::step] + offset, strict=True)):
-        colour = tuple(int(c) for c in cv2.applyColorMap(
-            np.uint8([[index * 37 % 256]]), cv2.COLORMAP_HSV)[0, 0])
-        a, b = tuple(int(v) for v in np.round(p0)), tuple(int(v) for v in np.round(p1))
+    for index in shown:
+        colour = (UNCHECKED_BGR if inliers is None else
+                  INLIER_BGR if inliers[index] else OUTLIER_BGR)
+        a = tuple(int(v) for v in np.round(points0[index]))
+        b = tuple(int(v) for v in np.round(points1[index] + offset))
         cv2.line(canvas, a, b, colour, 1, cv2.LINE_AA)
-        cv2.circle(canvas, a, 2, colour, 1, cv2.LINE_AA)
-        cv2.circle(canvas, b, 2, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, a, 3, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, b, 3, colour, 1, cv2.LINE_AA)
+    caption = f"{len(points0)} matches"
+    if inliers is not None:
+        caption += f", {int(inliers.sum())} inliers (green), {int((~inliers).sum())} outliers (red)"
+    if len(shown) < len(points0):
+        caption += f"; {len(shown)} drawn"
+    scale = max(0.4, height / 800)
+    (width, text_height), _ = cv2.getTextSize(caption, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+    cv2.rectangle(canvas, (0, 0), (width + 8, text_height + 10), (0, 0, 0), cv2.FILLED)
+    cv2.putText(canvas, caption, (4, text_height + 4), cv2.FONT_HERSHEY_SIMPLEX, scale,
+                (255, 255, 255), 1, cv2.LINE_AA)
     return canvas
