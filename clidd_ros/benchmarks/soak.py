@@ -32,12 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..report import command_line, machine_lines
-from .bench_node import (
+from ..timing import wait_until
+from .measure import bullets, run_header, write_report
+from .node import (
     _image,
     _Probe,
     _spin,
-    _wait,
     _weights,
     add_pipeline_arguments,
     extractor_command,
@@ -101,7 +101,7 @@ class _SoakProbe(_Probe):
 
     def report_after(self, task: str, moment: float, timeout: float = 10.0) -> dict[str, str]:
         """The first /diagnostics values of ``task`` published after ``moment``."""
-        if not _wait(lambda: self.reports[task] and self.reports[task][-1][0] > moment,
+        if not wait_until(lambda: self.reports[task] and self.reports[task][-1][0] > moment,
                      timeout):
             raise RuntimeError(f"no /diagnostics from the {task} for {timeout:.0f} s")
         return next(values for t, values in self.reports[task] if t > moment)
@@ -230,7 +230,7 @@ class _Bench:
 
     def warm_up(self) -> dict[str, int]:
         """First frame through (model loaded, DDS matched), then --warmup s at the rate."""
-        if not _wait(lambda: self.probe.publisher.get_subscription_count() > 0, 120):
+        if not wait_until(lambda: self.probe.publisher.get_subscription_count() > 0, 120):
             raise RuntimeError("the extractor process never subscribed")
         started = time.perf_counter()
         while not self.probe.arrivals:
@@ -339,7 +339,7 @@ class _Bench:
                               args=(args.subscribers, args.slow_delay, stop))
         child.start()
         try:
-            if not _wait(lambda: probe.node.count_subscribers("/features")
+            if not wait_until(lambda: probe.node.count_subscribers("/features")
                          >= present + args.subscribers + 1, 60):
                 raise RuntimeError("the extra subscribers never appeared")
             self.send(args.rate, 2.0)  # matched and flowing
@@ -361,7 +361,7 @@ class _Bench:
 def run(args) -> int:
     import rclpy
 
-    machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
+    header = run_header()  # the load before we add any
     weights = _weights(args)
     source = "random weights" if weights == "random" else f"weights {weights or 'shipped'}"
     title = (f"soak: {args.width}x{args.height} at {args.rate:g} Hz, {args.variant} ({source}), "
@@ -388,9 +388,7 @@ def run(args) -> int:
         bench.say(f"  [{'held' if held else 'FAILED'}] {name}")
     if args.out:
         folder = Path(args.out)
-        folder.mkdir(parents=True, exist_ok=True)
-        (folder / "soak.md").write_text("\n".join([
-            "# clidd-bench soak", "", *[f"- {line}" for line in machine], "", f"- {title}",
-            *[f"- {line}" for line in bench.lines]]) + "\n")
+        write_report(folder / "soak.md", "clidd-bench soak", header,
+                     bullets([title, *bench.lines]))
         (folder / "soak_latency.csv").write_text("\n".join(bench.csv) + "\n")
     return 0 if all(bench.bars.values()) else 1

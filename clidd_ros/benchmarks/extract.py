@@ -20,7 +20,7 @@ ALIKED-T16/N16/N32 (kornia with the teacher weights in ../shared/weights/teacher
 when absent).
 
 Peak memory: bytes torch allocates during one call above what was allocated before it
-(``bench_kernel.peak_bytes``: CUDA allocator statistics, or the CPU profiler's allocation
+(:func:`.measure.peak_bytes`: CUDA allocator statistics, or the CPU profiler's allocation
 events), so blank for OpenCV. Parameters: deployment form (BatchNorm folded).
 
 Counted operations (``count_ops``): ``torch.utils.flop_counter.FlopCounterMode`` counts
@@ -41,7 +41,6 @@ import argparse
 import copy
 import itertools
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -51,15 +50,30 @@ import numpy as np
 import torch
 
 from ..model.config import PAPER_GFLOPS, PAPER_PARAMS_M, VARIANTS
-from ..report import command_line, machine_lines, markdown_table, read_csv, write_csv
+from ..report import SHARED_VAL_IMAGES, markdown_table, read_csv, write_csv
 from ..timing import percentile, time_calls
+from .measure import (
+    ALIKED_MODELS,
+    OPENCV_BASELINES,
+    RUNTIME_SIZE,
+    add_baselines_argument,
+    line_plot,
+    names,
+    parse_int_list,
+    peak_bytes,
+    pyplot,
+    row_printer,
+    save_figure,
+    start_run,
+    unknown_baseline,
+    variant_list,
+    write_report,
+)
 
 DEFAULT_OUT = Path("bench_output/extract")
-SIZE = (480, 640)  # (H, W), the paper's runtime protocol
 FAIR_IMAGES = 8
 FAIR_SHARE = 0.95
 STAGES = ("preprocess", "backbone", "detect", "postprocess", "describe")
-ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n32")
 PAPER_FPS = {"A48": 881.1, "N64": 842.7, "T64": 803.5, "S64": 746.4, "M64": 625.1,
              "L64": 591.4, "G128": 475.4, "E128": 431.3, "U128": 281.4,
              "ALIKED-T16": 52.5, "ALIKED-N16": 31.4, "ALIKED-N32": 29.7}
@@ -102,9 +116,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeat", type=int, default=20, help="most timed calls per row")
     parser.add_argument("--row-seconds", type=float, default=6.0,
                         help="stop timing a row after this long (at least 3 calls)")
-    parser.add_argument("--baselines", default="ORB,SIFT," + ",".join(ALIKED_MODELS),
-                        help="comma-separated baselines among ORB, SIFT, aliked-t16, "
-                             "aliked-n16, aliked-n32 ('' for none)")
+    add_baselines_argument(parser)
     parser.add_argument("--random-weights", action="store_true",
                         help="time random CLIDD weights even where shipped ones exist "
                              "(speed does not depend on the values)")
@@ -141,7 +153,8 @@ def count_ops(fn: Callable[[], object]) -> dict[str, float]:
 
 
 @torch.no_grad()  # not inference_mode: under it upsampling bypasses the counter
-def count_clidd_ops(model, n_keypoints: int, size: tuple[int, int] = SIZE) -> dict[str, float]:
+def count_clidd_ops(model, n_keypoints: int,
+                    size: tuple[int, int] = RUNTIME_SIZE) -> dict[str, float]:
     """Per-part multiply-accumulates of a CLIDD network at ``size`` with ``n_keypoints``.
 
     Runs on the meta device (shapes only, no arithmetic); the count does not depend on
@@ -195,14 +208,13 @@ class BenchImages:
 
 
 def benchmark_images(path: Path | None, keypoints: int,
-                     size: tuple[int, int] = SIZE) -> BenchImages:
+                     size: tuple[int, int] = RUNTIME_SIZE) -> BenchImages:
     """``path`` resized to ``size`` (H, W); else the validation photos, resized, on which ORB
     finds >= FAIR_SHARE of ``keypoints`` (at most FAIR_IMAGES, in name order; the photos
     closest to it when none does); else, without ../shared, a synthetic texture."""
     import cv2
 
     from ..evaluation.methods import opencv_method
-    from ..report import SHARED_VAL_IMAGES
     from ..training.data import list_images, load_rgb
     from ..variant_select import timing_image
 
@@ -240,8 +252,7 @@ def cycling(images: list[np.ndarray]) -> Callable[[], np.ndarray]:
 
 
 def available_targets() -> list[tuple[str, str]]:
-    from ..engines import installed_engines
-    from ..kernels import triton_available
+    from ..backends import installed_engines, triton_available
 
     targets = [("cpu", "torch"), *(("cpu", engine) for engine in installed_engines())]
     if torch.cuda.is_available():
@@ -255,7 +266,7 @@ def parse_targets(spec: str) -> list[tuple[str, str]]:
     if spec == "auto":
         return available_targets()
     targets = []
-    for item in filter(None, (s.strip() for s in spec.split(","))):
+    for item in names(spec):
         device, _, backend = item.partition("/")
         targets.append((device, backend or "auto"))
     return targets
@@ -309,13 +320,13 @@ def aliked_subject(name: str, keypoints: int, images: list[np.ndarray], weights_
                    sum(p.numel() for p in model.parameters()), torch.device("cpu"))
 
 
-def baseline_subjects(names: list[str], keypoints: int, images: list[np.ndarray],
+def baseline_subjects(baselines: list[str], keypoints: int, images: list[np.ndarray],
                       notes: list[str]) -> list[Subject]:
     from ..evaluation.methods import SHARED_TEACHERS
 
     subjects = []
-    for name in names:
-        if name.upper() in ("ORB", "SIFT"):
+    for name in baselines:
+        if name.upper() in OPENCV_BASELINES:
             subjects.append(opencv_subject(name.upper(), keypoints, images))
         elif name.lower() in ALIKED_MODELS:
             subject = aliked_subject(name.lower(), keypoints, images, SHARED_TEACHERS)
@@ -326,14 +337,14 @@ def baseline_subjects(names: list[str], keypoints: int, images: list[np.ndarray]
             else:
                 subjects.append(subject)
         else:
-            raise ValueError(f"unknown baseline {name!r}; choose among ORB, SIFT, "
-                             f"{', '.join(ALIKED_MODELS)}")
+            raise unknown_baseline(name)
     return subjects
 
 
 # ------------------------------------------------------------------------------ measuring
 
-def measure(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -> dict:
+def measure_row(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -> dict:
+    """One table row: the subject timed (see the module docstring), with what it found."""
     counts, stages = [], []
 
     def collect(result):
@@ -354,17 +365,14 @@ def measure(subject: Subject, keypoints: int, repeat: int, row_seconds: float) -
         values = [t[stage] for t in stages if stage in t]
         row[f"{stage}_ms"] = statistics.median(values) if values else None
     if subject.memory_device is not None:
-        from .bench_kernel import peak_bytes
-
         row["peak_mib"] = peak_bytes(subject.call, subject.memory_device) / 2**20
     return row
 
 
 def collect_rows(args, notes: list[str], progress: Callable[[dict], None]) -> list[dict]:
-    variants = list(VARIANTS) if args.variants == "all" else \
-        [v.strip().upper() for v in args.variants.split(",") if v.strip()]
+    variants = variant_list(args.variants)
     budgets = parse_int_list(args.keypoints)
-    baselines = [b.strip() for b in args.baselines.split(",") if b.strip()]
+    baselines = names(args.baselines)
     rows = []
     for keypoints in budgets:
         chosen = benchmark_images(args.image, keypoints)
@@ -373,22 +381,12 @@ def collect_rows(args, notes: list[str], progress: Callable[[dict], None]) -> li
             for variant in variants:
                 subject = clidd_subject(variant, device, backend, keypoints, chosen.images,
                                         args.random_weights)
-                rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
+                rows.append(measure_row(subject, keypoints, args.repeat, args.row_seconds))
                 progress(rows[-1])
         for subject in baseline_subjects(baselines, keypoints, chosen.images, notes):
-            rows.append(measure(subject, keypoints, args.repeat, args.row_seconds))
+            rows.append(measure_row(subject, keypoints, args.repeat, args.row_seconds))
             progress(rows[-1])
     return rows
-
-
-def parse_int_list(spec: str) -> list[int]:
-    try:
-        values = [int(s) for s in spec.split(",") if s.strip()]
-    except ValueError as exc:
-        raise ValueError(f"expected comma-separated integers, got {spec!r}") from exc
-    if not values or min(values) < 1:
-        raise ValueError(f"expected positive integers, got {spec!r}")
-    return values
 
 
 # ------------------------------------------------------------------------------ reporting
@@ -437,17 +435,23 @@ def accuracy_by_method(accuracy: list[dict]) -> dict[str, dict]:
             if r.get("dataset") == "synthetic" and r.get("setting") == "default"}
 
 
+def _speedup_bar(claim: str, fast: dict, slow: dict, slow_label: str, bar: float,
+                 ratio_format: str) -> str:
+    """'claim: met (F[ on backend] vs S label = Rx)', NOT met below ``bar``."""
+    ratio = float(fast["fps"]) / float(slow["fps"])
+    return (f"{claim}: {'met' if ratio >= bar else 'NOT met'} ({float(fast['fps']):.1f}"
+            f"{_target(fast)} vs {float(slow['fps']):.1f}{slow_label} = "
+            f"{format(ratio, ratio_format)}x)")
+
+
 def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
     """The issue's bars at 1024 keypoints on the CPU, as 'met' / 'NOT met' lines with figures;
     each CLIDD variant at its fastest backend."""
     lines = []
     a48, n32, orb = (_fastest(rows, m, 1024) for m in ("CLIDD-A48", "ALIKED-N32", "ORB"))
     if a48 and n32:
-        ratio = float(a48["fps"]) / float(n32["fps"])
-        lines.append(f"A48 >= {BAR_ALIKED_RATIO:g}x the FPS of ALIKED-N32: "
-                     f"{'met' if ratio >= BAR_ALIKED_RATIO else 'NOT met'} "
-                     f"({float(a48['fps']):.1f}{_target(a48)} vs {float(n32['fps']):.1f} FPS "
-                     f"= {ratio:.1f}x)")
+        lines.append(_speedup_bar(f"A48 >= {BAR_ALIKED_RATIO:g}x the FPS of ALIKED-N32", a48,
+                                  n32, " FPS", BAR_ALIKED_RATIO, ".1f"))
     else:
         lines.append("A48 vs ALIKED-N32: not measured (row missing)")
     if a48 and orb:
@@ -469,41 +473,20 @@ def check_bars(rows: list[dict], accuracy: list[dict]) -> list[str]:
     m64, m64_torch = _fastest(rows, "CLIDD-M64", 1024), _fastest(rows, "CLIDD-M64", 1024,
                                                                  backend="torch")
     if m64 and m64_torch and m64 is not m64_torch:
-        ratio = float(m64["fps"]) / float(m64_torch["fps"])
-        lines.append(f"M64 >= {BAR_ENGINE_SPEEDUP:g}x its torch FPS: "
-                     f"{'met' if ratio >= BAR_ENGINE_SPEEDUP else 'NOT met'} "
-                     f"({float(m64['fps']):.1f}{_target(m64)} vs {float(m64_torch['fps']):.1f} "
-                     f"on torch = {ratio:.2f}x)")
+        lines.append(_speedup_bar(f"M64 >= {BAR_ENGINE_SPEEDUP:g}x its torch FPS", m64,
+                                  m64_torch, " on torch", BAR_ENGINE_SPEEDUP, ".2f"))
     else:
         lines.append("M64 engine vs torch: not measured (no faster backend row, or rows missing)")
     return lines
 
 
 def plot_throughput(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 5.5))
-    lines = {}
+    lines: dict[str, list[tuple[float, float]]] = {}
     for row in rows:
-        key = (row["method"], f"{row['device']}/{row['backend']}")
-        lines.setdefault(key, []).append((int(row["keypoints"]), float(row["fps"])))
-    for (method, target), points in lines.items():
-        points.sort()
-        style = "-o" if method.startswith("CLIDD") else "--s"
-        ax.plot(*zip(*points), style, label=f"{method} ({target})", markersize=4)
-    ax.set_xscale("log", base=2)
-    ax.set_yscale("log", base=2)
-    ax.set_xlabel("keypoints (budget)")
-    ax.set_ylabel("FPS (480x640, full extraction)")
-    ax.set_title("Throughput vs keypoints")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+        label = f"{row['method']} ({row['device']}/{row['backend']})"
+        lines.setdefault(label, []).append((int(row["keypoints"]), float(row["fps"])))
+    line_plot(lines, path, xlabel="keypoints (budget)",
+              ylabel="FPS (480x640, full extraction)", title="Throughput vs keypoints", base=2)
 
 
 def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> bool:
@@ -515,12 +498,7 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
               and r["method"] in scores]
     if not points:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 5))
+    fig, ax = pyplot().subplots(figsize=(7, 5))
     for fps, mha, method, weights in points:
         colour = "tab:red" if method.startswith("CLIDD") else "tab:blue"
         ax.scatter(fps, mha, color=colour)
@@ -532,29 +510,19 @@ def plot_accuracy_vs_fps(rows: list[dict], accuracy: list[dict], path: Path) -> 
     ax.set_ylabel("MHA@3 (%), synthetic homographies")
     ax.set_title("Accuracy vs speed")
     ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
     return True
+
+
+PROGRESS = ("{method:<12} {device}/{backend:<11} kp {keypoints:>5} found {keypoints_mean:6.0f}"
+            "  {fps:8.1f} FPS  p50 {p50_ms:8.1f} ms  n {runs}")
 
 
 def execute(args: argparse.Namespace) -> dict:
     """Measure, write the outputs into ``args.out`` and print; raises on bad arguments."""
-    out = Path(args.out or DEFAULT_OUT)
-    out.mkdir(parents=True, exist_ok=True)
+    out, header = start_run(args, DEFAULT_OUT)
     notes: list[str] = []
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    header = [f"`{command_line()}`", *machine_lines()]
-    print("\n".join(header), flush=True)
-
-    def progress(row):
-        print(f"{row['method']:<12} {row['device']}/{row['backend']:<11} kp {row['keypoints']:>5}"
-              f" found {row['keypoints_mean']:6.0f}  {row['fps']:8.1f} FPS  p50 "
-              f"{row['p50_ms']:8.1f} ms  n {row['runs']}",
-              flush=True)
-
-    rows = collect_rows(args, notes, progress)
+    rows = collect_rows(args, notes, row_printer(PROGRESS))
     variants = sorted({r["method"].removeprefix("CLIDD-") for r in rows
                        if r["family"] == "CLIDD"}, key=list(VARIANTS).index)
     flops = [] if args.no_flops else flop_rows(variants, parse_int_list(args.keypoints))
@@ -568,14 +536,13 @@ def execute(args: argparse.Namespace) -> dict:
     if not plotted:
         notes.append(f"accuracy_vs_fps.png not drawn: no accuracy rows in {accuracy_path}")
     bars = check_bars(rows, accuracy)
-    sections = ["# clidd-bench extract", "", *[f"- {line}" for line in header], "",
-                extract_table(rows), ""]
+    sections = [extract_table(rows), ""]
     if flops:
         sections += ["Counted multiply-accumulates (480x640, deployment form):", "",
                      flop_table(flops), ""]
     sections += ["Bars (CPU, 1024 keypoints, this run):", "", *[f"- {b}" for b in bars], ""]
     sections += [f"- {n}" for n in notes]
-    (out / "extract.md").write_text("\n".join(sections) + "\n")
+    write_report(out / "extract.md", "clidd-bench extract", header, sections)
     print("\n" + extract_table(rows))
     if flops:
         print("\n" + flop_table(flops))
@@ -587,9 +554,5 @@ def execute(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        execute(args)
-    except (ValueError, RuntimeError, FileNotFoundError) as exc:
-        print(f"clidd-bench extract: {exc}", file=sys.stderr)
-        return 2
+    execute(args)
     return 0

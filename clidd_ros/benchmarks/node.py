@@ -32,7 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from ..model.weights import WeightsError, shipped_state_dict
-from ..report import command_line, machine_lines
+from ..timing import wait_until
+from .measure import bullets, load_average, run_header, write_report
 
 STARTUP_TIMEOUT_S = 90.0
 
@@ -139,19 +140,10 @@ def _spin(context, *nodes):
     return executor
 
 
-def _wait(predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.01)
-    return True
-
-
 def _one_at_a_time(probe: _Probe, image, frames: int, warmup: int = 10) -> dict[int, float]:
     """Send ``warmup + frames`` images, each after the previous features arrived (or 2 s);
     returns the send times of the measured ones by index."""
-    if not _wait(lambda: probe.publisher.get_subscription_count() > 0, 30):
+    if not wait_until(lambda: probe.publisher.get_subscription_count() > 0, 30):
         raise RuntimeError("nothing subscribed to the probe's images")
     sent: dict[int, float] = {}
     for index in range(1, warmup + frames + 1):
@@ -221,7 +213,7 @@ def overhead(args, weights: str, warmup: int = 10) -> dict[str, float]:
         probe = _Probe(context)
         echo_probe = _Probe(context, "image_echo", "features_echo")
         executor = _spin(context, node, echo, probe.node, echo_probe.node)
-        if not _wait(lambda: probe.publisher.get_subscription_count() > 0
+        if not wait_until(lambda: probe.publisher.get_subscription_count() > 0
                      and echo_probe.publisher.get_subscription_count() > 0, 30):
             raise RuntimeError("nothing subscribed to the probe's images")
         image = _image(args)
@@ -384,11 +376,11 @@ def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
                                    + logs[0].read().decode(errors="replace")[-2000:])
             index += 1
             probe.publish_set(image, index)
-            _wait(lambda i=index: probe.answered(i), 1.0)
+            wait_until(lambda i=index: probe.answered(i), 1.0)
         warm_up = range(index + 1, index + 11)  # sets one at a time
         for index in warm_up:
             probe.publish_set(image, index)
-            _wait(lambda i=index: probe.answered(i), 2.0)
+            wait_until(lambda i=index: probe.answered(i), 2.0)
         first = warm_up[-1] + 1
         frames = int(args.seconds * args.camera_rate)
         sent = {}
@@ -418,7 +410,7 @@ def rig_rate_run(args, weights: str, rig: bool) -> dict[str, float]:
             log.close()
 
 
-def run_rig(args, machine: list[str], weights: str) -> int:
+def run_rig(args, header: list[str], weights: str) -> int:
     size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
             f"{args.device}/{args.backend}, {args.cameras} cameras at {args.camera_rate:g} Hz each")
     lines = []
@@ -432,21 +424,17 @@ def run_rig(args, machine: list[str], weights: str) -> int:
                      f"{r['latency_p99']:.1f} ms")
         print(lines[-1], flush=True)
     if hasattr(os, "getloadavg"):
-        lines.append("load average (1/5/15 min) at the end: "
-                     + ", ".join(f"{x:.2f}" for x in os.getloadavg()))
+        lines.append(f"load average (1/5/15 min) at the end: {load_average()}")
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / f"rig{args.cameras}.md").write_text("\n".join([
-            f"# clidd-bench node --cameras {args.cameras}", "", *[f"- {line}" for line in machine],
-            "", *[f"- {line}" for line in lines]]) + "\n")
+        write_report(Path(args.out) / f"rig{args.cameras}.md",
+                     f"clidd-bench node --cameras {args.cameras}", header, bullets(lines))
     return 0
 
 
 def run(args) -> int:
-    machine = [f"command: `{command_line()}`", *machine_lines()]  # load before we add any
+    header = run_header()  # the load before we add any
     if args.cameras:
-        return run_rig(args, machine, _weights(args))
+        return run_rig(args, header, _weights(args))
     weights = _weights(args)
     size = (f"{args.width}x{args.height}, {args.keypoints} keypoints, {args.variant}, "
             f"{args.device}/{args.backend}")
@@ -479,8 +467,5 @@ def run(args) -> int:
                  f"{diag.get('latency_p50_ms', '?')} ms p99 {diag.get('latency_p99_ms', '?')} ms)")
     print(*lines[-2:], sep="\n", flush=True)
     if args.out:
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "node.md").write_text("\n".join(["# clidd-bench node", "", *[
-            f"- {line}" for line in machine], "", *[f"- {line}" for line in lines]]) + "\n")
+        write_report(Path(args.out) / "node.md", "clidd-bench node", header, bullets(lines))
     return 0
