@@ -6,7 +6,7 @@ forward pass back to back, but it also spins through the Python between them and
 frame, on a core that other processes of a small CPU need. Measured on the 2-core VM with
 `clidd-bench soak` (extractor + matcher processes, 30 Hz): 300,000 gave 17-19 Hz out,
 20,000 22 Hz, 10,000 26.5 Hz, 3,000 28.4 Hz, 100 29 Hz; A48 alone ran as fast at 10,000-20,000
-as at 300,000, ~1.8x slower at 100, in between at 3,000 (README, Benchmarks). 10,000 is the default
+as at 300,000, ~1.8x slower at 100, in between at 3,000 (docs/benchmarks.md). 10,000 is the default
 here; set GOMP_SPINCOUNT yourself to move along that trade-off. libgomp reads it once, when
 torch loads it, so :func:`configure_openmp` must run before torch is imported.
 
@@ -15,8 +15,8 @@ up to 32 MiB) with a fresh mmap and gives it back with munmap, and it trims the 
 as soon as 128 KiB are free. A CLIDD forward allocates and frees the same few-MiB feature
 maps every frame, so by default each frame pays for new page mappings and their page
 faults again. With the settings below the maps are reused from the heap: on the 2-core
-development VM the extractor node's A48 time at 640x480 fell by about a fifth (README,
-Benchmarks). Memory then stays mapped at the peak working set of one frame instead of
+development VM the extractor node's A48 time at 640x480 fell by about a fifth
+(docs/benchmarks.md). Memory then stays mapped at the peak working set of one frame instead of
 being returned between frames.
 
 The GIL: a node's executor thread takes images while its worker thread runs the network,

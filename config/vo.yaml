@@ -62,6 +62,6 @@
     # --params-file).
     diagnostics_period: 1.0
     # Run as a lifecycle (managed) node: start unconfigured and wait for configure / activate on
-    # ~/change_state (README, Managed nodes); false = configure and activate at start-up.
+    # ~/change_state (docs/lifecycle.md); false = configure and activate at start-up.
     # Read-only: set it at start-up (--ros-args -p / --params-file).
     managed: false

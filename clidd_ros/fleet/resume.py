@@ -47,11 +47,13 @@ class FleetSettings:
         return entry["sha256"] if entry else None
 
     def digest(self) -> str:
-        """sha256 of what decides an output's content: the settings, the weights' sha256 and
+        """sha256 of what decides an output's content: the settings (the matcher's as it
+        matches this variant: ``method: auto`` follows the manifest), the weights' sha256 and
         the package version (the shipped weights and the code change between versions).
         Leaves out the engine, workers, chunking and threads (see :mod:`clidd_ros.fleet`)."""
+        matching = self.matching.resolved(self.extractor.variant)
         described = {"extractor": dataclasses.asdict(self.extractor),
-                     "matching": dataclasses.asdict(self.matching),
+                     "matching": dataclasses.asdict(matching),
                      "descriptor_encoding": self.descriptor_encoding,
                      "topics": self.topics,
                      "vo": None if self.vo is None else dataclasses.asdict(self.vo),

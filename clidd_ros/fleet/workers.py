@@ -18,7 +18,7 @@ from .tasks import PROGRESS_PERIOD_S, ProgressBoard, Task, TaskResult
 class FleetWorker:
     """One process's worker: loads the Extractor once (:meth:`load`, or the first task) and
     runs tasks. As a Ray actor every call runs on the actor's main thread, the model's load
-    included (README, "One thread for torch")."""
+    included (docs/nodes.md, "One thread for torch")."""
 
     def __init__(self, settings: FleetSettings, name: str,
                  stop: Callable[[], bool] = lambda: False):

@@ -131,7 +131,7 @@ DIAGNOSTICS_PARAMS = (
 
 MANAGED_PARAMS = (
     Param("managed", False, "Run as a lifecycle (managed) node: start unconfigured and wait "
-          "for configure / activate on ~/change_state (README, Managed nodes); false = "
+          "for configure / activate on ~/change_state (docs/lifecycle.md); false = "
           "configure and activate at start-up.", read_only=True),
 )
 

@@ -58,7 +58,7 @@ class NewestWorker:
     The worker is also the one thread that runs a node's torch work (``call``): libgomp gives
     every thread that starts parallel work its own thread pool, and with a second pool (a
     model warmed up on the executor thread) on a 2-core machine it stops spinning between
-    parallel regions, which made every later extraction ~1.8x slower (README, Benchmarks).
+    parallel regions, which made every later extraction ~1.8x slower (docs/benchmarks.md).
     """
 
     def __init__(self, process: Callable[[Any, float], None], on_drop: Callable[[], None],

@@ -117,6 +117,8 @@ def main(argv: list[str] | None = None) -> int:
 
         return ship_main(argv)
     if argv and argv[0] == "pack":
+        from .pack_cli import main as pack_main
+
         return pack_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -126,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--init: no such file: {args.init}")
     try:
         from ..model.weights import WeightsError
-        from ..training.teacher import CacheMismatch, build_cache, build_parallax_cache
+        from ..training.teacher import CacheMismatch, build_missing_caches
         from ..training.trainer import TrainConfig, train
     except ImportError as exc:
         print(f"clidd-train needs the 'train' extra (kornia): {exc}", file=sys.stderr)
@@ -148,20 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     except (RuntimeError, ValueError) as exc:
         parser.error(f"--device: {exc}")
     cache = args.cache or str(args.out.parent / f"teacher_cache_{args.crop_size}.npz")
-    missing = [(name, build) for name, build in (
-        (cache, lambda: build_cache(args.images, args.teacher, cache, args.crop_size,
-                                    args.crops_per_image, args.seed)),
-        (args.parallax_cache, lambda: build_parallax_cache(
-            args.images, args.teacher, args.parallax_cache, args.crop_size,
-            args.parallax_pairs, args.seed)))
-        if name and "," not in name and not Path(name).is_file()]
-    if missing and args.images is None:
-        parser.error(f"--images is needed to build {', '.join(name for name, _ in missing)}")
-    if missing and not args.teacher.is_file():
-        print(f"teacher weights not found: {args.teacher}", file=sys.stderr)
+    try:
+        build_missing_caches(args.images, args.teacher, cache, args.parallax_cache,
+                             args.crop_size, args.crops_per_image, args.parallax_pairs,
+                             args.seed)
+    except FileNotFoundError as exc:
+        print(f"clidd-train: {exc}", file=sys.stderr)
         return 2
-    for _, build in missing:
-        build()
     cfg = TrainConfig(variant=args.variant, cache=str(cache), out=str(args.out),
                       images=str(args.images) if args.images else None,
                       leg_minutes=args.leg_minutes,
@@ -182,28 +177,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"clidd-train: {exc}", file=sys.stderr)
         return 2
     print(f"weights written to {exported}")
-    return 0
-
-
-def pack_main(argv: list[str]) -> int:
-    """`clidd-train pack`: a compact copy of teacher caches for a machine that can be handed
-    only a few tens of MB (JPEG crops, float16 keypoints, descriptors only on request)."""
-    parser = argparse.ArgumentParser(prog="clidd-train pack", description=pack_main.__doc__)
-    parser.add_argument("--cache", required=True, help="teacher caches, joined with commas")
-    parser.add_argument("--out", required=True, type=Path)
-    parser.add_argument("--jpeg-quality", type=int, default=90)
-    parser.add_argument("--descriptors", action="store_true",
-                        help="keep the teacher descriptors (the OP loss needs them)")
-    args = parser.parse_args(argv)
-    missing = [f for f in args.cache.split(",") if not Path(f).is_file()]
-    if missing:
-        parser.error(f"no such cache: {', '.join(missing)}")
-    if not 1 <= args.jpeg_quality <= 100:
-        parser.error(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
-    from ..training.teacher import pack_cache
-
-    out = pack_cache(args.cache, args.out, args.jpeg_quality, args.descriptors)
-    print(f"packed {args.cache} into {out} ({out.stat().st_size / 1e6:.1f} MB)")
     return 0
 
 

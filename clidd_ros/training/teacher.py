@@ -90,9 +90,7 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     cache_file = Path(cache_file)
     if cache_file.is_file():
         return cache_file
-    rng = np.random.default_rng(seed)
-    teacher = load_aliked(teacher_weights)
-    files = list_images(images)
+    rng, teacher, files = _cache_inputs(images, teacher_weights, seed)
     provenance = {**_sources(images, files, teacher_weights), "crop_size": crop_size,
                   "crops_per_image": crops_per_image, "seed": seed}
     crops, keypoints, descriptors, counts = [], [], [], []
@@ -108,6 +106,32 @@ def build_cache(images: str | Path, teacher_weights: str | Path, cache_file: str
     return _save(cache_file, provenance, crops=np.stack(crops), counts=np.array(counts),
                  keypoints=np.concatenate(keypoints), descriptors=np.concatenate(descriptors),
                  crop_size=crop_size, seed=seed)
+
+
+def build_missing_caches(images: str | Path | None, teacher_weights: str | Path, cache: str,
+                         parallax_cache: str | None, crop_size: int, crops_per_image: int,
+                         parallax_pairs: int, seed: int) -> None:
+    """Build the crop cache (and the rendered-pairs cache, when named) that do not exist yet;
+    a comma-joined list names existing caches only. FileNotFoundError when one must be built
+    without ``images`` or the teacher weights."""
+    missing = [(name, build) for name, build in (
+        (cache, lambda: build_cache(images, teacher_weights, cache, crop_size,
+                                    crops_per_image, seed)),
+        (parallax_cache, lambda: build_parallax_cache(images, teacher_weights, parallax_cache,
+                                                      crop_size, parallax_pairs, seed)))
+        if name and "," not in name and not Path(name).is_file()]
+    if missing and images is None:
+        raise FileNotFoundError(
+            f"--images is needed to build {', '.join(name for name, _ in missing)}")
+    if missing and not Path(teacher_weights).is_file():
+        raise FileNotFoundError(f"teacher weights not found: {teacher_weights}")
+    for _, build in missing:
+        build()
+
+
+def _cache_inputs(images: str | Path, teacher_weights: str | Path, seed: int):
+    """The random generator, the teacher and the photographs a cache is made from."""
+    return np.random.default_rng(seed), load_aliked(teacher_weights), list_images(images)
 
 
 def _sources(images: str | Path, files: list[Path], teacher_weights: str | Path) -> dict:
@@ -137,9 +161,7 @@ def build_parallax_cache(images: str | Path, teacher_weights: str | Path,
     cache_file = Path(cache_file)
     if cache_file.is_file():
         return cache_file
-    rng = np.random.default_rng(seed)
-    teacher = load_aliked(teacher_weights)
-    files = list_images(images)
+    rng, teacher, files = _cache_inputs(images, teacher_weights, seed)
     photos = [load_rgb(path) for path in files]
     provenance = {"kind": "parallax", **_sources(images, files, teacher_weights),
                   "crop_size": size, "pairs": pairs, "seed": seed}
