@@ -348,7 +348,8 @@ def test_shipped_tables_are_the_manifests(page):
         "<!-- end of shipped table -->"
     text = (REPO / page).read_text()
     assert begin in text and end in text, f"{page}: no generated shipped table"
-    assert text.split(begin, 1)[1].split(end, 1)[0] == shipped_table(load_manifest(WEIGHTS_DIR))
+    assert text.split(begin, 1)[1].split(end, 1)[0] == shipped_table(load_manifest(WEIGHTS_DIR)), \
+        f"{page}'s shipped table is stale: run python docs/variant_table.py --write"
 
 
 def test_links_between_pages_resolve():
