@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""One dense graph for every image size (dynamic H, W) or one per size (issue 16).
+"""One dense graph for every image size (dynamic H, W) or one per size.
 
     .venv/bin/python benchmarks/dynamic_size.py [--variants A48,M64] [--rounds 150]
 

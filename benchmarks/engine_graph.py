@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Per-frame work around an engine's network: outside the graph or inside it (issue 16).
+"""Per-frame work around an engine's network: outside the graph or inside it.
 
     .venv/bin/python benchmarks/engine_graph.py [--variants A48,M64] [--calls 100]
 

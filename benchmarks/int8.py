@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""int8 post-training quantisation of the dense graph: speed and agreement with f32 (issue 16).
+"""int8 post-training quantisation of the dense graph: speed and agreement with f32.
 
     .venv/bin/python benchmarks/int8.py [--variants A48,M64] [--calibration 32] [--calls 40]
 

@@ -20,7 +20,10 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-USER_DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]  # not docs/results/
+USER_DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")),  # not docs/results/
+             REPO / "config/presets/README.md"]
+# Pages the benchmarks write: dated like every result, but about the package only.
+BENCH_PAGES = sorted((REPO / "docs/bench").rglob("*.md"))
 
 # Words of a lab notebook, not of a user guide: dated runs, issue numbers, rounds of work,
 # sessions, which machine was lent. Dated results belong in docs/results/.
@@ -33,6 +36,8 @@ NARRATIVE = [
     (re.compile(r"\brounds? of work\b", re.I), "a round of work"),
     (re.compile(r"\bthis session\b", re.I), "a session"),
     (re.compile(r"\blent\b", re.I), "a lent machine"),
+    (re.compile(r"\bborrowed\b", re.I), "a lent machine"),
+    (re.compile(r"\b(another|other|earlier|later|previous|next) sessions?\b", re.I), "a session"),
     (re.compile(r"\b(until|since|before|after) (today|yesterday)\b", re.I), "a dated change"),
     (re.compile(r"\bruns of \d", re.I), "a dated run"),
 ]
@@ -231,9 +236,19 @@ def test_user_docs_tell_no_dated_narrative():
     assert not found, "dated narrative belongs in docs/results/:\n" + "\n".join(found)
 
 
+def test_benchmark_pages_speak_of_the_package_only():
+    found = []
+    for path in BENCH_PAGES:
+        for number, line in enumerate(path.read_text().splitlines(), 1):
+            found += [f"{path.relative_to(REPO)}:{number}: {what}: {line.strip()[:100]}"
+                      for pattern, what in NARRATIVE if what != "a date" and pattern.search(line)]
+    assert not found, "benchmark pages name no issues, rounds or sessions:\n" + "\n".join(found)
+
+
 def test_narrative_patterns_catch_a_lab_notebook():
     notebook = ["## Runs of 2026-12-22", "Issue 16's bars are not met",
-                "before this round", "the machine lent to this session"]
+                "before this round", "the machine lent to this session",
+                "while another session's work ran", "the borrowed GPU machines"]
     for line in notebook:
         assert any(p.search(line) for p, _ in NARRATIVE), line
 

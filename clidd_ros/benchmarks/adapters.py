@@ -3,7 +3,7 @@
 For each case: median and best time per call, and the bytes the call allocates (tracemalloc
 peak; numpy and array.array report their buffers to it), which for these conversions is the
 bytes copied. "view" says whether the result shares memory with the message (zero-copy).
-Targets (issue 11): < 5 ms per 10k-feature message; zero copies for contiguous mono8/rgb8.
+Targets: < 5 ms per 10k-feature message; zero copies for contiguous mono8/rgb8.
 """
 from __future__ import annotations
 

@@ -26,7 +26,7 @@ from ..report import command_line, machine_lines, markdown_table
 from .measure import load_average
 
 DEFAULT_OUT = Path("docs/bench")
-BAR = 1.6  # issue 17: 2 workers >= 1.6x one local process in frames/s
+BAR = 1.6  # 2 workers >= 1.6x one local process in frames/s
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         f"Ray overhead per bag (1 worker vs local, same threads): {overhead:+.2f} s of wall "
         f"time ({overhead_processing:+.2f} s after start-up; Ray's start and the worker's "
         f"model load: {one_worker['startup_s']:.1f} s vs {local['startup_s']:.1f} s).", "",
-        f"Bar (issue 17): {cpus} workers >= {BAR}x one local process in frames/s (the "
+        f"Bar: {cpus} workers >= {BAR}x one local process in frames/s (the "
         f"faster of the two local rows, wall time, Ray's start included): {ratio:.2f}x, "
         f"**{verdict}**; after start-up "
         f"{per_core['fps_processing'] / best_local['fps_processing']:.2f}x.", ""])
