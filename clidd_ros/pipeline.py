@@ -481,7 +481,7 @@ class FrameMatcher:
         self.settings = settings
         self._matches_cls = matches_cls
         self._last_refusal: str | None = None
-        self.last_used: str | None = None  # the settings that matched the last pair, in words
+        self.last_used: MatchSettings | None = None  # the settings that matched the last pair
 
     def match(self, frame0: FeaturesMessage, frame1: FeaturesMessage) -> MatchResult | Incompatible:
         reason = _incompatibility(frame0, frame1)
@@ -491,7 +491,7 @@ class FrameMatcher:
             return Incompatible(reason, warn)
         self._last_refusal = None
         settings = self.settings.resolved(frame0.variant)
-        self.last_used = settings.describe()
+        self.last_used = settings
         start = time.perf_counter()
         idx0, idx1, confidence = settings.match(frame0.descriptors, frame1.descriptors)
         match_ms = (time.perf_counter() - start) * 1e3

@@ -18,7 +18,7 @@ from ..pipeline import MatchSettings
 from .compare import BOOTSTRAP_DRAWS, BOOTSTRAP_SEED, paired_comparison
 
 REFERENCE = MatchSettings("dual_softmax", 20.0, 0.01, 0.0)
-# What `make`-free users get to compare: the reference, plain MNN (the accuracy protocol's
+# The grid `--matchers grid` compares: the reference, plain MNN (the accuracy protocol's
 # matcher), MNN with Lowe's ratio, and dual-softmax a little sharper, softer or stricter.
 DEFAULT_SPECS = ("mnn", "mnn:ratio=0.95", "dual_softmax", "dual_softmax:threshold=0.1",
                  "dual_softmax:temperature=10", "dual_softmax:temperature=50")

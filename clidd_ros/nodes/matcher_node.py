@@ -386,13 +386,13 @@ def _node_class():
         # -- diagnostics ------------------------------------------------------------------
         def _diagnostic_values(self):
             level, message, values = self.health.report()
-            settings = self.matcher.settings
+            settings, used = self.matcher.settings, self.matcher.last_used
             mode = "rig" if self._rig else "pair" if self._pair_mode else "sequential"
             return level, message, {
                 **values, "mode": mode,
                 "method": settings.method, "temperature": settings.temperature,
                 "threshold": settings.threshold, "ratio": settings.ratio,
-                "matched_with": self.matcher.last_used or "",
+                "matched_with": used.describe() if used else "",
             }
 
     return MatcherNode
