@@ -19,6 +19,11 @@
     threshold: 0.01
     # mnn only: Lowe ratio test on descriptor distances; 0 disables.
     ratio: 0.0
+    # torch threads for matching, set for the whole process at configure: matching is
+    # memory-bound, and one thread beside an extractor on the same CPU was about 1.5x faster than
+    # two; 0 keeps torch's default. Read-only: set it at start-up (--ros-args -p /
+    # --params-file).
+    threads: 1
     # mode pair: largest stamp difference (s) of two frames paired; mode rig: of the frames of one
     # set.
     slop: 0.05

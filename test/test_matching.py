@@ -104,6 +104,37 @@ def test_high_temperature_far_columns_equal_naive():
                  naive_dual_softmax(d0, d1, temperature=200.0, threshold=0.0))
 
 
+@pytest.mark.parametrize("temperature", [10.0, 20.0, 50.0])  # 50: the shifted exponentials
+@pytest.mark.parametrize("threshold", [0.001, 0.01, 0.3])
+@pytest.mark.parametrize("block", [None, 13])
+def test_candidates_give_the_dense_matches(temperature, threshold, block):
+    """With a threshold the matches come from the entries kept in the one pass; the dense
+    second pass (forced by a zero candidate budget) and the naive matrix give the same."""
+    rng = np.random.default_rng(int(temperature * 1000 * threshold))
+    d0 = _unit(rng, 500, 32)
+    d1 = np.concatenate([d0[rng.permutation(500)[:400]] + 0.3 * _unit(rng, 400, 32),
+                         _unit(rng, 80, 32), d0[:20]])  # exact duplicates: ties
+    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+    got = match(d0, d1, temperature=temperature, threshold=threshold, block=block)
+    dense = match(d0, d1, temperature=temperature, threshold=threshold, block=block,
+                  candidate_budget=0)
+    _assert_same(got, dense)
+    _assert_same(got, naive_dual_softmax(d0, d1, temperature, threshold))
+    assert len(got[0]) > 50
+
+
+def test_candidate_ties_go_to_the_lowest_index():
+    """The duplicate-descriptor case of test_ties_go_to_the_lowest_index, with a threshold
+    (candidates) rather than without (the dense pass)."""
+    rng = np.random.default_rng(5)
+    x, y, z = _unit(rng, 3, 16)
+    d0 = np.stack([z, x, x, y, y])
+    d1 = np.stack([y, x, y, x])
+    got = match(d0, d1, temperature=20.0, threshold=1e-9)
+    np.testing.assert_array_equal(got[0], [1, 3])
+    np.testing.assert_array_equal(got[1], [1, 0])
+
+
 PEAK_SCRIPT = """
 import resource, sys
 import numpy as np

@@ -21,6 +21,8 @@ import threading
 import time
 from collections import deque
 
+import torch
+
 from ..matching import METHODS
 from ..pipeline import (
     AUTO_METHOD,
@@ -74,6 +76,10 @@ PARAMS = (
           "similarity (0 disables).", float_range=(0.0, 1.0)),
     Param("ratio", 0.0, "mnn only: Lowe ratio test on descriptor distances; 0 disables.",
           float_range=(0.0, 1.0)),
+    Param("threads", 1, "torch threads for matching, set for the whole process at configure: "
+          "matching is memory-bound, and one thread beside an extractor on the same CPU was "
+          "about 1.5x faster than two; 0 keeps torch's default.", int_range=(0, 1024),
+          read_only=True),
     Param("slop", 0.05, "mode pair: largest stamp difference (s) of two frames paired; mode "
           "rig: of the frames of one set.", float_range=(0.0, 10.0)),
     Param("sync_queue_size", 10, "mode pair: frames kept per side while waiting for a partner; "
@@ -126,6 +132,8 @@ def _node_class():
                 matcher = FrameMatcher(MatchSettings().updated(values))
             except ValueError as exc:
                 raise StartupError(str(exc)) from exc
+            if values["threads"]:
+                torch.set_num_threads(values["threads"])
             self._rig = values["mode"] == "rig"
             if self._rig:
                 self._load_rig(values, matcher)
