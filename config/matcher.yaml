@@ -20,8 +20,8 @@
     # mnn only: Lowe ratio test on descriptor distances; 0 disables.
     ratio: 0.0
     # torch threads for matching, set for the whole process at configure: matching is
-    # memory-bound, and one thread beside an extractor on the same CPU was about 1.5x faster than
-    # two; 0 keeps torch's default. Read-only: set it at start-up (--ros-args -p /
+    # memory-bound, and with the other core of a 2-core CPU busy one thread was about 1.5x faster
+    # than two; 0 keeps torch's default. Read-only: set it at start-up (--ros-args -p /
     # --params-file).
     threads: 1
     # mode pair: largest stamp difference (s) of two frames paired; mode rig: of the frames of one

@@ -621,6 +621,26 @@ def test_matcher_parameters(ros):
     assert node.matcher.settings.method == "mnn"
 
 
+def test_matcher_threads_parameter_sets_torch_threads(ros):
+    """`threads` sets torch's threads for the process at configure (diagnostics report them);
+    0 leaves them as they are."""
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        matcher(ros, Parameter("threads", value=0))
+        assert torch.get_num_threads() == 2
+        diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
+        node = matcher(ros, Parameter("threads", value=1))
+        assert torch.get_num_threads() == 1
+        assert wait_until(lambda: diagnostics_values(diagnostics, "matcher").get(
+            "torch_threads") == "1")
+        assert node.get_parameter("threads").value == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("name", ["extractor", "matcher"])
 def test_config_files_hold_every_default(name):
     import yaml

@@ -253,6 +253,8 @@ def phase_node(args) -> dict:
                 "own_p50_ms": float(diagnostics.get("latency_p50_ms", "nan")),
                 "own_p99_ms": float(diagnostics.get("latency_p99_ms", "nan")),
                 "cpu_ms_per_message": cpu_ms,
+                "matched_with": diagnostics.get("matched_with", "?"),
+                "torch_threads": diagnostics.get("torch_threads", "?"),
                 "keypoints": int(np.median([len(f[0]) for f in frames])),
                 "bag": args.bag.name}
     finally:
@@ -289,7 +291,8 @@ def report(rows: list[dict], notes: list[str], node: dict | None, args) -> str:
                   *[f"- {note}" for note in notes], "", "Bars:", "",
                   *[f"- {line}" for line in bar_lines(rows)], ""]
     if node is not None:
-        lines += [f"Matcher node (default parameters: dual_softmax), {node['sent']} A48 features "
+        lines += [f"Matcher node (default parameters: matched with {node['matched_with']}, "
+                  f"{node['torch_threads']} torch thread(s)), {node['sent']} A48 features "
                   f"messages ({node['keypoints']} keypoints median) of the {node['bag']} bag at "
                   f"{args.node_rate:g} Hz, each matched with the previous one: features "
                   f"published -> matches received p50 {node['p50_ms']:.1f} ms, p99 "

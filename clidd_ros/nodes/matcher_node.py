@@ -77,8 +77,8 @@ PARAMS = (
     Param("ratio", 0.0, "mnn only: Lowe ratio test on descriptor distances; 0 disables.",
           float_range=(0.0, 1.0)),
     Param("threads", 1, "torch threads for matching, set for the whole process at configure: "
-          "matching is memory-bound, and one thread beside an extractor on the same CPU was "
-          "about 1.5x faster than two; 0 keeps torch's default.", int_range=(0, 1024),
+          "matching is memory-bound, and with the other core of a 2-core CPU busy one thread "
+          "was about 1.5x faster than two; 0 keeps torch's default.", int_range=(0, 1024),
           read_only=True),
     Param("slop", 0.05, "mode pair: largest stamp difference (s) of two frames paired; mode "
           "rig: of the frames of one set.", float_range=(0.0, 10.0)),
@@ -401,6 +401,7 @@ def _node_class():
                 "method": settings.method, "temperature": settings.temperature,
                 "threshold": settings.threshold, "ratio": settings.ratio,
                 "matched_with": used.describe() if used else "",
+                "torch_threads": torch.get_num_threads(),
             }
 
     return MatcherNode
