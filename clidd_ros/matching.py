@@ -281,8 +281,9 @@ def match(
     mnn: mutual nearest neighbours by cosine similarity, optional ``threshold`` on similarity
     (<= 0 disables) and Lowe ``ratio`` on distances; confidence = similarity.
     ``block``: rows of S per block (default: about BLOCK_BYTES); ``keep_bytes``: the largest
-    S kept whole (0: always blocks, memory O(block * N1)). Runs on the CPU (torch tensors on
-    another device are copied).
+    S kept whole (0: always blocks, memory O(block * N1)); ``candidate_budget``: the most
+    dual-softmax candidates kept (beyond, or with threshold <= 0, a second pass over S; 0
+    forces it). Runs on the CPU (torch tensors on another device are copied).
     """
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
