@@ -238,6 +238,16 @@ def test_record_attaches_metrics_only_to_the_measured_file_and_counts_candidates
     low, high = recorded["AUC@10_interval"]
     assert f"| A48 | {row['AUC@10']:.1f} | {low:.1f} – {high:.1f} | 2 |  | 7 | 0.0 |" \
         in table.read_text()
+    # Recording the same file again keeps its paired figures against variants not measured
+    # in this call (what variant: auto weighs).
+    manifest = json.loads((weights_dir / "manifest.json").read_text())
+    versus = {"N64": {"sha256": "11" * 32, "delta": 1.5, "interval": [0.5, 2.5]}}
+    manifest["variants"]["A48"]["real_metrics"]["pose"]["versus"] = versus
+    (weights_dir / "manifest.json").write_text(json.dumps(manifest))
+    assert train_cli.main(["record", "A48", "--real-pose", str(pose),
+                           "--weights-dir", str(weights_dir)]) == 0
+    entry = json.loads((weights_dir / "manifest.json").read_text())["variants"]["A48"]
+    assert entry["real_metrics"]["pose"]["versus"] == versus
 
 
 def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figures(tmp_path):

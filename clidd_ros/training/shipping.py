@@ -360,7 +360,11 @@ def record_shipped(weights_dir: Path, variants: list[str], pose: list[Path] = ()
                 if r["weights_sha256"] == sha]
         counted = candidates_measured(entry, pose_rows, variant)
         if rows:
+            # the same file: its paired figures against the others (by sha256) still hold
+            versus = real.get("pose", {}).get("versus")
             real["pose"] = pose_record(rows[-1], rule.keypoints, rule.draws, rule.seed)
+            if versus:
+                real["pose"]["versus"] = versus
             shipped_rows[variant] = rows[-1]
             what.append("pose")
         if "pose" in real and counted:
@@ -382,7 +386,9 @@ def record_shipped(weights_dir: Path, variants: list[str], pose: list[Path] = ()
         if what:
             done.append(f"{variant}: recorded {', '.join(what)} metrics of {sha[:12]}")
     for variant, versus in versus_records(shipped_rows, rule).items():
-        manifest["variants"][variant]["real_metrics"]["pose"]["versus"] = versus
+        # merged: recording some variants keeps their figures against the others
+        manifest["variants"][variant]["real_metrics"]["pose"].setdefault("versus", {}).update(
+            versus)
     write_manifest(weights_dir, manifest)
     return done
 
