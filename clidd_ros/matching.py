@@ -294,7 +294,6 @@ def match(
     n0, n1 = d0.shape[0], d1.shape[0]
     if n0 == 0 or n1 == 0:
         return np.empty(0, np.int64), np.empty(0, np.int64), np.empty(0, np.float32)
-    mutual = _MutualBest(n0, n1)
     with torch.inference_mode():
         if method == "dual_softmax":
             sparse = threshold is not None and threshold > 0
@@ -303,11 +302,13 @@ def match(
                 similarities, threshold if sparse else None, candidate_budget)
             if candidates is not None:
                 return _sparse_dual_softmax(candidates, row_lse, col_lse, n1, threshold)
+            mutual = _MutualBest(n0, n1)
             _dual_softmax_log_p(similarities, row_lse, col_lse, mutual)
             confidence = np.exp(2.0 * mutual.row_value)
             keep = mutual.mutual(similarities.rows) & (confidence > threshold)
         else:  # one pass: nothing to gain from keeping S
             similarities = _Similarities(d0, d1, 1.0, block, keep_bytes=0)
+            mutual = _MutualBest(n0, n1)
             second = np.empty(n0, np.float32) if ratio is not None and n1 >= 2 else None
             for start, scores in similarities.blocks():
                 if second is not None:
