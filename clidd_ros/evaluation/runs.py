@@ -150,6 +150,76 @@ def run_real_homography(args) -> int:
     return 0
 
 
+def sequence_folders(root: Path) -> list[Path]:
+    """``root`` if it is a sequence (intrinsics.yaml beside the images), else its
+    subfolders that are."""
+    root = Path(root)
+    if (root / "intrinsics.yaml").is_file():
+        return [root]
+    folders = sorted(p for p in root.iterdir() if (p / "intrinsics.yaml").is_file()) \
+        if root.is_dir() else []
+    if not folders:
+        raise FileNotFoundError(f"{root}: no image sequence (a folder of images with "
+                                "intrinsics.yaml, or a folder of such folders)")
+    return folders
+
+
+def run_cycles(args) -> int:
+    import numpy as np
+
+    from ..bagio import BagError
+    from .cycles import THRESHOLDS_DEG, sequence_cycles, summarise
+    from .vo import read_sequence
+
+    _set_threads(args.threads)
+    try:
+        sequences = [read_sequence(folder) for folder in sequence_folders(args.root)]
+    except BagError as exc:
+        raise ValueError(str(exc)) from exc
+    methods = methods_from_args(args)
+    within = [f"within_{t:g}_deg" for t in THRESHOLDS_DEG]
+    print(f"{len(sequences)} sequence(s) from {args.root}, {args.max_keypoints} keypoints, "
+          f"{args.matcher}; rotation cycle error of frame triplets spanning <= {args.max_span} "
+          "frames (degrees; no ground truth)")
+    results = []
+    for method in methods:
+        row = {"method": method.name, "matcher": method.matcher,
+               "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
+               "max_span": args.max_span, "sequences": {}}
+        for frames in sequences:
+            info = frames.camera_info
+            cycles = sequence_cycles(method.detect, method.match, frames.name, frames.images,
+                                     np.asarray(info.k, np.float64).reshape(3, 3),
+                                     np.asarray(info.d, np.float64), args.max_span,
+                                     args.threshold_px)
+            summary = summarise(cycles)
+            row["sequences"][frames.name] = summary
+            low, high = summary["median_interval_deg"]
+            print(f"{method.name:<28} {frames.name:<16} median {summary['median_deg']:.3f} "
+                  f"({low:.3f} .. {high:.3f})  p90 {summary['p90_deg']:.3f}  "
+                  + "  ".join(f"{key} {summary[key]:.1f} %" for key in within)
+                  + f"  failed pairs {summary['failed_pairs']}/{summary['pairs']}", flush=True)
+        results.append(row)
+    write_results(args.out, results, cycles_table(results))
+    return 0
+
+
+def cycles_table(results: list[dict]) -> str:
+    """Median cycle error (90 % interval) and the share within 0.5 degrees per sequence."""
+    names = list(results[0]["sequences"]) if results else []
+    header = ["method", *(f"{n} median (90 % interval)" for n in names),
+              *(f"{n} within 0.5 deg" for n in names)]
+    lines = ["| " + " | ".join(header) + " |", "|---|" + "---:|" * (len(header) - 1)]
+    for row in results:
+        seqs = row["sequences"]
+        cells = [row["method"],
+                 *(f"{seqs[n]['median_deg']:.3f} ({seqs[n]['median_interval_deg'][0]:.3f} – "
+                   f"{seqs[n]['median_interval_deg'][1]:.3f})" for n in names),
+                 *(f"{seqs[n]['within_0.5_deg']:.1f} %" for n in names)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def gains_against_first(results: list[dict]) -> list[str]:
     """For each CLIDD row after the first of its variant (same keypoints and matcher): its
     AUC@10 change against that row overall, and the smallest change with one scene left out

@@ -6,6 +6,8 @@
       real planar pairs (1.*, 2.*, H.txt or HPatches sequences): MHA@1/3/5/10
   clidd-eval --images DIR [methods]
       synthetic homographies of single photos (MHA@1/3/5, precision@3px, inliers)
+  clidd-eval cycles --root ../shared/data/sequences [methods]
+      image sequences without ground truth: rotation cycle error of frame triplets
   clidd-eval vo ...   (visual-odometry front-end evaluation, see `clidd-eval vo --help`)
 
 methods: --variant V (repeatable, or 'all') [--weights FILE per variant]
@@ -20,11 +22,13 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..evaluation.cycles import MAX_SPAN
 from ..evaluation.matchers import DEFAULT_SPECS
 from ..evaluation.methods import MATCHERS
 from ..evaluation.runs import (
     BASELINES,
     KEYPOINT_MODES,
+    run_cycles,
     run_homography,
     run_pose,
     run_real_homography,
@@ -110,8 +114,24 @@ def build_real_homography_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def build_cycles_parser() -> argparse.ArgumentParser:
+    parser = _real_data_parser(
+        "cycles", "Rotation cycle consistency on real image sequences without ground truth: "
+        "for frames i < j < l the estimated rotations must compose (R_il = R_jl R_ij); the "
+        "angle they miss by, per triplet (see clidd_ros/evaluation/cycles.py).",
+        "a sequence folder (images and intrinsics.yaml) or a folder of them")
+    parser.add_argument("--max-span", type=int, default=MAX_SPAN,
+                        help="triplets span at most this many frames (default: %(default)s)")
+    parser.add_argument("--threshold-px", type=float, default=1.0,
+                        help="essential-matrix RANSAC threshold in pixels (default: "
+                             "%(default)s)")
+    _add_method_arguments(parser, 2048)
+    return parser
+
+
 SUBCOMMANDS = {"pose": (build_pose_parser, run_pose),
-               "homography": (build_real_homography_parser, run_real_homography)}
+               "homography": (build_real_homography_parser, run_real_homography),
+               "cycles": (build_cycles_parser, run_cycles)}
 
 
 def main(argv: list[str] | None = None) -> int:

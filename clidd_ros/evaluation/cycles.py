@@ -1,0 +1,128 @@
+"""Rotation cycle consistency on real image sequences that have no ground truth.
+
+For frames i < j < l of one sequence, the relative rotations estimated from each pair's
+matches (essential matrix, the relative-pose protocol of :mod:`.pose`) must compose:
+R_il = R_jl R_ij. The angle of R_il^T R_jl R_ij is the triplet's cycle error; it is zero for
+exact estimates and grows with every pair's rotation error, so a method's cycle errors
+measure how well its matches fix rotation where no poses are known. It is a check on scenes
+that chose no shipped file (../shared/data/sequences: KITTI driving, TUM RGB-D indoor), not a
+replacement for the relative-pose AUC on calibrated scenes: errors that repeat in all three
+pairs cancel, and translation is not measured.
+
+Triplets span at most ``max_span`` frames; a pair without a pose gives its triplets the
+error FAILED_DEG. The interval of the median resamples the triplets' first frames (all
+triplets that start at one frame go together, since they share pairs).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .pose import estimate_relative_pose
+
+MAX_SPAN = 12
+FAILED_DEG = 180.0
+THRESHOLDS_DEG = (0.5, 1.0)
+
+
+def triplets(frames: int, max_span: int = MAX_SPAN) -> list[tuple[int, int, int]]:
+    """Every (i, j, l) with i < j < l < ``frames`` and l - i <= ``max_span``."""
+    return [(i, j, last) for i in range(frames)
+            for last in range(i + 2, min(frames, i + max_span + 1))
+            for j in range(i + 1, last)]
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    cosine = (np.trace(rotation) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+
+
+def cycle_error_deg(r_ij: np.ndarray, r_jl: np.ndarray, r_il: np.ndarray) -> float:
+    """Angle of R_il^T R_jl R_ij (rotations map points of the first frame into the second)."""
+    return rotation_angle_deg(r_il.T @ r_jl @ r_ij)
+
+
+def undistorted_pixels(points: np.ndarray, camera_matrix: np.ndarray,
+                       distortion: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel points with lens distortion removed, in the same camera matrix."""
+    if len(points) == 0 or not np.any(distortion):
+        return points.astype(np.float64)
+    return cv2.undistortPoints(points.reshape(-1, 1, 2).astype(np.float64), camera_matrix,
+                               distortion, P=camera_matrix).reshape(-1, 2)
+
+
+@dataclass
+class SequenceCycles:
+    """One method's cycle errors on one sequence, in the order of ``triplets``, and the
+    estimated rotation of each pair (None where no pose was found)."""
+
+    sequence: str
+    triplets: list[tuple[int, int, int]]
+    errors_deg: np.ndarray
+    rotations: dict[tuple[int, int], np.ndarray | None]
+
+    @property
+    def pairs(self) -> int:
+        return len(self.rotations)
+
+    @property
+    def failed_pairs(self) -> int:
+        return sum(rotation is None for rotation in self.rotations.values())
+
+
+def sequence_cycles(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                    match: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+                    name: str, images: list[np.ndarray], camera_matrix: np.ndarray,
+                    distortion: np.ndarray, max_span: int = MAX_SPAN,
+                    threshold_px: float = 1.0) -> SequenceCycles:
+    """Detect on every image, estimate the rotation of every pair a triplet needs, and
+    return the triplets' cycle errors."""
+    features = []
+    for image in images:
+        points, descriptors = detect(image)
+        features.append((undistorted_pixels(points, camera_matrix, distortion), descriptors))
+    chosen = triplets(len(images), max_span)
+    needed = sorted({pair for i, j, last in chosen for pair in ((i, j), (j, last), (i, last))})
+    rotations = {}
+    for a, b in needed:
+        (points0, descriptors0), (points1, descriptors1) = features[a], features[b]
+        idx0, idx1 = match(descriptors0, descriptors1)
+        pose = estimate_relative_pose(points0[idx0], points1[idx1], camera_matrix,
+                                      camera_matrix, threshold_px)
+        rotations[a, b] = None if pose is None else pose[0]
+    errors = []
+    for i, j, last in chosen:
+        parts = rotations[i, j], rotations[j, last], rotations[i, last]
+        errors.append(FAILED_DEG if any(r is None for r in parts) else cycle_error_deg(*parts))
+    return SequenceCycles(name, chosen, np.asarray(errors, np.float64), rotations)
+
+
+def median_interval(cycles: SequenceCycles, draws: int = 2000, seed: int = 0,
+                    level: float = 0.9) -> tuple[float, float]:
+    """Bootstrap interval of the median cycle error, resampling first frames."""
+    starts = np.array([i for i, _, _ in cycles.triplets])
+    groups = [cycles.errors_deg[starts == s] for s in np.unique(starts)]
+    rng = np.random.default_rng(seed)
+    medians = np.empty(draws)
+    for draw in range(draws):
+        picked = rng.integers(0, len(groups), len(groups))
+        medians[draw] = np.median(np.concatenate([groups[k] for k in picked]))
+    tail = (1.0 - level) / 2.0
+    return float(np.quantile(medians, tail)), float(np.quantile(medians, 1.0 - tail))
+
+
+def summarise(cycles: SequenceCycles) -> dict:
+    """Median (with its 90 % interval), 90th percentile and the share of triplets within
+    each of THRESHOLDS_DEG of a sequence's cycle errors."""
+    errors = cycles.errors_deg
+    low, high = median_interval(cycles)
+    summary = {"triplets": len(errors), "pairs": cycles.pairs,
+               "failed_pairs": cycles.failed_pairs,
+               "median_deg": float(np.median(errors)), "median_interval_deg": [low, high],
+               "p90_deg": float(np.percentile(errors, 90))}
+    for threshold in THRESHOLDS_DEG:
+        summary[f"within_{threshold:g}_deg"] = float(100.0 * np.mean(errors <= threshold))
+    return summary
