@@ -15,6 +15,7 @@ from clidd_ros.evaluation.cycles import (
     SequenceCycles,
     cycle_error_deg,
     median_interval,
+    paired_median_change,
     rotation_angle_deg,
     sequence_cycles,
     summarise,
@@ -111,15 +112,33 @@ def test_cli_on_a_sequence_folder(tmp_path, capsys):
          "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]),
          "cy": float(k[1, 2]), "distortion": [0.0] * 5, "rate_hz": 10.0}))
     out = tmp_path / "out"
-    assert main(["cycles", "--root", str(tmp_path), "--baselines", "ORB",
+    assert main(["cycles", "--root", str(tmp_path), "--baselines", "ORB,SIFT",
                  "--max-keypoints", "1024", "--max-span", "3", "--out", str(out)]) == 0
     rows = json.loads((out / "results.json").read_text())
-    assert [row["method"] for row in rows] == ["ORB"]
-    summary = rows[0]["sequences"]["room"]
-    assert summary["triplets"] == len(triplets(5, 3)) and summary["failed_pairs"] == 0
-    assert summary["median_deg"] < 1.0
+    assert [row["method"] for row in rows] == ["ORB", "SIFT"]
+    summary, sift = rows[0]["sequences"]["room"], rows[1]["sequences"]["room"]
+    assert summary["triplets"] == len(triplets(5, 3)) == len(summary["errors_deg"])
+    assert summary["failed_pairs"] == 0 and summary["median_deg"] < 1.0
+    change, low, high = sift["median_change_vs_first_deg"]
+    assert change == pytest.approx(sift["median_deg"] - summary["median_deg"], abs=1e-4)
+    assert low <= change <= high
     assert "room median" in (out / "results.md").read_text()
     assert "ORB" in capsys.readouterr().out
 
     assert main(["cycles", "--root", str(tmp_path / "missing"), "--baselines", "ORB"]) == 2
     assert "no image sequence" in capsys.readouterr().err
+
+
+def test_paired_change_of_medians_on_the_same_triplets():
+    frames, span = 10, 4
+    count = len(triplets(frames, span))
+    rng = np.random.default_rng(3)
+    before = rng.uniform(0.2, 0.6, count)
+    change, low, high = paired_median_change(before, before + 0.1, frames, span)
+    assert change == pytest.approx(0.1) and low == pytest.approx(0.1)
+    assert high == pytest.approx(0.1)
+    noisy = before + rng.normal(0.0, 0.05, count)
+    change, low, high = paired_median_change(before, noisy, frames, span)
+    assert low <= change <= high and low < 0.0 < high
+    with pytest.raises(ValueError, match="triplets"):
+        paired_median_change(before[:-1], before[:-1], frames, span)

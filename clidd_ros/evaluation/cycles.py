@@ -11,7 +11,8 @@ pairs cancel, and translation is not measured.
 
 Triplets span at most ``max_span`` frames; a pair without a pose gives its triplets the
 error FAILED_DEG. The interval of the median resamples the triplets' first frames (all
-triplets that start at one frame go together, since they share pairs).
+triplets that start at one frame go together, since they share pairs); two methods are
+compared on the same triplets by the paired change of their medians.
 """
 from __future__ import annotations
 
@@ -100,18 +101,43 @@ def sequence_cycles(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
     return SequenceCycles(name, chosen, np.asarray(errors, np.float64), rotations)
 
 
+def _bootstrap(statistic: Callable[[np.ndarray], float], first_frames: np.ndarray,
+               draws: int, seed: int, level: float) -> tuple[float, float]:
+    """Interval of ``statistic(indices)`` over draws of whole first-frame groups."""
+    groups = [np.flatnonzero(first_frames == s) for s in np.unique(first_frames)]
+    rng = np.random.default_rng(seed)
+    values = np.empty(draws)
+    for draw in range(draws):
+        picked = rng.integers(0, len(groups), len(groups))
+        values[draw] = statistic(np.concatenate([groups[k] for k in picked]))
+    tail = (1.0 - level) / 2.0
+    return float(np.quantile(values, tail)), float(np.quantile(values, 1.0 - tail))
+
+
 def median_interval(cycles: SequenceCycles, draws: int = 2000, seed: int = 0,
                     level: float = 0.9) -> tuple[float, float]:
     """Bootstrap interval of the median cycle error, resampling first frames."""
-    starts = np.array([i for i, _, _ in cycles.triplets])
-    groups = [cycles.errors_deg[starts == s] for s in np.unique(starts)]
-    rng = np.random.default_rng(seed)
-    medians = np.empty(draws)
-    for draw in range(draws):
-        picked = rng.integers(0, len(groups), len(groups))
-        medians[draw] = np.median(np.concatenate([groups[k] for k in picked]))
-    tail = (1.0 - level) / 2.0
-    return float(np.quantile(medians, tail)), float(np.quantile(medians, 1.0 - tail))
+    errors = cycles.errors_deg
+    return _bootstrap(lambda picked: float(np.median(errors[picked])),
+                      np.array([i for i, _, _ in cycles.triplets]), draws, seed, level)
+
+
+def paired_median_change(before: np.ndarray, after: np.ndarray, frames: int,
+                         max_span: int = MAX_SPAN, draws: int = 2000, seed: int = 0,
+                         level: float = 0.9) -> tuple[float, float, float]:
+    """median(after) - median(before) of two methods' errors on the same triplets, with its
+    bootstrap interval (both scored on the same drawn first frames)."""
+    chosen = triplets(frames, max_span)
+    before, after = np.asarray(before, np.float64), np.asarray(after, np.float64)
+    if not len(before) == len(after) == len(chosen):
+        raise ValueError(f"cycle errors of {len(before)} and {len(after)} triplets, but "
+                         f"{frames} frames spanning <= {max_span} make {len(chosen)}")
+
+    def change(picked):
+        return float(np.median(after[picked]) - np.median(before[picked]))
+
+    low, high = _bootstrap(change, np.array([i for i, _, _ in chosen]), draws, seed, level)
+    return change(np.arange(len(chosen))), low, high
 
 
 def summarise(cycles: SequenceCycles) -> dict:
@@ -119,10 +145,12 @@ def summarise(cycles: SequenceCycles) -> dict:
     each of THRESHOLDS_DEG of a sequence's cycle errors."""
     errors = cycles.errors_deg
     low, high = median_interval(cycles)
-    summary = {"triplets": len(errors), "pairs": cycles.pairs,
+    frames = max(last for _, _, last in cycles.triplets) + 1 if cycles.triplets else 0
+    summary = {"frames": frames, "triplets": len(errors), "pairs": cycles.pairs,
                "failed_pairs": cycles.failed_pairs,
                "median_deg": float(np.median(errors)), "median_interval_deg": [low, high],
                "p90_deg": float(np.percentile(errors, 90))}
     for threshold in THRESHOLDS_DEG:
         summary[f"within_{threshold:g}_deg"] = float(100.0 * np.mean(errors <= threshold))
+    summary["errors_deg"] = [round(float(e), 5) for e in errors]  # for paired comparisons
     return summary

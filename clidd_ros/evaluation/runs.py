@@ -168,7 +168,7 @@ def run_cycles(args) -> int:
     import numpy as np
 
     from ..bagio import BagError
-    from .cycles import THRESHOLDS_DEG, sequence_cycles, summarise
+    from .cycles import THRESHOLDS_DEG, paired_median_change, sequence_cycles, summarise
     from .vo import read_sequence
 
     _set_threads(args.threads)
@@ -193,12 +193,20 @@ def run_cycles(args) -> int:
                                      np.asarray(info.d, np.float64), args.max_span,
                                      args.threshold_px)
             summary = summarise(cycles)
-            row["sequences"][frames.name] = summary
             low, high = summary["median_interval_deg"]
-            print(f"{method.name:<28} {frames.name:<16} median {summary['median_deg']:.3f} "
-                  f"({low:.3f} .. {high:.3f})  p90 {summary['p90_deg']:.3f}  "
-                  + "  ".join(f"{key} {summary[key]:.1f} %" for key in within)
-                  + f"  failed pairs {summary['failed_pairs']}/{summary['pairs']}", flush=True)
+            line = (f"{method.name:<28} {frames.name:<16} median {summary['median_deg']:.3f} "
+                    f"({low:.3f} .. {high:.3f})  p90 {summary['p90_deg']:.3f}  "
+                    + "  ".join(f"{key} {summary[key]:.1f} %" for key in within)
+                    + f"  failed pairs {summary['failed_pairs']}/{summary['pairs']}")
+            if results:  # against the first method, on the same triplets
+                first = results[0]["sequences"][frames.name]
+                change = paired_median_change(first["errors_deg"], summary["errors_deg"],
+                                              summary["frames"], args.max_span)
+                summary["median_change_vs_first_deg"] = list(change)
+                line += (f"  vs {results[0]['method']}: {change[0]:+.3f} "
+                         f"({change[1]:+.3f} .. {change[2]:+.3f})")
+            row["sequences"][frames.name] = summary
+            print(line, flush=True)
         results.append(row)
     write_results(args.out, results, cycles_table(results))
     return 0
