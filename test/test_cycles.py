@@ -127,6 +127,10 @@ def test_cli_on_a_sequence_folder(tmp_path, capsys):
 
     assert main(["cycles", "--root", str(tmp_path / "missing"), "--baselines", "ORB"]) == 2
     assert "no image sequence" in capsys.readouterr().err
+    for extra in sorted(sequence.glob("*.png"))[2:]:
+        extra.unlink()
+    assert main(["cycles", "--root", str(sequence), "--baselines", "ORB"]) == 2
+    assert "room: 2 frames; a rotation cycle needs at least 3" in capsys.readouterr().err
 
 
 def test_paired_change_of_medians_on_the_same_triplets():

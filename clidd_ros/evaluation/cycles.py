@@ -81,6 +81,8 @@ def sequence_cycles(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
                     threshold_px: float = 1.0) -> SequenceCycles:
     """Detect on every image, estimate the rotation of every pair a triplet needs, and
     return the triplets' cycle errors."""
+    if len(images) < 3:
+        raise ValueError(f"{name}: {len(images)} frames; a rotation cycle needs at least 3")
     features = []
     for image in images:
         points, descriptors = detect(image)
