@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-import yaml
+from bag_helpers import write_room_sequence
 
 from clidd_ros.evaluation import vo as vo_eval
 from clidd_ros.evaluation.cycles import (
@@ -101,16 +101,7 @@ def test_cycle_errors_are_bounded_by_the_pairs_errors_against_ground_truth():
 
 
 def test_cli_on_a_sequence_folder(tmp_path, capsys):
-    frames = vo_eval.read_bag(vo_eval.DEFAULT_BAG)
-    sequence = tmp_path / "room"
-    sequence.mkdir()
-    for index, image in enumerate(frames.images[:5]):
-        cv2.imwrite(str(sequence / f"{index:03d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    k = np.asarray(frames.camera_info.k).reshape(3, 3)
-    (sequence / "intrinsics.yaml").write_text(yaml.safe_dump(
-        {"width": int(frames.camera_info.width), "height": int(frames.camera_info.height),
-         "fx": float(k[0, 0]), "fy": float(k[1, 1]), "cx": float(k[0, 2]),
-         "cy": float(k[1, 2]), "distortion": [0.0] * 5, "rate_hz": 10.0}))
+    sequence = write_room_sequence(tmp_path / "room", 5)
     out = tmp_path / "out"
     assert main(["cycles", "--root", str(tmp_path), "--baselines", "ORB,SIFT",
                  "--max-keypoints", "1024", "--max-span", "3", "--out", str(out)]) == 0

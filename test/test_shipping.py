@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from bag_helpers import write_room_sequence
 
 from clidd_ros.evaluation.compare import auc_of_draws, paired_comparison, stratified_draws
 from clidd_ros.evaluation.pose import pose_auc
@@ -283,3 +284,47 @@ def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figure
                                         "wall_time_s": 3000.1}
     assert "metrics" not in entry  # the old file's synthetic figures are not this file's
     assert entry["real_metrics"]["pose"]["AUC@10"] == rows[1]["AUC@10"]
+
+
+def test_ship_vetoes_a_candidate_worse_beyond_the_noise_on_the_cycle_sequences(tmp_path,
+                                                                              capsys):
+    """Real `clidd-eval cycles` results of the shipped A48 and of a damaged copy on the rendered
+    room: however good its pose rows, the damaged file is refused for its rotation cycles,
+    and the real file, as the candidate against the damaged one, passes that test."""
+    real = WEIGHTS_DIR / "A48.pt"
+    damaged = _perturbed(real, tmp_path / "damaged" / "A48.pt", scale=0.6)
+    sequence = write_room_sequence(tmp_path / "sequences" / "room", 8)
+    cycles = tmp_path / "cycles"
+    subprocess.run([sys.executable, "-m", "clidd_ros.tools.eval_cli", "cycles", "--root",
+                    str(sequence), "--variant", "A48", "--variant", "A48", "--weights",
+                    str(real), "--weights", str(damaged), "--max-span", "4", "--threads", "1",
+                    "--out", str(cycles)], check=True, cwd=REPO, capture_output=True,
+                   env={**os.environ, "CLIDD_CPU_BACKEND": "torch"})
+    for shipped, better in ((real, damaged), (damaged, real)):
+        case = tmp_path / f"ship_{better.parent.name}"
+        case.mkdir()
+        weights_dir = _weights_dir(case, shipped)
+        candidate = _candidate_run(case, better)
+        keys = [(s, f"{i}.jpg", f"{i + 1}.jpg") for s in ("a", "b") for i in range(40)]
+        base = {k: 2.0 + (i % 7) for i, k in enumerate(keys)}
+        pose = case / "pose.json"  # a clear pose gain: only the cycles can refuse
+        pose.write_text(json.dumps([_row(base, sha256_of(shipped)),
+                                    _row({k: e / 3 for k, e in base.items()},
+                                         sha256_of(candidate))]))
+        before = _snapshot(weights_dir)
+        code = train_cli.main(["ship", "--variant", "A48", "--candidate", str(candidate),
+                               "--real-pose", str(pose), "--cycles",
+                               str(cycles / "results.json"), "--weights-dir",
+                               str(weights_dir), "--draws", "300"])
+        out = capsys.readouterr().out
+        assert "room: median rotation cycle error" in out
+        if better is damaged:
+            assert code == 1
+            assert "refused: on room the median rotation cycle error rises" in out
+            assert _snapshot(weights_dir) == before
+        else:
+            assert code == 0, out
+            selection = json.loads((weights_dir / "manifest.json").read_text())[
+                "variants"]["A48"]["selection"]
+            change = selection["cycle_median_change_deg"]["room"]
+            assert change["change"] < 0 and change["interval"][1] < 0

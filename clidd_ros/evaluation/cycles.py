@@ -156,3 +156,24 @@ def summarise(cycles: SequenceCycles) -> dict:
         summary[f"within_{threshold:g}_deg"] = float(100.0 * np.mean(errors <= threshold))
     summary["errors_deg"] = [round(float(e), 5) for e in errors]  # for paired comparisons
     return summary
+
+
+def row_changes(before: dict, after: dict, draws: int = 2000,
+                seed: int = 0) -> dict[str, tuple[float, float, float]]:
+    """Per sequence measured in both ``clidd-eval cycles`` rows: the paired change of the
+    median cycle error from ``before`` to ``after`` and its 90 % interval (degrees)."""
+    if before.get("max_span") != after.get("max_span"):
+        raise ValueError(f"rows of different triplet spans ({before.get('max_span')} and "
+                         f"{after.get('max_span')}): measure both in one call")
+    changes = {}
+    for name, first in before["sequences"].items():
+        second = after["sequences"].get(name)
+        if second is None:
+            continue
+        if "errors_deg" not in first or "errors_deg" not in second:
+            raise ValueError(f"{name}: rows without per-triplet errors (older results)")
+        changes[name] = paired_median_change(first["errors_deg"], second["errors_deg"],
+                                             first["frames"], before["max_span"], draws, seed)
+    if not changes:
+        raise ValueError("the two rows share no sequence")
+    return changes

@@ -1,7 +1,8 @@
 """`clidd-train ship` and `clidd-train record`: the shipping rule (training/shipping.py).
 
   clidd-train ship --variant V --candidate RUN/V.pt --real-pose POSE.json
-      [--real-homography EVD.json] [--metrics VAL.json] [--force --reason TEXT]
+      [--real-homography EVD.json] [--cycles CYCLES.json] [--metrics VAL.json]
+      [--force --reason TEXT]
   clidd-train record --real-pose POSE.json [...] [--real-homography ...] [--metrics ...]
       [--matchers MATCHERS.json] [V ...]
 
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     ship.add_argument("--real-pose", required=True, type=Path,
                       help="clidd-eval pose results holding rows of the shipped file and of "
                            "the candidate, measured in one call")
+    ship.add_argument("--cycles", type=Path, default=None,
+                      help="clidd-eval cycles results holding rows of both files: refuse a "
+                           "candidate whose median rotation cycle error rises beyond the "
+                           "noise on any sequence (sequences that chose no file)")
     ship.add_argument("--force", action="store_true",
                       help="ship although the rule refuses (needs --reason)")
     ship.add_argument("--reason", default=None, help="why, recorded in the manifest")
@@ -93,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
             parser.error("ship takes one --real-homography file")
         homography = args.real_homography[0] if args.real_homography else None
         verdict = judge(args.variant, args.candidate, args.real_pose, homography,
-                        args.weights_dir, rule)
+                        args.weights_dir, rule, args.cycles)
         print(verdict.table())
         if not verdict.ships and not args.force:
             print(f"clidd-train ship: {args.variant} not shipped; the shipped file and the "

@@ -26,6 +26,7 @@ from ..evaluation.compare import (
     auc_interval,
     paired_comparison,
 )
+from ..evaluation.cycles import row_changes
 from ..evaluation.matchers import choose_settings
 from ..evaluation.methods import row_keypoints
 from ..evaluation.pose import LEAVE_ONE_OUT, row_leave_one_scene_out
@@ -148,6 +149,8 @@ class Verdict:
     shipped_auc: float
     candidate_auc: float
     evd_mha3: tuple[float, float] | None  # (shipped, candidate), None when not measured
+    # per sequence (change, low, high) of the median rotation cycle error, degrees
+    cycles: dict[str, tuple[float, float, float]] | None = None
     candidate_row: dict = field(repr=False, default_factory=dict)  # its pose results row
     pose_rows: list[dict] = field(repr=False, default_factory=list)  # the whole results file
     failures: list[str] = field(default_factory=list)
@@ -171,6 +174,9 @@ class Verdict:
             lines.append(f"  EVD MHA@3 {self.evd_mha3[0]:.1f} -> {self.evd_mha3[1]:.1f}")
         else:
             lines.append("  EVD MHA@3 not measured (no --real-homography)")
+        for name, (change, low, high) in (self.cycles or {}).items():
+            lines.append(f"  {name}: median rotation cycle error {change:+.3f} deg "
+                         f"(90 % interval {low:+.3f} .. {high:+.3f})")
         lines += [f"  refused: {reason}" for reason in self.failures] or ["  ships: every "
                                                                           "test passed"]
         return "\n".join(lines)
@@ -181,6 +187,9 @@ class Verdict:
                 **self.comparison.as_dict(),
                 "worst_left_out": worst and {"scene": worst[0], "delta_AUC@10": worst[1]},
                 "evd_MHA@3": list(self.evd_mha3) if self.evd_mha3 else None,
+                "cycle_median_change_deg": self.cycles and {
+                    name: {"change": c[0], "interval": [c[1], c[2]]}
+                    for name, c in self.cycles.items()},
                 "passed": self.ships, "failures": list(self.failures)}
 
 
@@ -212,9 +221,23 @@ def _shipped_sha256(weights_dir: Path, variant: str, manifest: dict) -> str:
     return actual
 
 
+def _cycle_changes(path: Path, shipped_sha: str, candidate_sha: str, variant: str,
+                   candidate: Path, rule: ShipRule) -> dict[str, tuple[float, float, float]]:
+    rows = read_rows(path)
+    before = find_row(rows, shipped_sha, rule.keypoints, f"the shipped {variant}", path)
+    after = find_row(rows, candidate_sha, rule.keypoints, str(candidate), path)
+    try:
+        return row_changes(before, after, rule.draws, rule.seed)
+    except ValueError as exc:
+        raise ShipError(f"{path}: {exc}") from None
+
+
 def judge(variant: str, candidate: Path, pose: Path, homography: Path | None,
-          weights_dir: Path, rule: ShipRule = ShipRule()) -> Verdict:
-    """Apply the shipping rule; raises ShipError when it cannot be applied."""
+          weights_dir: Path, rule: ShipRule = ShipRule(), cycles: Path | None = None
+          ) -> Verdict:
+    """Apply the shipping rule; raises ShipError when it cannot be applied. ``cycles``
+    (clidd-eval cycles results) adds a veto from sequences that chose no file: the candidate
+    must not be worse there beyond the noise."""
     if not Path(candidate).is_file():
         raise ShipError(f"candidate not found: {candidate}")
     manifest = load_manifest(weights_dir)
@@ -236,9 +259,11 @@ def judge(variant: str, candidate: Path, pose: Path, homography: Path | None,
         evd = tuple(float(find_row(rows, sha, rule.keypoints, what, homography)["MHA@3"])
                     for sha, what in ((shipped_sha, f"the shipped {variant}"),
                                       (candidate_sha, str(candidate))))
+    cycle_changes = None if cycles is None else _cycle_changes(
+        cycles, shipped_sha, candidate_sha, variant, candidate, rule)
     verdict = Verdict(variant, shipped_sha, candidate_sha, comparison,
                       float(shipped_row["AUC@10"]), float(candidate_row["AUC@10"]), evd,
-                      candidate_row, pose_rows)
+                      cycle_changes, candidate_row, pose_rows)
     if comparison.low <= 0:
         verdict.failures.append(
             f"the 5th percentile of the AUC@10 change is {comparison.low:+.2f}, not above 0: "
@@ -250,6 +275,11 @@ def judge(variant: str, candidate: Path, pose: Path, homography: Path | None,
                                 f"{worst[1]:+.2f}{carried}")
     if evd is not None and evd[1] < evd[0]:
         verdict.failures.append(f"EVD MHA@3 falls {evd[0]:.1f} -> {evd[1]:.1f}")
+    for name, (change, low, _) in (cycle_changes or {}).items():
+        if low > 0:
+            verdict.failures.append(
+                f"on {name} the median rotation cycle error rises {change:+.3f} deg, beyond "
+                f"the noise (5th percentile {low:+.3f})")
     return verdict
 
 
