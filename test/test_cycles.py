@@ -16,13 +16,13 @@ from clidd_ros.evaluation.cycles import (
     cycle_error_deg,
     median_interval,
     paired_median_change,
-    rotation_angle_deg,
     sequence_cycles,
     summarise,
     triplets,
     undistorted_pixels,
 )
 from clidd_ros.tools.eval_cli import main
+from clidd_ros.vo import CameraModel, rotation_angle_deg
 
 
 def rotation(axis, degrees) -> np.ndarray:
@@ -54,9 +54,9 @@ def test_undistorted_pixels_invert_the_lens_model():
     distorted, _ = cv2.projectPoints(
         np.concatenate([rays.reshape(-1, 2), np.ones((3, 1))], axis=1), np.zeros(3),
         np.zeros(3), camera, distortion)
-    back = undistorted_pixels(distorted.reshape(-1, 2), camera, distortion)
+    back = undistorted_pixels(distorted.reshape(-1, 2), CameraModel(camera, distortion))
     assert np.abs(back - ideal).max() < 0.05
-    assert np.array_equal(undistorted_pixels(ideal, camera, np.zeros(5)), ideal)
+    assert np.array_equal(undistorted_pixels(ideal, CameraModel(camera, np.zeros(5))), ideal)
 
 
 def test_failed_pairs_count_and_fail_their_triplets():
@@ -83,10 +83,8 @@ def test_cycle_errors_are_bounded_by_the_pairs_errors_against_ground_truth():
         pytest.skip("no shipped A48 weights in clidd_ros/weights/manifest.json yet")
     frames = vo_eval.read_bag(vo_eval.DEFAULT_BAG)
     method = clidd_method("A48")
-    info = frames.camera_info
     cycles = sequence_cycles(method.detect, method.match, frames.name, frames.images[:8],
-                             np.asarray(info.k, np.float64).reshape(3, 3),
-                             np.asarray(info.d, np.float64), max_span=4)
+                             CameraModel.from_camera_info(frames.camera_info), max_span=4)
     assert cycles.failed_pairs == 0
 
     def truth_error(a, b):  # recoverPose's R maps camera a's points into camera b

@@ -19,9 +19,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
+from ..vo import CameraModel, rotation_angle_deg
 from .pose import estimate_relative_pose
 
 MAX_SPAN = 12
@@ -36,23 +36,18 @@ def triplets(frames: int, max_span: int = MAX_SPAN) -> list[tuple[int, int, int]
             for j in range(i + 1, last)]
 
 
-def rotation_angle_deg(rotation: np.ndarray) -> float:
-    cosine = (np.trace(rotation) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
-
-
 def cycle_error_deg(r_ij: np.ndarray, r_jl: np.ndarray, r_il: np.ndarray) -> float:
     """Angle of R_il^T R_jl R_ij (rotations map points of the first frame into the second)."""
     return rotation_angle_deg(r_il.T @ r_jl @ r_ij)
 
 
-def undistorted_pixels(points: np.ndarray, camera_matrix: np.ndarray,
-                       distortion: np.ndarray) -> np.ndarray:
+def undistorted_pixels(points: np.ndarray, camera: CameraModel) -> np.ndarray:
     """(N, 2) pixel points with lens distortion removed, in the same camera matrix."""
-    if len(points) == 0 or not np.any(distortion):
-        return points.astype(np.float64)
-    return cv2.undistortPoints(points.reshape(-1, 1, 2).astype(np.float64), camera_matrix,
-                               distortion, P=camera_matrix).reshape(-1, 2)
+    if camera.distortion.size == 0:
+        return np.asarray(points, np.float64)
+    normalised = camera.normalise(points)
+    homogeneous = np.concatenate([normalised, np.ones((len(normalised), 1))], axis=1)
+    return (homogeneous @ camera.K.T)[:, :2]
 
 
 @dataclass
@@ -76,8 +71,8 @@ class SequenceCycles:
 
 def sequence_cycles(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
                     match: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
-                    name: str, images: list[np.ndarray], camera_matrix: np.ndarray,
-                    distortion: np.ndarray, max_span: int = MAX_SPAN,
+                    name: str, images: list[np.ndarray], camera: CameraModel,
+                    max_span: int = MAX_SPAN,
                     threshold_px: float = 1.0) -> SequenceCycles:
     """Detect on every image, estimate the rotation of every pair a triplet needs, and
     return the triplets' cycle errors."""
@@ -86,15 +81,15 @@ def sequence_cycles(detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]
     features = []
     for image in images:
         points, descriptors = detect(image)
-        features.append((undistorted_pixels(points, camera_matrix, distortion), descriptors))
+        features.append((undistorted_pixels(points, camera), descriptors))
     chosen = triplets(len(images), max_span)
     needed = sorted({pair for i, j, last in chosen for pair in ((i, j), (j, last), (i, last))})
     rotations = {}
     for a, b in needed:
         (points0, descriptors0), (points1, descriptors1) = features[a], features[b]
         idx0, idx1 = match(descriptors0, descriptors1)
-        pose = estimate_relative_pose(points0[idx0], points1[idx1], camera_matrix,
-                                      camera_matrix, threshold_px)
+        pose = estimate_relative_pose(points0[idx0], points1[idx1], camera.K, camera.K,
+                                      threshold_px)
         rotations[a, b] = None if pose is None else pose[0]
     errors = []
     for i, j, last in chosen:

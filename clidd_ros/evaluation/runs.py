@@ -165,10 +165,9 @@ def sequence_folders(root: Path) -> list[Path]:
 
 
 def run_cycles(args) -> int:
-    import numpy as np
-
     from ..bagio import BagError
-    from .cycles import THRESHOLDS_DEG, paired_median_change, sequence_cycles, summarise
+    from ..vo import CameraModel
+    from .cycles import THRESHOLDS_DEG, row_changes, sequence_cycles, summarise
     from .vo import read_sequence
 
     _set_threads(args.threads)
@@ -187,25 +186,23 @@ def run_cycles(args) -> int:
                "weights_sha256": method.weights_sha256, "keypoints": method.keypoints,
                "max_span": args.max_span, "sequences": {}}
         for frames in sequences:
-            info = frames.camera_info
-            cycles = sequence_cycles(method.detect, method.match, frames.name, frames.images,
-                                     np.asarray(info.k, np.float64).reshape(3, 3),
-                                     np.asarray(info.d, np.float64), args.max_span,
-                                     args.threshold_px)
-            summary = summarise(cycles)
+            row["sequences"][frames.name] = summarise(sequence_cycles(
+                method.detect, method.match, frames.name, frames.images,
+                CameraModel.from_camera_info(frames.camera_info), args.max_span,
+                args.threshold_px))
+        # against the first method, on the same triplets
+        changes = row_changes(results[0], row) if results else {}
+        for name, summary in row["sequences"].items():
             low, high = summary["median_interval_deg"]
-            line = (f"{method.name:<28} {frames.name:<16} median {summary['median_deg']:.3f} "
+            line = (f"{method.name:<28} {name:<16} median {summary['median_deg']:.3f} "
                     f"({low:.3f} .. {high:.3f})  p90 {summary['p90_deg']:.3f}  "
                     + "  ".join(f"{key} {summary[key]:.1f} %" for key in within)
                     + f"  failed pairs {summary['failed_pairs']}/{summary['pairs']}")
-            if results:  # against the first method, on the same triplets
-                first = results[0]["sequences"][frames.name]
-                change = paired_median_change(first["errors_deg"], summary["errors_deg"],
-                                              summary["frames"], args.max_span)
+            if name in changes:
+                change = changes[name]
                 summary["median_change_vs_first_deg"] = list(change)
                 line += (f"  vs {results[0]['method']}: {change[0]:+.3f} "
                          f"({change[1]:+.3f} .. {change[2]:+.3f})")
-            row["sequences"][frames.name] = summary
             print(line, flush=True)
         results.append(row)
     write_results(args.out, results, cycles_table(results))
