@@ -238,6 +238,8 @@ class Extractor:
                                  self.nms_radius, self.subpixel, torch.get_num_threads())
             try:
                 decision = auto.decide(net_size, key, with_backend, input_kind=input_kind)
+                # current before it is recorded: /diagnostics reads both from another thread
+                self._use(decision.backend)
                 self.backend_decisions[(*net_size, input_kind)] = decision
             finally:  # what the candidates opened goes, unless chosen (now or before)
                 self._release_unchosen(net_size)

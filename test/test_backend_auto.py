@@ -302,6 +302,25 @@ def test_the_pipeline_reports_the_choice_with_the_frame_that_made_it():
 
 
 @needs_engines
+def test_the_choice_is_the_current_backend_before_it_is_recorded(monkeypatch):
+    """/diagnostics reads the decisions and ``backend`` from another thread: a decision once
+    visible must never sit beside the last candidate timed."""
+    extractor = Extractor("A48", weights="random", device="cpu")
+    seen = []
+
+    class Watched(dict):
+        def __setitem__(self, key, decision):
+            seen.append((extractor.backend, decision.backend))
+            super().__setitem__(key, decision)
+
+    extractor.backend_decisions = Watched()
+    # torch is timed first: chosen, it is not the backend the timing left current
+    monkeypatch.setattr(auto, "choose", lambda table: ("torch", "chosen by the test"))
+    extractor(_image())
+    assert seen == [("torch", "torch")]
+
+
+@needs_engines
 def test_the_node_reports_the_choice_in_diagnostics(ros_domain_id):
     pytest.importorskip("rclpy")
     from diagnostic_msgs.msg import DiagnosticArray

@@ -449,10 +449,10 @@ def _node_class():
                 level = max(level, 1)
                 message = ("backend triton fell back to torch" if message == "ok"
                            else f"{message}; backend triton fell back to torch")
-            if extractor.backend_decisions:
+            decisions = list(extractor.backend_decisions.values())  # the worker may add one
+            if decisions:
                 values["backend_auto"] = "; ".join(
-                    f"{choice.label}: {choice.reason}"
-                    for choice in extractor.backend_decisions.values())
+                    f"{choice.label}: {choice.reason}" for choice in decisions)
             if decision is not None:
                 values.update(auto_variant=decision.variant, auto_budget_ms=decision.budget_ms,
                               auto_budget_met=decision.met, auto_reason=decision.reason)
