@@ -402,3 +402,50 @@ def test_the_gpu_training_script_runs_legs_that_resume(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["init"]["path"] == "clidd_ros/weights/U128.pt"
     assert summary["config"]["distil_from"] == "M64" and summary["config"]["device"] == "cpu"
+
+
+def test_the_weight_average_follows_its_definition():
+    from clidd_ros.training.averaging import WeightAverage
+
+    model = torch.nn.Sequential(torch.nn.Linear(1, 1, bias=False), torch.nn.BatchNorm1d(1))
+    with torch.no_grad():
+        model[0].weight.fill_(0.0)
+    average = WeightAverage(model, decay=0.5)
+    for _ in range(2):
+        with torch.no_grad():
+            model[0].weight.fill_(1.0)
+        model[1].num_batches_tracked += 3
+        average.update(model)
+    assert average.state["0.weight"].item() == pytest.approx(0.75)  # 0 -> 0.5 -> 0.75
+    assert average.state["1.num_batches_tracked"].item() == 6  # counts follow the network
+    with pytest.raises(ValueError, match="decay must be in"):
+        WeightAverage(model, decay=1.0)
+    with pytest.raises(ValueError, match="not of this network"):
+        average.load_state_dict({"other": torch.zeros(1)})
+
+
+def test_a_run_with_a_weight_average_exports_it_and_resumes_it(tmp_path):
+    from clidd_ros import Extractor
+    from clidd_ros.training.trainer import TrainConfig, train
+
+    cache = _blob_cache(tmp_path / "cache.npz")
+    out = tmp_path / "run"
+    cfg = TrainConfig(variant="A48", cache=str(cache), out=str(out), iterations=4,
+                      batch_size=2, threads=1, warmup_iterations=0, average_decay=0.5)
+    exported = train(cfg)
+    averaged = torch.load(exported, weights_only=True)
+    last = torch.load(out / "A48_last.pt", weights_only=True)
+    saved = torch.load(out / "checkpoint.pt", weights_only=True)
+    name = next(k for k, v in last.items() if v.is_floating_point() and v.numel() > 8)
+    assert not torch.equal(averaged[name], last[name])  # the average lags the last step
+    torch.testing.assert_close(averaged[name], saved["average"][name].half())
+    torch.testing.assert_close(last[name], saved["model"][name].half())
+    assert json.loads((out / "summary.json").read_text())["weights"] == {
+        "averaged": "A48.pt", "decay": 0.5, "last_step": "A48_last.pt"}
+    Extractor("A48", weights=exported, device="cpu")  # a weights file like any other
+    # resumed, the average goes on from the checkpoint's, not from the last weights
+    cfg.iterations = 5
+    train(cfg, resume=True)
+    after = torch.load(out / "checkpoint.pt", weights_only=True)
+    expected = saved["average"][name].lerp(after["model"][name], 0.5)
+    torch.testing.assert_close(after["average"][name], expected)

@@ -97,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                              "column softmaxes; descriptor sizes may differ")
     parser.add_argument("--distil-weight", type=float, default=1.0,
                         help="weight of that term (default: %(default)s)")
+    parser.add_argument("--average-decay", type=float, default=0.0, metavar="DECAY",
+                        help="also keep an exponential moving average of the weights, "
+                             "started from the first ones (--init's file), and export it as "
+                             "OUT/VARIANT.pt, the last step's as OUT/VARIANT_last.pt; e.g. "
+                             "0.999 (default: off)")
     parser.add_argument("--device", default="cpu",
                         help="where the network trains: cpu, cuda[:N] or auto (cuda when "
                              "available); batches are built on the CPU (default: %(default)s)")
@@ -142,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
                          f"{', '.join(VARIANTS)})")
         if path and not Path(path).is_file():
             parser.error(f"--distil-from: no such file: {path}")
+    if not (args.average_decay == 0 or 0 < args.average_decay < 1):
+        parser.error(f"--average-decay must be in (0, 1), or 0 for none, got "
+                     f"{args.average_decay}")
     if args.distil_weight < 0:
         parser.error(f"--distil-weight must be >= 0, got {args.distil_weight}")
     from ..extractor import resolve_device
@@ -168,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                       parallax_fraction=args.parallax_fraction,
                       detection_target=args.detection_target, device=args.device,
                       distil_from=args.distil_from, distil_weight=args.distil_weight,
+                      average_decay=args.average_decay,
                       homography=HomographyRanges(max_rotation_deg=args.rotation,
                                                   scale=args.scale,
                                                   max_perspective=args.perspective))

@@ -16,6 +16,7 @@ from tqdm import tqdm
 from ..extractor import resolve_device
 from ..model import build_model, get_config
 from ..model.weights import load_into, read_state_dict, sha256_of, shipped_path
+from .averaging import WeightAverage
 from .data import HomographyRanges, make_pair, photometric
 from .losses import (
     dual_softmax_loss,
@@ -66,6 +67,9 @@ class TrainConfig:
     # (losses.similarity_distillation_loss): "VARIANT" (its shipped file) or "VARIANT=PATH"
     distil_from: str | None = None
     distil_weight: float = 1.0
+    # > 0: also keep an exponential moving average of the weights (averaging.WeightAverage),
+    # exported as OUT/VARIANT.pt; the last step's weights go to OUT/VARIANT_last.pt
+    average_decay: float = 0.0
 
     @property
     def loss_weights(self) -> tuple[float, float, float]:
@@ -273,15 +277,20 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
         data.append({"distilled_from": distilled_from})
     start_iter, elapsed_before = 0, 0.0
     segment = LrSegment(peak_lr=cfg.lr)
+    average = WeightAverage(model, cfg.average_decay) if cfg.average_decay > 0 else None
     if resume and checkpoint_path.is_file():
         state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_iter, elapsed_before = int(state["iteration"]), float(state["elapsed_s"])
         segment = resumed_segment(cfg, state)
+        if average is not None:
+            average.load_state_dict(state.get("average", model.state_dict()))
     else:
         if init is not None:
             load_into(model, read_state_dict(init), str(init))
+            if average is not None:
+                average.load_state_dict(model.state_dict())
             # kept beside the checkpoint, so a resumed run still says where it began
             (out / "init.json").write_text(json.dumps(
                 {"path": str(init), "sha256": sha256_of(Path(init))}, indent=2))
@@ -317,6 +326,8 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
+            if average is not None:
+                average.update(model)
             iteration += 1
             last = {k: float(v.detach()) for k, v in losses.items()}
             writer.writerow({"iteration": iteration, "elapsed_s": round(elapsed, 1), "lr": lr,
@@ -327,18 +338,24 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             if iteration % cfg.checkpoint_every == 0:
                 log_file.flush()
                 _save_checkpoint(checkpoint_path, model, optimizer, iteration,
-                                 time.time() - started, cfg, segment)
+                                 time.time() - started, cfg, segment, average)
     wall = time.time() - started
-    _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall, cfg, segment)
+    _save_checkpoint(checkpoint_path, model, optimizer, iteration, wall, cfg, segment, average)
     exported = out / f"{cfg.variant}.pt"
-    torch.save({k: (v.half() if v.is_floating_point() else v).cpu()
-                for k, v in model.state_dict().items()}, exported)
+    if average is None:
+        _export(model.state_dict(), exported)
+    else:
+        _export(average.state, exported)
+        _export(model.state_dict(), out / f"{cfg.variant}_last.pt")
     summary = {"variant": cfg.variant, "iterations": iteration, "wall_time_s": round(wall, 1),
                "machine": f"{platform.machine()} {platform.processor() or ''} "
                           f"{torch.get_num_threads()} threads".strip(),
                "device": torch.cuda.get_device_name(device) if device.type == "cuda"
                else "cpu",
                "final_losses": last, "config": asdict(cfg), "data": data}
+    if average is not None:  # which file is which: the average is the run's weights
+        summary["weights"] = {"averaged": exported.name, "decay": cfg.average_decay,
+                              "last_step": f"{cfg.variant}_last.pt"}
     if (out / "init.json").is_file():
         summary["init"] = json.loads((out / "init.json").read_text())
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -352,13 +369,22 @@ def _log_header(log_path: Path) -> list[str]:
         return next(csv.reader(handle), LOG_FIELDS)
 
 
+def _export(state: dict[str, torch.Tensor], path: Path) -> None:
+    """A weights file as shipped: float tensors in half precision, on the CPU."""
+    torch.save({k: (v.half() if v.is_floating_point() else v).cpu() for k, v in state.items()},
+               path)
+
+
 def _save_checkpoint(path: Path, model, optimizer, iteration: int, elapsed: float,
-                     cfg: TrainConfig, segment: LrSegment) -> None:
+                     cfg: TrainConfig, segment: LrSegment,
+                     average: WeightAverage | None = None) -> None:
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-                "iteration": iteration, "elapsed_s": elapsed,
-                "progress": _progress(cfg, iteration, elapsed), "lr_segment": asdict(segment)},
-               tmp)
+    state = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+             "iteration": iteration, "elapsed_s": elapsed,
+             "progress": _progress(cfg, iteration, elapsed), "lr_segment": asdict(segment)}
+    if average is not None:
+        state["average"] = average.state
+    torch.save(state, tmp)
     tmp.replace(path)
 
 
