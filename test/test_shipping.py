@@ -264,7 +264,9 @@ def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figure
     candidate.write_bytes(b"fine-tuned weights")
     summary = json.loads((candidate.parent / "summary.json").read_text())
     data = [{"file": "cache/a.npz", "sha256": "cd" * 32, "images_sha256": "ef" * 32}]
-    summary.update({"data": data, "init": {"path": "x/A48.pt", "sha256": shipped_sha}})
+    summary.update({"data": data, "init": {"path": "x/A48.pt", "sha256": shipped_sha},
+                    "weights": {"averaged": candidate.name, "decay": 0.999,
+                                "last_step": "A48_last.pt"}})
     (candidate.parent / "summary.json").write_text(json.dumps(summary))
     keys = [(s, f"{i}.jpg", f"{i + 1}.jpg") for s in ("a", "b") for i in range(40)]
     base = {k: 2.0 + (i % 7) for i, k in enumerate(keys)}
@@ -282,6 +284,7 @@ def test_a_shipped_entry_records_its_run_and_never_inherits_the_old_files_figure
     # what it was fine-tuned from, with what that file had cost
     assert entry["fine_tuned_from"] == {"sha256": shipped_sha, "iterations": 7,
                                         "wall_time_s": 3000.1}
+    assert entry["weight_average"] == {"decay": 0.999, "file_shipped": "average"}
     assert "metrics" not in entry  # the old file's synthetic figures are not this file's
     assert entry["real_metrics"]["pose"]["AUC@10"] == rows[1]["AUC@10"]
 

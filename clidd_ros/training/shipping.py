@@ -341,6 +341,10 @@ def ship(verdict: Verdict, candidate: Path, weights_dir: Path,
     }
     if "init" in summary:
         entry["fine_tuned_from"] = _origin(summary["init"], previous)
+    if "weights" in summary:  # a run with a weight average exports two files
+        averaged = Path(candidate).name == summary["weights"]["averaged"]
+        entry["weight_average"] = {"decay": summary["weights"]["decay"],
+                                   "file_shipped": "average" if averaged else "last step"}
     entry["real_metrics"] = {"pose": {
         **pose_record(verdict.candidate_row, rule.keypoints, rule.draws, rule.seed),
         "candidates_sha256": candidates_measured(previous, verdict.pose_rows,
