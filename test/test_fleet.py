@@ -232,7 +232,30 @@ def test_chunked_bags_equal_unchunked(inputs, weights, tmp_path, capsys, ray_ins
             assert len(row["worker"].split(",")) == 2  # both workers took chunks
 
 
+class GatedWorker(RayFleetWorker):
+    """A worker that holds still after its tenth message until the file ``gate`` exists: the
+    test kills one mid-bag however fast or loaded the machine is (two 30-frame bags do not
+    overlap by themselves when one worker starts late)."""
+
+    gate = ""
+
+    def __init__(self, settings, name, stop=lambda: False):
+        super().__init__(settings, name, stop)
+        polls = 0
+
+        def gated_stop() -> bool:  # polled between messages
+            nonlocal polls
+            polls += 1
+            while polls > 10 and not os.path.exists(self.gate):
+                time.sleep(0.02)
+            return stop()
+
+        self.stop = gated_stop
+
+
 def test_a_killed_worker_is_restarted_and_the_run_completes(weights, tmp_path, ray_instance):
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers lack test/
+    GatedWorker.gate = str(tmp_path / "gate")
     folder = tmp_path / "in"
     for name in ("p", "q"):
         generate(folder / name, 30, "--width", "192", "--height", "144")
@@ -249,17 +272,18 @@ def test_a_killed_worker_is_restarted_and_the_run_completes(weights, tmp_path, r
     run = {}
     thread = threading.Thread(target=lambda: run.update(summary=run_fleet(
         jobs, tmp_path / "out", settings, "ray", workers=2, progress=False,
-        engine_ready=engines.append)))
+        engine_ready=engines.append, ray_worker_class=GatedWorker)))
     thread.start()
     deadline = time.monotonic() + 120
     while not engines and time.monotonic() < deadline:
         time.sleep(0.05)
     engine = engines[0]
-    # both bags begun (one per worker, so worker 0 is mid-task), some frames done
+    # both bags begun (one per worker, each held mid-bag at the gate)
     while (len(list((tmp_path / "out").glob(".*.partial-*"))) < 2
-           or ray.get(engine.board.total.remote()) < 5) and time.monotonic() < deadline:
+           and time.monotonic() < deadline):
         time.sleep(0.05)
     os.kill(engine.pids[0], signal.SIGKILL)
+    (tmp_path / "gate").touch()  # the other worker and the replacement go on
     thread.join(timeout=180)
     assert not thread.is_alive()
     summary = run["summary"]
