@@ -377,7 +377,7 @@ def test_a_pack_trains_like_its_cache_in_legs_that_resume(tmp_path):
 @pytest.mark.slow
 def test_the_gpu_training_script_runs_legs_that_resume(tmp_path):
     """scripts/gpu_train_128.sh, here on the CPU (DEVICE=cpu): each call is one leg from the
-    shipped file (then from the checkpoint), distilling the shipped M64, outputs in $OUT."""
+    shipped file (then from the checkpoint), with a weight average, outputs in $OUT."""
     import os
     import subprocess
     import sys
@@ -398,10 +398,13 @@ def test_the_gpu_training_script_runs_legs_that_resume(tmp_path):
                        env=env, check=True, capture_output=True, timeout=600)
         log = np.genfromtxt(out / str(run).lstrip("/") / "log.csv", delimiter=",",
                             names=True, ndmin=1)
-        assert len(log) == leg and (log["kd"] > 0).all()
+        assert len(log) == leg
+        assert (out / str(run).lstrip("/") / "U128_last.pt").is_file()
     summary = json.loads((run / "summary.json").read_text())
     assert summary["init"]["path"] == "clidd_ros/weights/U128.pt"
-    assert summary["config"]["distil_from"] == "M64" and summary["config"]["device"] == "cpu"
+    assert summary["config"]["device"] == "cpu"
+    assert summary["weights"]["decay"] == 0.999
+    assert summary["config"]["homography"]["max_rotation_deg"] == 35
 
 
 def test_the_weight_average_follows_its_definition():
