@@ -11,8 +11,8 @@
 # Each call:    run(command="bash scripts/gpu_train_128.sh U128 7",
 #                   carry=["cache/pack_384_s0.npz", "runs/gpu_U128"])
 # The run folder resumes from its checkpoint; each leg exports VARIANT.pt (the average),
-# VARIANT_last.pt, summary.json and log.csv to $OUT/runs/gpu_VARIANT. Judge the result here with clidd-eval pose and
-# `clidd-train ship` like any other candidate.
+# VARIANT_last.pt, summary.json and log.csv to $OUT/runs/gpu_VARIANT. Judge the result here
+# with clidd-eval pose and `clidd-train ship` like any other candidate.
 set -euo pipefail
 variant=${1:-U128}
 minutes=${2:-7}

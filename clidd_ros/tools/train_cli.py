@@ -147,9 +147,12 @@ def main(argv: list[str] | None = None) -> int:
                          f"{', '.join(VARIANTS)})")
         if path and not Path(path).is_file():
             parser.error(f"--distil-from: no such file: {path}")
-    if not (args.average_decay == 0 or 0 < args.average_decay < 1):
-        parser.error(f"--average-decay must be in (0, 1), or 0 for none, got "
-                     f"{args.average_decay}")
+    if args.average_decay != 0:
+        from ..training.averaging import check_decay
+        try:
+            check_decay(args.average_decay)
+        except ValueError as exc:
+            parser.error(f"--average-decay (0 for none): {exc}")
     if args.distil_weight < 0:
         parser.error(f"--distil-weight must be >= 0, got {args.distil_weight}")
     from ..extractor import resolve_device

@@ -9,13 +9,18 @@ from __future__ import annotations
 import torch
 
 
+def check_decay(decay: float) -> None:
+    """ValueError unless ``decay`` is in (0, 1)."""
+    if not 0.0 < decay < 1.0:
+        raise ValueError(f"the average's decay must be in (0, 1), got {decay}")
+
+
 class WeightAverage:
     """``decay`` * average + (1 - decay) * weights after every step, parameters and floating
     buffers alike (batch-norm statistics); integer buffers follow the network."""
 
     def __init__(self, model: torch.nn.Module, decay: float):
-        if not 0.0 < decay < 1.0:
-            raise ValueError(f"the average's decay must be in (0, 1), got {decay}")
+        check_decay(decay)
         self.decay = decay
         self.state = {name: value.detach().clone() for name, value in model.state_dict().items()}
 

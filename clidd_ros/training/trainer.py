@@ -277,20 +277,17 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
         data.append({"distilled_from": distilled_from})
     start_iter, elapsed_before = 0, 0.0
     segment = LrSegment(peak_lr=cfg.lr)
-    average = WeightAverage(model, cfg.average_decay) if cfg.average_decay > 0 else None
+    saved_average = None
     if resume and checkpoint_path.is_file():
         state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         start_iter, elapsed_before = int(state["iteration"]), float(state["elapsed_s"])
         segment = resumed_segment(cfg, state)
-        if average is not None:
-            average.load_state_dict(state.get("average", model.state_dict()))
+        saved_average = state.get("average")
     else:
         if init is not None:
             load_into(model, read_state_dict(init), str(init))
-            if average is not None:
-                average.load_state_dict(model.state_dict())
             # kept beside the checkpoint, so a resumed run still says where it began
             (out / "init.json").write_text(json.dumps(
                 {"path": str(init), "sha256": sha256_of(Path(init))}, indent=2))
@@ -298,6 +295,11 @@ def train(cfg: TrainConfig, resume: bool = False, init: Path | None = None) -> P
             (out / "init.json").unlink()
         if log_path.exists():
             log_path.unlink()
+    average = None
+    if cfg.average_decay > 0:  # from the weights this run (or leg) begins with
+        average = WeightAverage(model, cfg.average_decay)
+        if saved_average is not None:
+            average.load_state_dict(saved_average)
     rng = np.random.default_rng(cfg.seed + start_iter)
     (out / "config.json").write_text(json.dumps({**asdict(cfg), "data": data}, indent=2))
     new_log = not log_path.exists()
