@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -211,6 +212,49 @@ def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain
     assert all(np.array_equal(a.data, b.data) for a, b in zip(images, original))
 
 
+def test_play_waits_for_as_many_readers_as_it_is_told(tmp_path, ros_domain_id):
+    """--subscribers 2: one reader does not stand in for two (a demo's monitor matched first
+    while the extractor's reader came seconds later and missed the first frames). With one
+    recorder the player waits its whole timeout and says who is missing; with two it plays
+    as soon as both are matched, and each records every frame."""
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
+    mono = fixtures.MONO_TOPIC
+
+    def replay(recorders: int, wait_s: int) -> tuple[str, list[Path]]:
+        outs = [tmp_path / f"{recorders}_{i}" for i in range(recorders)]
+        procs = [start([*bag_cli, "record", out, "--topics", mono, "--idle-timeout", "3"], env,
+                       tmp_path / f"{out.name}.log") for out in outs]
+        try:
+            player = subprocess.run(
+                [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono,
+                 "--wait-for-subscribers", str(wait_s), "--subscribers", "2",
+                 "--start-delay", "2"],
+                env=env, cwd=REPO, capture_output=True, text=True, timeout=wait_s + 60)
+            assert player.returncode == 0, player.stderr
+            for proc in procs:
+                proc.wait(timeout=60)
+        finally:
+            stop_all(procs)
+        return player.stdout, outs
+
+    said, (alone,) = replay(1, 8)
+    assert f"warning: subscribers missing after 8.0 s on {mono} (1 of 2); playing anyway" \
+        in said, said
+    assert len(read_topic(alone, mono)) == 20
+    said, outs = replay(2, 120)
+    assert "subscribed after" in said and "missing" not in said, said
+    assert [len(read_topic(out, mono)) for out in outs] == [20, 20]
+
+
+def test_play_refuses_fewer_than_one_subscriber():
+    from clidd_ros.bagio import BagError
+    from clidd_ros.rosio.bags import play
+
+    with pytest.raises(BagError, match="--subscribers must be at least 1, got 0"):
+        play(BAGS / "planar_flight", wait_for_subscribers=1, subscribers=0)
+
+
 def exit_counts(log_text: str, prog: str) -> dict[str, int]:
     """The counters of a node's exit line (`<prog>: stopped; counted received 20, ...`)."""
     line = next(line for line in log_text.splitlines() if line.startswith(f"{prog}: stopped"))
@@ -241,7 +285,7 @@ def test_replay_on_a_new_machine_loses_no_frame(tmp_path, ros_domain_id):
              "--rate", str(rate)],
             env=env, cwd=REPO, capture_output=True, text=True, timeout=400)
         assert player.returncode == 0 and f"{mono} 20" in player.stdout, player.stderr
-        assert "no subscriber" not in player.stdout + player.stderr
+        assert "subscribers missing" not in player.stdout + player.stderr
         assert "subscribed after" in player.stdout  # it waited for the warm-up
         time.sleep(3)  # the last frame's extraction
     finally:

@@ -262,8 +262,10 @@ def test_demo_on_a_generated_bag(ros_domain_id, tmp_path):
     # size before it subscribed.
     assert re.search(r"^extractor ready: A48, backend torch, warmed up at 320x240 in ",
                      done.stdout, re.MULTILINE), done.stdout
-    # A live line per frame that came out (the first may be dropped while discovery settles:
-    # the summary counts it).
+    # Every frame came out: the player waited for both readers (the extractor's and the
+    # demo's own) before it played.
+    assert "frames out 6," in done.stdout and "drops: 0 frames" in done.stdout, done.stdout
+    assert "never reached the extractor 0;" in done.stdout, done.stdout
     assert re.search(r"^frame +\d+: +\d+ keypoints", done.stdout, re.MULTILINE), done.stdout
     assert (out / "features_matches" / "metadata.yaml").is_file()
     from clidd_ros.bagio import BagReader

@@ -62,15 +62,19 @@ def parse_remaps(remaps: list[str]) -> dict[str, str]:
 def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
          topics: list[str] | None = None, remaps: list[str] = (),
          wait_for_subscribers: float = 0.0, start_delay: float = 0.5,
+         subscribers: int = 1,
          stop: Callable[[], bool] = lambda: False,
          log: Callable[[str], None] = print) -> dict[str, int]:
     """Publish a bag's messages with their recorded spacing divided by ``rate``.
 
-    ``wait_for_subscribers`` > 0: first wait up to that many seconds until every image topic
-    has a subscriber. Returns messages published per (output) topic.
+    ``wait_for_subscribers`` > 0: first wait up to that many seconds until each image topic's
+    writer is matched with ``subscribers`` readers and with every reader the graph shows on
+    the topic. Returns messages published per (output) topic.
     """
     if not rate > 0:
         raise BagError(f"--rate must be positive, got {rate}")
+    if subscribers < 1:
+        raise BagError(f"--subscribers must be at least 1, got {subscribers}")
     mapping = parse_remaps(list(remaps))
     with BagReader(bag_path) as reader:
         known = reader.topics()
@@ -92,20 +96,7 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
             image_pubs = [publishers[c.id] for c in connections
                           if c.msgtype in SENSOR_TYPES[:2]]
             if wait_for_subscribers > 0:
-                # A clidd extractor with warmup_size subscribes once it is ready: seconds.
-                log(f"waiting up to {wait_for_subscribers:g} s for a subscriber on "
-                    f"{', '.join(p.topic_name for p in image_pubs)}")
-                started = time.monotonic()
-                while not stop() and time.monotonic() < started + wait_for_subscribers and \
-                        not all(p.get_subscription_count() for p in image_pubs):
-                    time.sleep(0.05)
-                missing = [p.topic_name for p in image_pubs if not p.get_subscription_count()]
-                if missing:
-                    log(f"warning: no subscriber after {wait_for_subscribers:.1f} s on "
-                        f"{', '.join(missing)}; playing anyway")
-                else:
-                    log(f"subscribed after {time.monotonic() - started:.1f} s; playing in "
-                        f"{start_delay:g} s")
+                _wait_for_readers(node, image_pubs, subscribers, wait_for_subscribers, stop, log)
             time.sleep(start_delay)
             counts = {p.topic_name: 0 for p in publishers.values()}
             while not stop():
@@ -117,6 +108,32 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
             return counts
         finally:
             rclpy.try_shutdown()
+
+
+def unmatched_readers(node, publisher, subscribers: int) -> int:
+    """Readers ``publisher``'s writer still lacks: at least ``subscribers``, and every reader
+    the graph shows on its topic (one already matched does not stand in for another)."""
+    wanted = max(subscribers, node.count_subscribers(publisher.topic_name))
+    return max(wanted - publisher.get_subscription_count(), 0)
+
+
+def _wait_for_readers(node, publishers, subscribers: int, timeout: float, stop, log) -> None:
+    # A clidd extractor with warmup_size subscribes once it is ready: seconds.
+    names = ", ".join(p.topic_name for p in publishers)
+    log(f"waiting up to {timeout:g} s for {subscribers} subscriber"
+        f"{'s' if subscribers > 1 else ''} on {names}")
+    started = time.monotonic()
+    while not stop() and time.monotonic() < started + timeout and \
+            any(unmatched_readers(node, p, subscribers) for p in publishers):
+        time.sleep(0.05)
+    missing = [f"{p.topic_name} ({p.get_subscription_count()} of "
+               f"{max(subscribers, node.count_subscribers(p.topic_name))})"
+               for p in publishers if unmatched_readers(node, p, subscribers)]
+    if missing:
+        log(f"warning: subscribers missing after {timeout:.1f} s on {', '.join(missing)}; "
+            "playing anyway")
+    else:
+        log(f"subscribed after {time.monotonic() - started:.1f} s; playing")
 
 
 def _let_last_messages_leave(publishers, timeout: float = 2.0, linger: float = 0.3) -> None:

@@ -248,6 +248,13 @@ def stop_node(process: subprocess.Popen, timeout: float = 15.0) -> int:
         return process.wait()
 
 
+def _unreceived(played: int, extractor: dict[str, str]) -> str:
+    """Frames played that the extractor never counted as received (published before its
+    reader was matched, or lost on the way), from its last diagnostics."""
+    received = extractor.get("received")
+    return str(max(played - int(received), 0)) if received is not None else "?"
+
+
 def summary(record: Record, played: int, seconds: float) -> list[str]:
     frames = [record.frames[s] for s in sorted(record.frames)]
     out = [f for f in frames if f.keypoints is not None]
@@ -264,7 +271,8 @@ def summary(record: Record, played: int, seconds: float) -> list[str]:
 
     lines = [f"frames in {played}, frames out {len(out)}, matched pairs {len(matches)} "
              f"in {seconds:.1f} s",
-             f"drops: {played - len(out)} frames without features (extractor: dropped "
+             f"drops: {played - len(out)} frames without features (never reached the "
+             f"extractor {_unreceived(played, extractor)}; extractor: dropped "
              f"{extractor.get('dropped', '?')}, lost in transport "
              f"{extractor.get('lost_in_transport', '?')}, malformed "
              f"{extractor.get('malformed', '?')})",
@@ -328,7 +336,8 @@ def run(args) -> int:
                 player = subprocess.run([sys.executable, "-m", "clidd_ros.tools.bag_cli", "play",
                                          str(args.bag), "--topics", args.topic, "--rate",
                                          str(args.rate), "--wait-for-subscribers",
-                                         str(PLAY_WAIT_S), "--start-delay", "2"],
+                                         str(PLAY_WAIT_S), "--subscribers", "2",
+                                         "--start-delay", "2"],
                                         stdout=subprocess.DEVNULL, timeout=play_timeout)
                 if player.returncode == 0:
                     played = frames_in_bag

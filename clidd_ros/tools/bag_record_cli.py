@@ -52,8 +52,11 @@ def add_play_parser(sub) -> None:
     p.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
                    help="publish topic FROM as TO (repeatable)")
     p.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
-                   help="wait up to SECONDS until every image topic has a subscriber "
-                        "(matched with our writer)")
+                   help="wait up to SECONDS until every image topic's writer is matched "
+                        "with --subscribers readers and every reader the graph shows there")
+    p.add_argument("--subscribers", type=int, default=1, metavar="N",
+                   help="with --wait-for-subscribers: how many readers each image topic "
+                        "needs (default 1; 2 for a node and a recorder)")
     p.add_argument("--start-delay", type=float, default=0.5,
                    help="seconds between that and the first message (default 0.5): the "
                         "subscriber makes its own end of the match, under load seconds "
@@ -85,6 +88,6 @@ def run_play(args, stop) -> int:
     from ..rosio.bags import play
 
     counts = play(args.bag, args.rate, args.loop, args.topics, args.remap,
-                  args.wait_for_subscribers, args.start_delay, stop=stop)
+                  args.wait_for_subscribers, args.start_delay, args.subscribers, stop=stop)
     print("published " + ", ".join(f"{t} {n}" for t, n in counts.items()))
     return 0
