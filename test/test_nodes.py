@@ -621,6 +621,21 @@ def test_matcher_parameters(ros):
     assert node.matcher.settings.method == "mnn"
 
 
+def test_integers_are_taken_for_decimal_parameters(ros):
+    """`-p temperature:=10` and `ros2 param set ... threshold 1`: rclpy types parameters
+    strictly and would refuse an integer for a decimal; the nodes take it as the decimal."""
+    node = matcher(ros, Parameter("temperature", value=10), Parameter("method", value="mnn"))
+    assert node.get_parameter("temperature").value == 10.0
+    assert isinstance(node.get_parameter("temperature").value, float)
+    assert node.matcher.settings.temperature == 10.0
+    result = ros.set_parameters(node.get_name(), [Parameter("threshold", value=1)])
+    assert result.successful, result.reason
+    assert node.get_parameter("threshold").value == 1.0 and node.matcher.settings.threshold == 1.0
+    # a string stays a type error, with rclpy's reason
+    result = ros.set_parameters(node.get_name(), [Parameter("threshold", value="high")])
+    assert not result.successful
+
+
 def test_matcher_threads_parameter_sets_torch_threads(ros):
     """`threads` sets torch's threads for the process at configure (diagnostics report them);
     0 leaves them as they are."""

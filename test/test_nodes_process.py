@@ -306,6 +306,22 @@ def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ro
     assert reason in output
 
 
+@pytest.mark.parametrize(("value", "reason"), [
+    ("warmup_size:=640x480", 'parameter warmup_size: "640x480" is a string, it takes a list of '
+                             "integers (its default: warmup_size:=[0, 0])"),
+    ("warmup_size:=[]", "parameter warmup_size: an empty value has no type; it takes a list of "
+                        "integers"),
+    ("max_keypoints:=true", "parameter max_keypoints: true is a boolean, it takes an integer"),
+])
+def test_a_value_of_the_wrong_type_is_one_line_and_exit_2(value, reason, ros_domain_id):
+    done = subprocess.run([str(BIN / "clidd-extractor"), "--ros-args", "-p", value],
+                          capture_output=True, text=True, env=os.environ.copy(), timeout=120)
+    errors = done.stderr.strip()
+    assert done.returncode == 2, done.stdout + errors
+    assert len(errors.splitlines()) == 1 and "Traceback" not in done.stdout, errors
+    assert errors.startswith(f"clidd-extractor: cannot start: {reason}"), errors
+
+
 def wait_for_output(node: NodeProcess, text: str, timeout: float = 120.0) -> None:
     deadline = time.monotonic() + timeout
     while text not in node.output():

@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .diagnostics import Health
-from .params import MANAGED_PARAMS, Param, declare_params
+from .params import MANAGED_PARAMS, Param, declare_params, params_as_declared
 
 
 class StartupError(RuntimeError):
@@ -70,6 +70,8 @@ class NodeBody:
         values = declare_params(self, self.PARAMS)
         if not self._body_callbacks:
             self._body_callbacks = True
+            self.add_pre_set_parameters_callback(
+                functools.partial(params_as_declared, self.PARAMS))
             self.add_on_set_parameters_callback(self._on_set_parameters)
             after = getattr(self, "_after_set_parameters", None)
             if after is not None:
@@ -198,8 +200,7 @@ def managed_requested(node_name: str, context, kwargs: dict[str, Any]) -> bool:
                                                 "enable_rosout": False})
     try:
         (param,) = MANAGED_PARAMS
-        return bool(probe.declare_parameter(param.name, param.default,
-                                            param.descriptor()).value)
+        return bool(declare_params(probe, MANAGED_PARAMS)[param.name])
     finally:
         probe.destroy_node()
 

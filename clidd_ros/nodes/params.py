@@ -57,25 +57,89 @@ class Param:
         return None
 
 
+def as_declared_type(default, value):
+    """``value`` as the type ``default`` fixes, where that loses nothing: an integer (or a
+    list of them) for a decimal parameter, so `-p target_fps:=30` works as 30.0 (rclpy types
+    parameters strictly and would refuse it); None when nothing needs converting."""
+    def whole(item) -> bool:
+        return isinstance(item, int) and not isinstance(item, bool)
+
+    if isinstance(default, float) and whole(value):
+        return float(value)
+    if isinstance(default, list | tuple) and default and isinstance(default[0], float) \
+            and isinstance(value, list | tuple) and value and all(map(whole, value)):
+        return [float(item) for item in value]
+    return None
+
+
+_NOUNS = {bool: ("a boolean", "booleans"), int: ("an integer", "integers"),
+          float: ("a decimal number", "decimal numbers"), str: ("a string", "strings")}
+
+
+def kind_of(value) -> str:
+    """What a parameter value is, in words (for the type-mismatch message)."""
+    if isinstance(value, list | tuple):
+        return f"a list of {_NOUNS[type(value[0])][1]}" if value and type(value[0]) in _NOUNS \
+            else "a list"
+    return _NOUNS.get(type(value), (type(value).__name__,))[0]
+
+
 def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
     """Declare every parameter (overrides from --ros-args apply) and return the values.
 
-    A start-up value outside the choices raises ValueError: the node refuses to
-    start instead of running with a setting it would reject at run time.
-    A parameter already declared (a managed node configured before) keeps its current value.
+    An integer given for a decimal parameter is taken as the decimal (:func:`as_declared_type`);
+    a value of another type raises ValueError naming the parameter, what was given and what it
+    takes. A start-up value outside the choices raises ValueError: the node refuses to start
+    instead of running with a setting it would reject at run time. A parameter already
+    declared (a managed node configured before) keeps its current value.
     """
+    # rclpy keeps the --ros-args / --params-file values here and has no public getter.
+    overrides = getattr(node, "_parameter_overrides", {})
     values = {}
     for param in params:
         if node.has_parameter(param.name):
             values[param.name] = node.get_parameter(param.name).value
             continue
-        values[param.name] = node.declare_parameter(param.name, param.default,
-                                                    param.descriptor()).value
+        given = overrides[param.name].value if param.name in overrides else None
+        converted = as_declared_type(param.default, given)
+        takes = f"it takes {kind_of(param.default)} (its default: {param.name}:=" \
+                f"{_yaml_scalar(param.default)})"
+        if param.name in overrides and given is None:  # `[]` or `~`: rcl gives it no type
+            raise ValueError(f"parameter {param.name}: an empty value has no type; {takes}")
+        if converted is None and given is not None and not _empty_list(given) and \
+                not _empty_list(param.default) and kind_of(given) != kind_of(param.default):
+            raise ValueError(f"parameter {param.name}: {_yaml_scalar(given)} is "
+                             f"{kind_of(given)}, {takes}")
+        if converted is None:
+            declared = node.declare_parameter(param.name, param.default, param.descriptor())
+        else:
+            declared = node.declare_parameter(param.name, converted, param.descriptor(),
+                                              ignore_override=True)
+        values[param.name] = declared.value
     problems = [p.problem(values[p.name]) for p in params]
     problems = [text for text in problems if text]
     if problems:
         raise ValueError("; ".join(problems))
     return values
+
+
+def _empty_list(value) -> bool:
+    # an empty list has no element type to compare: rclpy's own check decides
+    return isinstance(value, list | tuple) and not value
+
+
+def params_as_declared(params: Sequence[Param], changes: list) -> list:
+    """A pre-set callback's work: the changes with integers for decimal parameters made
+    decimals, so `ros2 param set NODE threshold 1` behaves as at start-up."""
+    from rclpy.parameter import Parameter
+
+    by_name = {p.name: p for p in params}
+    out = []
+    for change in changes:
+        spec = by_name.get(change.name)
+        converted = as_declared_type(spec.default, change.value) if spec else None
+        out.append(change if converted is None else Parameter(change.name, value=converted))
+    return out
 
 
 def check_params(params: Sequence[Param], changes) -> str | None:
