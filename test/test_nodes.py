@@ -656,6 +656,25 @@ def test_matcher_threads_parameter_sets_torch_threads(ros):
         torch.set_num_threads(before)
 
 
+def test_a_misspelt_parameter_is_named_not_ignored_in_silence(ros, capfd):
+    node = extractor(ros, Parameter("max_keypoint", value=512))
+    assert node.get_parameter("max_keypoints").value == 1024  # rclpy ignored it
+    err = capfd.readouterr().err
+    assert "parameter max_keypoint is not one of this node's and is ignored (did you mean " \
+           "max_keypoints?)" in err, err
+
+
+@pytest.mark.parametrize("preset", sorted((Path(__file__).parents[1] / "config" / "presets")
+                                          .glob("*.yaml")), ids=lambda path: path.stem)
+def test_presets_name_only_extractor_parameters(preset):
+    import yaml
+
+    from clidd_ros.nodes import extractor_node
+
+    values = yaml.safe_load(preset.read_text())["/**"]["ros__parameters"]
+    assert set(values) <= {p.name for p in extractor_node.PARAMS}
+
+
 @pytest.mark.parametrize("name", ["extractor", "matcher"])
 def test_config_files_hold_every_default(name):
     import yaml

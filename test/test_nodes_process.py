@@ -286,10 +286,14 @@ def test_demo_refuses_without_shipped_weights(tmp_path, ros_domain_id):
 
 
 @pytest.mark.parametrize("script", ["clidd-extractor", "clidd-matcher", "clidd-vo"])
-@pytest.mark.parametrize("fault", ["missing", "broken", "rcl_refuses", "directory"])
+@pytest.mark.parametrize("fault", ["missing", "broken", "rcl_refuses", "directory",
+                                   "no_parameters"])
 def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ros_domain_id):
     path = {"missing": tmp_path / "nope.yaml", "broken": tmp_path / "broken.yaml",
-            "rcl_refuses": tmp_path / "mixed.yaml", "directory": tmp_path}[fault]
+            "rcl_refuses": tmp_path / "mixed.yaml", "directory": tmp_path,
+            "no_parameters": tmp_path / "camera.yaml"}[fault]
+    if fault == "no_parameters":  # YAML, but not a parameters file (rcl takes it silently)
+        path.write_text("image_width: 640\nimage_height: 480\ncamera_name: usb_cam\n")
     if fault == "broken":
         path.write_text("/**:\n  ros__parameters:\n    max_keypoints: [1, 2\n")
     if fault == "rcl_refuses":  # YAML, but rcl takes no array of mixed types
@@ -302,7 +306,7 @@ def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ro
     assert output.startswith(f"{script}: cannot start: --params-file {path}: "), output
     reason = {"missing": "no such file", "broken": "not valid YAML at line 4",
               "rcl_refuses": "not a valid parameters file (Sequence should be of same type",
-              "directory": "is a directory"}[fault]
+              "directory": "is a directory", "no_parameters": "holds no ros__parameters"}[fault]
     assert reason in output
 
 

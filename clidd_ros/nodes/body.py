@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .diagnostics import Health
-from .params import MANAGED_PARAMS, Param, declare_params, params_as_declared
+from .params import MANAGED_PARAMS, Param, declare_params, params_as_declared, unknown_params
 
 
 class StartupError(RuntimeError):
@@ -70,6 +70,8 @@ class NodeBody:
         values = declare_params(self, self.PARAMS)
         if not self._body_callbacks:
             self._body_callbacks = True
+            for line in unknown_params(self, self.PARAMS):
+                self.get_logger().warning(line)
             self.add_pre_set_parameters_callback(
                 functools.partial(params_as_declared, self.PARAMS))
             self.add_on_set_parameters_callback(self._on_set_parameters)

@@ -142,6 +142,27 @@ def params_as_declared(params: Sequence[Param], changes: list) -> list:
     return out
 
 
+# Parameters every rclpy node has besides its table.
+RCLPY_PARAMS = ("use_sim_time", "start_type_description_service")
+
+
+def unknown_params(node, params: Sequence[Param]) -> list[str]:
+    """One line per parameter given to ``node`` (-p or --params-file) that is none of its
+    own, with the nearest name it has: rclpy ignores such a value without a word, so a
+    misspelt `max_keypoint:=512` would leave the default running."""
+    import difflib
+
+    known = [p.name for p in (*params, *MANAGED_PARAMS)] + list(RCLPY_PARAMS)
+    lines = []
+    for name in sorted(getattr(node, "_parameter_overrides", {})):
+        if name in known or name.startswith("qos_overrides."):
+            continue
+        near = difflib.get_close_matches(name, known, n=1)
+        lines.append(f"parameter {name} is not one of this node's and is ignored"
+                     + (f" (did you mean {near[0]}?)" if near else ""))
+    return lines
+
+
 def check_params(params: Sequence[Param], changes) -> str | None:
     """The reason to reject a list of rclpy Parameters (a value outside the choices), or None."""
     by_name = {p.name: p for p in params}
@@ -217,7 +238,7 @@ def params_file_problem(args: Sequence[str]) -> str | None:
             return f"--params-file {name}: is a directory, not a parameters file"
         try:
             with path.open("rb") as handle:
-                yaml.safe_load(handle)
+                document = yaml.safe_load(handle)
         except OSError as exc:
             return f"--params-file {name}: cannot be read ({exc.strerror})"
         except yaml.YAMLError as exc:
@@ -225,4 +246,14 @@ def params_file_problem(args: Sequence[str]) -> str | None:
             where = f" at line {mark.line + 1}" if mark is not None else ""
             what = getattr(exc, "problem", None) or str(exc).splitlines()[0]
             return f"--params-file {name}: not valid YAML{where} ({what})"
+        if not _holds_ros_parameters(document):
+            return (f"--params-file {name}: holds no ros__parameters (a parameters file maps "
+                    "a node name or /** to ros__parameters: and the parameters below it)")
     return None
+
+
+def _holds_ros_parameters(document) -> bool:
+    # node names may nest under namespaces (/ns: node: ros__parameters:)
+    return isinstance(document, dict) and any(
+        key == "ros__parameters" or _holds_ros_parameters(value)
+        for key, value in document.items())
