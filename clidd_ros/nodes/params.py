@@ -84,6 +84,25 @@ def kind_of(value) -> str:
     return _NOUNS.get(type(value), (type(value).__name__,))[0]
 
 
+def given_params(node) -> dict:
+    """The values given to ``node`` (--ros-args -p, --params-file) by name: rclpy keeps them
+    in this attribute and has no public getter."""
+    return getattr(node, "_parameter_overrides", {})
+
+
+def type_problem(param: Param, given) -> str | None:
+    """Why ``given`` cannot be ``param``'s value for its type, or None (an empty list on
+    either side has no element type: rclpy's own check decides)."""
+    takes = (f"it takes {kind_of(param.default)} (its default: {param.name}:="
+             f"{_yaml_scalar(param.default)})")
+    if given is None:  # `[]` or `~`: rcl gives it no type
+        return f"parameter {param.name}: an empty value has no type; {takes}"
+    if _empty_list(given) or _empty_list(param.default) or \
+            kind_of(given) == kind_of(param.default):
+        return None
+    return f"parameter {param.name}: {_yaml_scalar(given)} is {kind_of(given)}, {takes}"
+
+
 def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
     """Declare every parameter (overrides from --ros-args apply) and return the values.
 
@@ -93,23 +112,19 @@ def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
     instead of running with a setting it would reject at run time. A parameter already
     declared (a managed node configured before) keeps its current value.
     """
-    # rclpy keeps the --ros-args / --params-file values here and has no public getter.
-    overrides = getattr(node, "_parameter_overrides", {})
+    given = given_params(node)
     values = {}
     for param in params:
         if node.has_parameter(param.name):
             values[param.name] = node.get_parameter(param.name).value
             continue
-        given = overrides[param.name].value if param.name in overrides else None
-        converted = as_declared_type(param.default, given)
-        takes = f"it takes {kind_of(param.default)} (its default: {param.name}:=" \
-                f"{_yaml_scalar(param.default)})"
-        if param.name in overrides and given is None:  # `[]` or `~`: rcl gives it no type
-            raise ValueError(f"parameter {param.name}: an empty value has no type; {takes}")
-        if converted is None and given is not None and not _empty_list(given) and \
-                not _empty_list(param.default) and kind_of(given) != kind_of(param.default):
-            raise ValueError(f"parameter {param.name}: {_yaml_scalar(given)} is "
-                             f"{kind_of(given)}, {takes}")
+        converted = None
+        if param.name in given:
+            value = given[param.name].value
+            converted = as_declared_type(param.default, value)
+            problem = type_problem(param, value) if converted is None else None
+            if problem:
+                raise ValueError(problem)
         if converted is None:
             declared = node.declare_parameter(param.name, param.default, param.descriptor())
         else:
@@ -124,7 +139,6 @@ def declare_params(node, params: Sequence[Param]) -> dict[str, Any]:
 
 
 def _empty_list(value) -> bool:
-    # an empty list has no element type to compare: rclpy's own check decides
     return isinstance(value, list | tuple) and not value
 
 
@@ -154,7 +168,7 @@ def unknown_params(node, params: Sequence[Param]) -> list[str]:
 
     known = [p.name for p in (*params, *MANAGED_PARAMS)] + list(RCLPY_PARAMS)
     lines = []
-    for name in sorted(getattr(node, "_parameter_overrides", {})):
+    for name in sorted(given_params(node)):
         if name in known or name.startswith("qos_overrides."):
             continue
         near = difflib.get_close_matches(name, known, n=1)

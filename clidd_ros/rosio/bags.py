@@ -110,27 +110,28 @@ def play(bag_path: str | Path, rate: float = 1.0, loop: bool = False,
             rclpy.try_shutdown()
 
 
-def unmatched_readers(node, publisher, subscribers: int) -> int:
-    """Readers ``publisher``'s writer still lacks: at least ``subscribers``, and every reader
-    the graph shows on its topic (one already matched does not stand in for another)."""
-    wanted = max(subscribers, node.count_subscribers(publisher.topic_name))
-    return max(wanted - publisher.get_subscription_count(), 0)
+def _readers_wanted(node, publisher, subscribers: int) -> int:
+    # at least ``subscribers``, and every reader the graph shows on the topic (one already
+    # matched does not stand in for another)
+    return max(subscribers, node.count_subscribers(publisher.topic_name))
 
 
 def _wait_for_readers(node, publishers, subscribers: int, timeout: float, stop, log) -> None:
     # A clidd extractor with warmup_size subscribes once it is ready: seconds.
+    def missing():
+        return [(p, wanted) for p in publishers
+                if p.get_subscription_count() < (wanted := _readers_wanted(node, p, subscribers))]
+
     names = ", ".join(p.topic_name for p in publishers)
     log(f"waiting up to {timeout:g} s for {subscribers} subscriber"
         f"{'s' if subscribers > 1 else ''} on {names}")
     started = time.monotonic()
-    while not stop() and time.monotonic() < started + timeout and \
-            any(unmatched_readers(node, p, subscribers) for p in publishers):
+    while not stop() and time.monotonic() < started + timeout and missing():
         time.sleep(0.05)
-    missing = [f"{p.topic_name} ({p.get_subscription_count()} of "
-               f"{max(subscribers, node.count_subscribers(p.topic_name))})"
-               for p in publishers if unmatched_readers(node, p, subscribers)]
-    if missing:
-        log(f"warning: subscribers missing after {timeout:.1f} s on {', '.join(missing)}; "
+    short = [f"{p.topic_name} ({p.get_subscription_count()} of {wanted})"
+             for p, wanted in missing()]
+    if short:
+        log(f"warning: subscribers missing after {timeout:.1f} s on {', '.join(short)}; "
             "playing anyway")
     else:
         log(f"subscribed after {time.monotonic() - started:.1f} s; playing")
