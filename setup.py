@@ -37,7 +37,7 @@ setup(
     python_requires=">=3.10",
     packages=find_packages(include=["clidd_ros", "clidd_ros.*", "msg_adapters",
                                     "msg_adapters.*"]),
-    package_data={"clidd_ros.weights": ["*.pt", "manifest.json"]},
+    package_data={"clidd_ros": ["fastdds.xml"], "clidd_ros.weights": ["*.pt", "manifest.json"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

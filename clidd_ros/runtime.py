@@ -25,6 +25,14 @@ drains a burst (a deep reliable queue, a bag replayed fast) it keeps the GIL unt
 switch interval (5 ms) forces it off, so every op of the frame in progress can wait up to 5 ms.
 Measured with test_nodes.py's reliable burst of 100 images (2-core VM, three interleaved runs):
 5 ms: Extractor p99 60-1350 ms during the burst; 0.5 ms: 56-99 ms.
+
+Fast DDS: its default shared-memory segment (512 KiB per participant) loses most best-effort
+images larger than itself, at any rate (640x480 rgb8: 12-36 of 240 arrived at 30 Hz, 6 of 40
+at 5 Hz; `clidd-bag play` of such a bag: 4 and 17 of 20). :func:`configure_fastdds` points
+Fast DDS at ``clidd_ros/fastdds.xml`` (the same transports, a 32 MiB segment) unless the
+user chose a profile; Fast DDS reads it when the process creates its first participant, so
+it runs before ``rclpy.init``. The publisher's segment is what counts: a camera driver
+started without the file still loses them, and the extractor says so (``lost_messages_hint``).
 """
 from __future__ import annotations
 
@@ -32,10 +40,17 @@ import ctypes
 import ctypes.util
 import os
 import sys
+from pathlib import Path
 
 MMAP_THRESHOLD_BYTES = 64 << 20  # far above the 1-10 MiB maps of a 640x480 frame
 TRIM_THRESHOLD_BYTES = 256 << 20
 DISABLE_ENV = "CLIDD_MALLOC_TUNING"  # "0" keeps glibc's defaults
+
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds.xml")
+FASTDDS_PROFILE_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+FASTDDS_DISABLE_ENV = "CLIDD_FASTDDS_PROFILE"  # "0" keeps Fast DDS's defaults
+FASTDDS_DEFAULT_SEGMENT_BYTES = 512 << 10
+FASTDDS_RMWS = ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
 
 SPIN_COUNT = "10000"
 GIL_SWITCH_INTERVAL_S = 0.0005
@@ -43,6 +58,7 @@ _M_TRIM_THRESHOLD = -1  # from glibc's <malloc.h>
 _M_MMAP_THRESHOLD = -3
 
 _applied: str | None = None
+_fastdds_applied: str | None = None
 
 
 def tune_allocator() -> str:
@@ -74,6 +90,48 @@ def configure_openmp() -> str:
         return f"OpenMP settings as torch loaded them (GOMP_SPINCOUNT={_spin_count()})"
     os.environ.setdefault("GOMP_SPINCOUNT", SPIN_COUNT)
     return openmp_setting()
+
+
+def configure_fastdds(environ=os.environ) -> str:
+    """Fast DDS's profile file set to :data:`FASTDDS_PROFILE` unless the user chose one (or
+    another RMW, or ``CLIDD_FASTDDS_PROFILE=0``); says what applies. Before ``rclpy.init``."""
+    global _fastdds_applied
+    other = _other_rmw(environ)
+    chosen = next((name for name in FASTDDS_PROFILE_ENV if environ.get(name)), None)
+    if other:
+        _fastdds_applied = f"{other}: its own DDS settings"
+    elif chosen and environ[chosen] != str(FASTDDS_PROFILE):
+        _fastdds_applied = f"Fast DDS profile {environ[chosen]} ({chosen})"
+    elif environ.get(FASTDDS_DISABLE_ENV) == "0" and not chosen:
+        _fastdds_applied = f"Fast DDS defaults ({FASTDDS_DISABLE_ENV}=0)"
+    else:
+        environ[FASTDDS_PROFILE_ENV[0]] = str(FASTDDS_PROFILE)
+        _fastdds_applied = (f"Fast DDS: 32 MiB shared-memory segment for large images "
+                            f"({FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}; "
+                            f"{FASTDDS_DISABLE_ENV}=0 keeps Fast DDS's defaults)")
+    return _fastdds_applied
+
+
+def fastdds_setting() -> str:
+    """What :func:`configure_fastdds` did in this process (for the nodes' start-up line)."""
+    return _fastdds_applied or "Fast DDS settings unchanged (configure_fastdds was not called)"
+
+
+def _other_rmw(environ) -> str | None:
+    """The RMW in use when it is not Fast DDS (rclpy's default on Jazzy when unset)."""
+    rmw = environ.get("RMW_IMPLEMENTATION") or FASTDDS_RMWS[0]
+    return None if rmw in FASTDDS_RMWS else rmw
+
+
+def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
+    """Why messages were lost before reaching a subscriber, and what to do, in one clause."""
+    if not _other_rmw(environ) and message_bytes > FASTDDS_DEFAULT_SEGMENT_BYTES:
+        return (f"messages of {message_bytes / 1024:.0f} KiB do not fit the 512 KiB "
+                "shared-memory segment of a Fast DDS publisher with default settings, which "
+                "loses most of them: start the publisher (the camera driver) with "
+                f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}")
+    return ("DDS overwrote them before the node took them (it keeps qos_depth of them): "
+            "a busy CPU or a lossy network")
 
 
 def openmp_setting() -> str:

@@ -247,6 +247,45 @@ def test_play_waits_for_as_many_readers_as_it_is_told(tmp_path, ros_domain_id):
     assert [len(read_topic(out, mono)) for out in outs] == [20, 20]
 
 
+def test_play_carries_every_frame_of_a_vga_colour_bag(tmp_path, ros_domain_id):
+    """640x480 rgb8 (900 KiB a frame, over Fast DDS's default 512 KiB shared-memory segment):
+    the player's own Fast DDS profile carries every frame to a recorder in another process.
+    With Fast DDS's defaults (CLIDD_FASTDDS_PROFILE=0) this test recorded 16, 11 and 3 of the
+    20 frames in three runs on the 2-core development VM."""
+    import cv2
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for index, (_, msg) in enumerate(read_topic(BAGS / "planar_flight", fixtures.MONO_TOPIC)):
+        gray = cv2.resize(image_to_numpy(msg), (640, 480))
+        cv2.imwrite(str(frames / f"{index:03d}.png"), cv2.merge([gray, gray // 2, 255 - gray]))
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
+                          "CLIDD_FASTDDS_PROFILE")}
+    env.update(PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
+    topic = "/camera/image_raw"
+    subprocess.run([*bag_cli, "record", tmp_path / "vga", "--images", frames, "--encoding",
+                    "rgb8", "--rate", "30"], env=env, cwd=REPO, check=True, capture_output=True)
+    out = tmp_path / "echo"
+    recorder = start([*bag_cli, "record", out, "--topics", topic, "--idle-timeout", "3"], env,
+                     tmp_path / "recorder.log")
+    try:
+        player = subprocess.run(
+            [*bag_cli, "play", tmp_path / "vga", "--topics", topic,
+             "--wait-for-subscribers", "60", "--start-delay", "2"],
+            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert player.returncode == 0, player.stderr
+        recorder.wait(timeout=60)
+    finally:
+        stop_all([recorder])
+    got = read_topic(out, topic)
+    sent = read_topic(tmp_path / "vga", topic)
+    assert (sent[0][1].width, sent[0][1].height, sent[0][1].encoding) == (640, 480, "rgb8")
+    assert len(got) == len(sent) == 20, (tmp_path / "recorder.log").read_text()
+    assert all(np.array_equal(a.data, b.data) for (_, a), (_, b) in zip(got, sent))
+
+
 def test_play_refuses_fewer_than_one_subscriber():
     from clidd_ros.bagio import BagError
     from clidd_ros.rosio.bags import play

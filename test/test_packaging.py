@@ -145,6 +145,7 @@ def test_colcon_build_installs_ros2_run_layout(tmp_path):
     assert lookup.returncode == 0, lookup.stderr
     assert Path(lookup.stdout.strip()) == prefix
     site = next((prefix / "lib").glob("python3*/site-packages"))
+    assert (site / "clidd_ros" / "fastdds.xml").is_file()  # the nodes' Fast DDS profile
     env["PYTHONPATH"] = f"{site}{os.pathsep}{env.get('PYTHONPATH', '')}"
     run = subprocess.run([str(Path(lookup.stdout.strip()) / "lib/clidd_ros/extractor"),
                           "--help"], capture_output=True, text=True, env=env, timeout=120)

@@ -1,4 +1,4 @@
-"""clidd_ros.runtime: the process-wide allocator, OpenMP and GIL settings of nodes and tools."""
+"""clidd_ros.runtime: the process-wide allocator, OpenMP, GIL and Fast DDS settings."""
 from __future__ import annotations
 
 import platform
@@ -94,3 +94,71 @@ def test_node_processes_shorten_the_gil_switch_interval():
                   "before = sys.getswitchinterval()\n"
                   "print(before, shorten_gil_switch_interval(), sys.getswitchinterval())")
     assert out == "0.005 GIL switch interval 0.5 ms 0.0005", out
+
+
+def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
+    """What the profile changes: Fast DDS's own transports (shared memory, UDPv4) for every
+    participant of the process, the shared-memory segment 64x its 512 KiB default."""
+    import xml.etree.ElementTree as ET
+
+    ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    root = ET.parse(runtime.FASTDDS_PROFILE).getroot()
+    kinds = {d.find("f:transport_id", ns).text: d.find("f:type", ns).text
+             for d in root.iterfind("f:transport_descriptors/f:transport_descriptor", ns)}
+    assert sorted(kinds.values()) == ["SHM", "UDPv4"]
+    segment = root.find("f:transport_descriptors/f:transport_descriptor[f:type='SHM']"
+                        "/f:segment_size", ns)
+    assert int(segment.text) == 32 << 20 == 64 * runtime.FASTDDS_DEFAULT_SEGMENT_BYTES
+    participant = root.find("f:participant", ns)
+    assert participant.get("is_default_profile") == "true"
+    used = [t.text for t in participant.iterfind("f:rtps/f:userTransports/f:transport_id", ns)]
+    assert sorted(used) == sorted(kinds)
+    assert participant.find("f:rtps/f:useBuiltinTransports", ns).text == "false"
+
+
+@pytest.mark.parametrize("environ, applied, says", [
+    ({}, True, "Fast DDS: 32 MiB shared-memory segment"),
+    ({"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}, True, "Fast DDS: 32 MiB"),
+    ({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}, False,
+     "rmw_cyclonedds_cpp: its own DDS settings"),
+    ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}, False,
+     "Fast DDS profile /etc/mine.xml (FASTRTPS_DEFAULT_PROFILES_FILE)"),
+    ({"FASTDDS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}, False,
+     "Fast DDS profile /etc/mine.xml (FASTDDS_DEFAULT_PROFILES_FILE)"),
+    ({"CLIDD_FASTDDS_PROFILE": "0"}, False, "Fast DDS defaults (CLIDD_FASTDDS_PROFILE=0)"),
+])
+def test_configure_fastdds_sets_the_profile_unless_the_user_chose(environ, applied, says,
+                                                                   monkeypatch):
+    monkeypatch.setattr(runtime, "_fastdds_applied", None)
+    given = dict(environ)
+    assert runtime.configure_fastdds(given).startswith(says)
+    assert runtime.fastdds_setting().startswith(says)
+    if applied:
+        assert given == {**environ, "FASTRTPS_DEFAULT_PROFILES_FILE": str(runtime.FASTDDS_PROFILE)}
+        again = dict(given)  # a child process: the file inherited is ours, said the same way
+        assert runtime.configure_fastdds(again).startswith(says) and again == given
+    else:
+        assert given == environ
+
+
+def test_node_and_bag_processes_set_the_fastdds_profile_before_rclpy():
+    """Importing the nodes or the rclpy side of the bag tools sets it (Fast DDS reads it
+    when the process makes its first participant), and the file is there."""
+    for module in ("clidd_ros.nodes", "clidd_ros.rosio"):
+        out = _python("import os, sys\n"
+                      f"import {module}\n"
+                      "print('rclpy' in sys.modules, "
+                      "os.path.isfile(os.environ['FASTRTPS_DEFAULT_PROFILES_FILE']))",
+                      FASTRTPS_DEFAULT_PROFILES_FILE="", FASTDDS_DEFAULT_PROFILES_FILE="",
+                      CLIDD_FASTDDS_PROFILE="1")
+        assert out == "False True", (module, out)
+
+
+def test_the_hint_for_lost_messages_names_the_segment_only_for_large_ones():
+    large = runtime.lost_messages_hint(640 * 480 * 3, {})
+    assert large.startswith("messages of 900 KiB do not fit the 512 KiB shared-memory segment")
+    assert large.endswith(f"FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}")
+    small = runtime.lost_messages_hint(320 * 240, {})
+    assert small.startswith("DDS overwrote them before the node took them")
+    assert runtime.lost_messages_hint(640 * 480 * 3, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
+                                      ) == small

@@ -198,15 +198,17 @@ def _node_class():
             group = MutuallyExclusiveCallbackGroup()  # the rig's sets: one callback at a time
             cameras = self._rig or DEFAULT_CAMERAS
             # new subscriptions: sequence numbers start afresh (set before they exist)
-            self._gaps_of = {camera: SequenceGaps() for camera in cameras}
+            image_topics = {camera: _topic(camera, "image/compressed" if compressed else "image")
+                            for camera in cameras}
+            self._gaps_of = {camera: SequenceGaps(self.get_logger(), self.resolve_topic_name(topic))
+                             for camera, topic in image_topics.items()}
             self._gaps = self._gaps_of.get("")
             if self._rig is not None:
                 self._sync_lock = threading.Lock()
                 self._sync = RigSync(self._rig, values["sync_slop"], values["sync_timeout"])
             self._features_pubs, self._debug_pubs = {}, {}
             for camera in cameras:
-                features_topic, image_topic = _topic(camera, "features"), _topic(
-                    camera, "image/compressed" if compressed else "image")
+                features_topic, image_topic = _topic(camera, "features"), image_topics[camera]
                 self._features_pubs[camera] = self.create_publisher(
                     PointCloud2, features_topic, 10,
                     event_callbacks=logged_matches(self, features_topic, publisher=True))
@@ -229,9 +231,7 @@ def _node_class():
                 self._diagnostic_values, values["diagnostics_period"],
                 rate_key="processed" if self._rig is None else "sets", parts=parts)
             self.worker.resume()
-            self._log_ready([self.resolve_topic_name(_topic(camera, "image/compressed"
-                                                            if compressed else "image"))
-                             for camera in cameras])
+            self._log_ready([self.resolve_topic_name(topic) for topic in image_topics.values()])
 
         def _warm_up(self, worker) -> None:
             """Decide and run at warmup_size on the worker, before anything subscribes."""
@@ -281,7 +281,7 @@ def _node_class():
         # -- frames -----------------------------------------------------------------------
         def _on_image(self, msg, info) -> None:
             self.health.counters.add("received")
-            lost = self._gaps.lost(info)
+            lost = self._gaps.lost(info, msg)
             if lost:
                 self.health.counters.add("lost_in_transport", lost)
             self.worker.put(msg)

@@ -155,7 +155,8 @@ def _node_class():
                 self._start_rig(values)
                 return
             sides = self._sides
-            self._gaps = [SequenceGaps() for _ in sides]  # new subscriptions: new numbers
+            self._gaps = [SequenceGaps(self.get_logger(), self.resolve_topic_name(
+                f"features{side}")) for side in sides]  # new subscriptions: new numbers
             self._pairs = SequentialPairs()  # no pair across an inactive stretch
             self._matches_pub = self.create_publisher(
                 PointCloud2, "matches", 10,
@@ -200,7 +201,7 @@ def _node_class():
         def _features_callback(self, side: int):
             def callback(msg, info) -> None:
                 self.health.counters.add("received")
-                lost = self._gaps[side].lost(info)
+                lost = self._gaps[side].lost(info, msg)
                 if lost:
                     self.health.counters.add(self._lost_keys[side], lost)
                 if not self._pair_mode:
@@ -299,7 +300,8 @@ def _node_class():
                                        name="clidd-matcher", drop_with_item=True)
 
         def _start_rig(self, values) -> None:
-            self._gaps_of = {camera: SequenceGaps() for camera in self._rig_cameras}
+            self._gaps_of = {camera: SequenceGaps(self.get_logger(), self.resolve_topic_name(
+                f"{camera}/features")) for camera in self._rig_cameras}
             self._pairs = SequentialPairs()  # no pair across an inactive stretch
             self._publishers_of = {name: self.create_publisher(
                 PointCloud2, topic, 10,

@@ -24,7 +24,7 @@ class RigInput:
         def callback(msg, info) -> None:
             counters = self._cameras[camera].counters
             counters.add("received")
-            lost = self._gaps_of[camera].lost(info)
+            lost = self._gaps_of[camera].lost(info, msg)
             if lost:
                 counters.add("lost_in_transport", lost)
             with self._sync_lock:

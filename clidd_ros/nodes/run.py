@@ -78,7 +78,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.impl.implementation_singleton import rclpy_implementation
 
-    from ..runtime import shorten_gil_switch_interval, tune_allocator
+    from ..runtime import fastdds_setting, shorten_gil_switch_interval, tune_allocator
 
     allocator = tune_allocator()  # before the network's first allocations
     gil = shorten_gil_switch_interval()
@@ -113,7 +113,7 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
                 code = 2
                 print(f"{prog}: cannot start: {rcl_reason(exc)}", file=sys.stderr)
             return _end_process(code, prog, context, None)
-        node.get_logger().info(f"{allocator}; {gil}")
+        node.get_logger().info(f"{allocator}; {gil}; {fastdds_setting()}")
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
         # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
         # `clidd-bench node`). A parameter change that loads weights holds the

@@ -2,6 +2,10 @@
 matches its other end, and messages lost between publisher and subscription."""
 from __future__ import annotations
 
+import time
+
+from ..runtime import lost_messages_hint
+
 
 def qos_profile(depth: int, reliability: str):
     """Sensor-data style QoS (keep last ``depth``, volatile) with the chosen reliability."""
@@ -34,19 +38,45 @@ def logged_matches(node, topic: str, publisher: bool):
     return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(matched=matched)
 
 class SequenceGaps:
-    """Messages lost before they reached the node, from DDS publication sequence numbers.
+    """Messages lost before they reached the node, from DDS publication sequence numbers,
+    and (given a logger) a WARN line about them at most every ``period`` seconds: how many of
+    how many since the last line, and the likely reason
+    (:func:`clidd_ros.runtime.lost_messages_hint`). The counts go to the node's counters.
 
     Assumes one publisher per topic (the usual camera driver): a jump forward counts the
     skipped numbers, a jump back (a restarted or second publisher) restarts the count.
     """
 
-    def __init__(self):
+    def __init__(self, logger=None, topic: str = "", period: float = 10.0):
         self._last: int | None = None
+        self._logger, self._topic, self._period = logger, topic, period
+        self._lost = self._received = 0
+        self._since: float | None = None  # the first message since the last line
+        self._warned = -float("inf")  # the first loss is said at once
 
-    def lost(self, message_info) -> int:
+    def lost(self, message_info, msg=None) -> int:
+        """How many were lost before this message (``msg``: for the warning's sizes)."""
         number = (message_info or {}).get("publication_sequence_number")
         if not number:
             return 0
         gap = number - self._last - 1 if self._last is not None and number > self._last else 0
         self._last = number
+        if self._logger is not None:
+            self._warn(gap, msg)
         return gap
+
+    def _warn(self, gap: int, msg) -> None:
+        now = time.monotonic()
+        if self._since is None:
+            self._since = now
+        self._lost += gap
+        self._received += 1
+        if not self._lost or now - self._warned < self._period:
+            return
+        seconds = now - self._since
+        self._logger.warning(
+            f"{self._topic}: {self._lost} of {self._lost + self._received} messages "
+            f"{f'in the last {seconds:.0f} s ' if seconds >= 1 else ''}lost before reaching "
+            f"the node: {lost_messages_hint(len(getattr(msg, 'data', b'')))}")
+        self._lost = self._received = 0
+        self._since, self._warned = None, now

@@ -58,9 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..runtime import configure_openmp
+    from ..runtime import configure_fastdds, configure_openmp
 
     configure_openmp()  # before the benchmark modules import torch
+    configure_fastdds()  # before a benchmark's rclpy.init (its images are large)
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

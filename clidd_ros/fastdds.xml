@@ -1,0 +1,32 @@
+<?xml version="1.0" encoding="UTF-8" ?>
+<!-- Fast DDS participant settings for clidd_ros processes (clidd_ros.runtime.configure_fastdds).
+
+     Fast DDS's default transports are shared memory (same host) and UDPv4, with a 512 KiB
+     shared-memory segment per participant. A best-effort image larger than that (640x480 rgb8
+     is 900 KiB) is fragmented through the segment, and most of them are lost: measured with the
+     ROS 2 Jazzy PyPI wheels, 640x480 rgb8 at 30 Hz arrived 12-36 times out of 240. The same
+     transports with a 32 MiB segment carried 239 of 240, and 1920x1080 rgb8 230 of 240.
+     What decides is the publisher's segment: start a camera driver with this file too
+     (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>). -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>clidd_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>33554432</segment_size>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>clidd_udpv4</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="clidd_ros_large_images" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>clidd_shm</transport_id>
+        <transport_id>clidd_udpv4</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>
