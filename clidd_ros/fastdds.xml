@@ -7,7 +7,10 @@
      ROS 2 Jazzy PyPI wheels, 640x480 rgb8 at 30 Hz arrived 12-36 times out of 240. The same
      transports with a 32 MiB segment carried 239 of 240, and 1920x1080 rgb8 230 of 240.
      What decides is the publisher's segment: start a camera driver with this file too
-     (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>). -->
+     (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>).
+     Between hosts (UDP) the subscriber's socket buffer decides: 4 MiB, which the kernel caps
+     at net.core.rmem_max; over UDP alone on one host it took 640x480 rgb8 at 30 Hz from 52
+     to 160 of 240 (rmem_max 4 MiB). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -18,6 +21,8 @@
     <transport_descriptor>
       <transport_id>clidd_udpv4</transport_id>
       <type>UDPv4</type>
+      <sendBufferSize>4194304</sendBufferSize>
+      <receiveBufferSize>4194304</receiveBufferSize>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="clidd_ros_large_images" is_default_profile="true">

@@ -98,7 +98,8 @@ def test_node_processes_shorten_the_gil_switch_interval():
 
 def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
     """What the profile changes: Fast DDS's own transports (shared memory, UDPv4) for every
-    participant of the process, the shared-memory segment 64x its 512 KiB default."""
+    participant of the process, the shared-memory segment 64x its 512 KiB default and
+    4 MiB UDP socket buffers."""
     import xml.etree.ElementTree as ET
 
     ns = {"f": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
@@ -109,6 +110,8 @@ def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
     segment = root.find("f:transport_descriptors/f:transport_descriptor[f:type='SHM']"
                         "/f:segment_size", ns)
     assert int(segment.text) == 32 << 20 == 64 * runtime.FASTDDS_DEFAULT_SEGMENT_BYTES
+    udp = root.find("f:transport_descriptors/f:transport_descriptor[f:type='UDPv4']", ns)
+    assert int(udp.find("f:receiveBufferSize", ns).text) == 4 << 20  # capped by rmem_max
     participant = root.find("f:participant", ns)
     assert participant.get("is_default_profile") == "true"
     used = [t.text for t in participant.iterfind("f:rtps/f:userTransports/f:transport_id", ns)]
