@@ -24,6 +24,7 @@ from clidd_ros.pipeline import ExtractorSettings, MatchSettings
 from msg_adapters import image_to_numpy, pointcloud2_to_features, pointcloud2_to_matches
 
 BIN = REPO / ".venv" / "bin"
+BAG_CLI = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
 # Light settings so that a loaded CPU keeps up with 10 Hz; the same for both runs.
 EXTRACTOR = {"device": "cpu", "max_keypoints": 256, "max_image_size": 160}
 MATCHER = {"method": "mnn", "threshold": 0.0}
@@ -114,10 +115,9 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
 
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     live = tmp_path / "live"
-    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
     processes = []
     try:
-        recorder = start([*bag_cli, "record", live, "--topics", "/features", "/matches",
+        recorder = start([*BAG_CLI, "record", live, "--topics", "/features", "/matches",
                           "--idle-timeout", str(idle_s),
                           "--discovery-timeout", "90"], env,
                          tmp_path / "recorder.log")
@@ -134,7 +134,7 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
         wait_for_text(tmp_path / "matcher.log", "/matches: matched with 1 subscriber",
                       processes[2], 60)
         player = subprocess.run(
-            [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono, "--remap",
+            [*BAG_CLI, "play", str(BAGS / "planar_flight"), "--topics", mono, "--remap",
              f"{mono}:=/image", "--wait-for-subscribers", "30", "--rate", str(rate),
              # the player's writer has the extractor's reader; the delay is for the other end
              "--start-delay", "3"],
@@ -179,27 +179,32 @@ def test_live_replay_matches_offline(tmp_path, ros_domain_id):
                            f"frames/s measured); the logs:\n{logs}")
 
 
-def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain_id):
-    """play -> our recorder, no nodes: every message arrives byte for byte, spaced by the
-    recorded period / rate; the images use sensor-data QoS (the recorder follows it)."""
-    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
-    topics = [fixtures.POSE_TOPIC, fixtures.MONO_TOPIC]
-    out = tmp_path / "echo"
-    recorder = start([*bag_cli, "record", out, "--topics", *topics, "--idle-timeout", "3"],
-                     env, tmp_path / "recorder.log")
+def play_into_recorder(bag: Path, topics: list[str], out: Path, env: dict, log: Path,
+                       *play_args: str) -> None:
+    """`clidd-bag play` of ``topics`` into one `clidd-bag record --topics` process that writes
+    ``out`` and ends 3 s after the last message."""
+    recorder = start([*BAG_CLI, "record", out, "--topics", *topics, "--idle-timeout", "3"],
+                     env, log)
     try:
-        player = subprocess.run(
-            [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", *topics, "--rate", "2",
-             # the recorder starts beside the player: wait for its image reader, then give
-             # its pose reader (made at the same time) the start delay
-             "--wait-for-subscribers", "60", "--start-delay", "3"],
-            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
+        player = subprocess.run([*BAG_CLI, "play", str(bag), "--topics", *topics, *play_args],
+                                env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
         assert player.returncode == 0, player.stderr
         recorder.wait(timeout=60)
     finally:
         stop_all([recorder])
-    assert recorder.returncode == 0, (tmp_path / "recorder.log").read_text()
+    assert recorder.returncode == 0, log.read_text()
+
+
+def test_play_publishes_recorded_bytes_with_recorded_timing(tmp_path, ros_domain_id):
+    """play -> our recorder, no nodes: every message arrives byte for byte, spaced by the
+    recorded period / rate; the images use sensor-data QoS (the recorder follows it)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    topics = [fixtures.POSE_TOPIC, fixtures.MONO_TOPIC]
+    out = tmp_path / "echo"
+    # the recorder starts beside the player: wait for its image reader, then give its pose
+    # reader (made at the same time) the start delay
+    play_into_recorder(BAGS / "planar_flight", topics, out, env, tmp_path / "recorder.log",
+                       "--rate", "2", "--wait-for-subscribers", "60", "--start-delay", "3")
     for topic in topics:
         sent = read_topic(BAGS / "planar_flight", topic)
         got = read_topic(out, topic)
@@ -218,16 +223,15 @@ def test_play_waits_for_as_many_readers_as_it_is_told(tmp_path, ros_domain_id):
     recorder the player waits its whole timeout and says who is missing; with two it plays
     as soon as both are matched, and each records every frame."""
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
     mono = fixtures.MONO_TOPIC
 
     def replay(recorders: int, wait_s: int) -> tuple[str, list[Path]]:
         outs = [tmp_path / f"{recorders}_{i}" for i in range(recorders)]
-        procs = [start([*bag_cli, "record", out, "--topics", mono, "--idle-timeout", "3"], env,
+        procs = [start([*BAG_CLI, "record", out, "--topics", mono, "--idle-timeout", "3"], env,
                        tmp_path / f"{out.name}.log") for out in outs]
         try:
             player = subprocess.run(
-                [*bag_cli, "play", str(BAGS / "planar_flight"), "--topics", mono,
+                [*BAG_CLI, "play", str(BAGS / "planar_flight"), "--topics", mono,
                  "--wait-for-subscribers", str(wait_s), "--subscribers", "2",
                  "--start-delay", "2"],
                 env=env, cwd=REPO, capture_output=True, text=True, timeout=wait_s + 60)
@@ -263,22 +267,12 @@ def test_play_carries_every_frame_of_a_vga_colour_bag(tmp_path, ros_domain_id):
            if key not in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
                           "CLIDD_FASTDDS_PROFILE")}
     env.update(PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    bag_cli = [sys.executable, "-m", "clidd_ros.tools.bag_cli"]
     topic = "/camera/image_raw"
-    subprocess.run([*bag_cli, "record", tmp_path / "vga", "--images", frames, "--encoding",
+    subprocess.run([*BAG_CLI, "record", tmp_path / "vga", "--images", frames, "--encoding",
                     "rgb8", "--rate", "30"], env=env, cwd=REPO, check=True, capture_output=True)
     out = tmp_path / "echo"
-    recorder = start([*bag_cli, "record", out, "--topics", topic, "--idle-timeout", "3"], env,
-                     tmp_path / "recorder.log")
-    try:
-        player = subprocess.run(
-            [*bag_cli, "play", tmp_path / "vga", "--topics", topic,
-             "--wait-for-subscribers", "60", "--start-delay", "2"],
-            env=env, cwd=REPO, capture_output=True, text=True, timeout=120)
-        assert player.returncode == 0, player.stderr
-        recorder.wait(timeout=60)
-    finally:
-        stop_all([recorder])
+    play_into_recorder(tmp_path / "vga", [topic], out, env, tmp_path / "recorder.log",
+                       "--wait-for-subscribers", "60", "--start-delay", "2")
     got = read_topic(out, topic)
     sent = read_topic(tmp_path / "vga", topic)
     assert (sent[0][1].width, sent[0][1].height, sent[0][1].encoding) == (640, 480, "rgb8")
@@ -319,7 +313,7 @@ def test_replay_on_a_new_machine_loses_no_frame(tmp_path, ros_domain_id):
                        "-r", f"image:={mono}"], env, tmp_path / "extractor.log")
     try:
         player = subprocess.run(
-            [sys.executable, "-m", "clidd_ros.tools.bag_cli", "play", str(BAGS / "planar_flight"),
+            [*BAG_CLI, "play", str(BAGS / "planar_flight"),
              "--topics", mono, "--wait-for-subscribers", "300", "--start-delay", "2",
              "--rate", str(rate)],
             env=env, cwd=REPO, capture_output=True, text=True, timeout=400)
