@@ -123,6 +123,31 @@ def _other_rmw(environ) -> str | None:
     return None if rmw in FASTDDS_RMWS else rmw
 
 
+def rmw_problem(environ=os.environ) -> str | None:
+    """Why rclpy cannot start with this ``RMW_IMPLEMENTATION``, or None. rcl checks it when
+    rclpy is imported and ends the process there (exit 102, its own log line), so nodes and
+    tools ask first: a library ``librmw_<name>.so`` must be in the lib folder rclpy was
+    installed with (the PyPI wheels), on LD_LIBRARY_PATH or under AMENT_PREFIX_PATH."""
+    import importlib.util
+
+    name = environ.get("RMW_IMPLEMENTATION")
+    rclpy = importlib.util.find_spec("rclpy")
+    if not name or rclpy is None or not rclpy.origin:  # no rclpy: its ImportError says it
+        return None
+    folders = [Path(rclpy.origin).parents[3],  # <prefix>/lib/pythonX.Y/site-packages/rclpy
+               *(Path(p) for p in environ.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p),
+               *(Path(p) / "lib" for p in environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)
+                 if p)]
+    if any((folder / f"lib{name}.so").exists() for folder in folders):
+        return None
+    found = sorted({path.name[3:-3] for folder in folders if folder.is_dir()
+                    for path in folder.glob("librmw_*_cpp.so")
+                    if not path.name.startswith(("librmw_dds_common", "librmw_fastrtps_shared"))})
+    return (f"RMW_IMPLEMENTATION={name} is not installed in this environment (installed: "
+            f"{', '.join(found) or 'none found'}): install it, or set RMW_IMPLEMENTATION to one "
+            "of those")
+
+
 def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
     """Why messages were lost before reaching a subscriber, and what to do, in one clause."""
     if not _other_rmw(environ) and message_bytes > FASTDDS_DEFAULT_SEGMENT_BYTES:

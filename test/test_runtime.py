@@ -165,3 +165,31 @@ def test_the_hint_for_lost_messages_names_the_segment_only_for_large_ones():
     assert small.startswith("DDS overwrote them before the node took them")
     assert runtime.lost_messages_hint(640 * 480 * 3, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
                                       ) == small
+
+
+def test_an_rmw_that_is_not_installed_is_named_before_rcl_ends_the_process(tmp_path):
+    """rcl ends a process whose RMW_IMPLEMENTATION it cannot load at `import rclpy` (exit
+    102, its own log line); the nodes and the bag tools say it in one line first."""
+    problem = runtime.rmw_problem({"RMW_IMPLEMENTATION": "rmw_nosuch_cpp"})
+    assert problem.startswith("RMW_IMPLEMENTATION=rmw_nosuch_cpp is not installed in this "
+                              "environment (installed: "), problem
+    assert "rmw_fastrtps_cpp" in problem and "shared" not in problem
+    assert runtime.rmw_problem({"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}) is None
+    assert runtime.rmw_problem({}) is None
+    (tmp_path / "librmw_nosuch_cpp.so").touch()  # a full ROS install: on LD_LIBRARY_PATH
+    assert runtime.rmw_problem({"RMW_IMPLEMENTATION": "rmw_nosuch_cpp",
+                                "LD_LIBRARY_PATH": str(tmp_path)}) is None
+    assert runtime.rmw_problem({"RMW_IMPLEMENTATION": "rmw_nosuch_cpp",
+                                "AMENT_PREFIX_PATH": str(tmp_path.parent / "x")}) is not None
+
+    import os
+
+    env = {**os.environ, "RMW_IMPLEMENTATION": "rmw_nosuch_cpp"}
+    repo = runtime.FASTDDS_PROFILE.parents[1]
+    for command, prog in (("clidd_ros.nodes.extractor_node", "clidd-extractor: cannot start"),
+                          ("clidd_ros.tools.bag_cli play bags/planar_flight",
+                           "clidd-bag play: error")):
+        run = subprocess.run([sys.executable, "-m", *command.split()], capture_output=True,
+                             text=True, env=env, timeout=120, cwd=repo)
+        assert run.returncode == 2, run.stderr
+        assert run.stderr.strip().splitlines() == [f"{prog}: {problem}"], run.stderr

@@ -68,7 +68,9 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
     if any(a in ("-h", "--help") for a in args[:ros_start]):
         print(help_text)
         return 0
-    problem = params_file_problem(args)
+    from ..runtime import rmw_problem
+
+    problem = params_file_problem(args) or rmw_problem()  # rcl would exit at `import rclpy`
     if problem:
         print(f"{prog}: cannot start: {problem}", file=sys.stderr)
         return 2

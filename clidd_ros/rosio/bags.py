@@ -33,6 +33,11 @@ def message_class(msgtype: str):
 
 
 def _init_rclpy():
+    from ..runtime import rmw_problem
+
+    problem = rmw_problem()  # rcl would end the process at `import rclpy`
+    if problem:
+        raise BagError(problem)
     import rclpy
     from rclpy.signals import SignalHandlerOptions
 

@@ -31,6 +31,7 @@ from ..bagtools.fixtures import HOMOGRAPHY_TOPIC
 from ..model.weights import WeightsError, shipped_state_dict
 from ..pipeline import draw_matches
 from ..render import apply_homography
+from ..runtime import rmw_problem
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_BAG = REPO / "bags" / "planar_flight"
@@ -286,6 +287,10 @@ def summary(record: Record, played: int, seconds: float) -> list[str]:
 
 
 def run(args) -> int:
+    problem = rmw_problem()  # rcl would end the process at `import rclpy`
+    if problem:
+        print(f"clidd-demo: {problem}", file=sys.stderr)
+        return 2
     if not args.weights:
         try:
             shipped_state_dict("A48")
