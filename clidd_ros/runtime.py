@@ -155,8 +155,8 @@ def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
                 "shared-memory segment of a Fast DDS publisher with default settings, which "
                 "loses most of them: start the publisher (the camera driver) with "
                 f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}")
-    return ("DDS overwrote them before the node took them (it keeps qos_depth of them): "
-            "a busy CPU or a lossy network")
+    return ("DDS overwrote them before they were taken (a subscription keeps as many as its "
+            "QoS depth, the nodes' qos_depth): a busy CPU or a lossy network")
 
 
 def openmp_setting() -> str:

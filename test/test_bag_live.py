@@ -6,6 +6,7 @@ is slow) the recorded bag must hold features for >= 95 % of the frames, identica
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -278,6 +279,55 @@ def test_play_carries_every_frame_of_a_vga_colour_bag(tmp_path, ros_domain_id):
     assert (sent[0][1].width, sent[0][1].height, sent[0][1].encoding) == (640, 480, "rgb8")
     assert len(got) == len(sent) == 20, (tmp_path / "recorder.log").read_text()
     assert all(np.array_equal(a.data, b.data) for (_, a), (_, b) in zip(got, sent))
+
+
+# A camera driver that is not ours: Fast DDS as it comes, best effort, frame index in frame_id.
+CAMERA = """
+import sys, time
+import numpy as np, rclpy
+from rclpy.qos import qos_profile_sensor_data
+from sensor_msgs.msg import Image
+rclpy.init()
+node = rclpy.create_node("camera")
+pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
+deadline = time.monotonic() + 60
+while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+    time.sleep(0.1)
+time.sleep(1.0)
+for index in range(int(sys.argv[1])):
+    msg = Image(height=480, width=640, encoding="rgb8", step=640 * 3)
+    msg.header.frame_id = str(index)
+    msg.data = np.full(640 * 480 * 3, index % 256, np.uint8).tobytes()
+    pub.publish(msg)
+    time.sleep(0.05)
+"""
+
+
+def test_record_counts_every_frame_it_did_not_get(tmp_path, ros_domain_id):
+    """A VGA rgb8 camera outside the project (Fast DDS defaults, which lose most such frames
+    on the way): each frame between the first and the last recorded is either in the bag or
+    in the recorder's count of frames lost before reaching it, and the warning says why."""
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")}
+    env.update(PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    camera = start([sys.executable, "-c", CAMERA, "60"], env, tmp_path / "camera.log")
+    try:
+        recorder = subprocess.run(
+            [*BAG_CLI, "record", tmp_path / "cam", "--topics", "/camera/image_raw",
+             "--idle-timeout", "3"], env=env, cwd=REPO, capture_output=True, text=True,
+            timeout=120)
+        camera.wait(timeout=60)
+    finally:
+        stop_all([camera])
+    assert recorder.returncode == 0, recorder.stderr
+    got = [int(m.header.frame_id) for _, m in read_topic(tmp_path / "cam", "/camera/image_raw")]
+    said = recorder.stdout
+    lost = [int(n) for n in re.findall(r"lost before reaching the recorder \(DDS sequence "
+                                       r"gaps\): /camera/image_raw (\d+)", said)] or [0]
+    assert got == sorted(got) and len(got) >= 1, said
+    assert len(got) + lost[0] == got[-1] - got[0] + 1, (got, said)
+    if lost[0]:
+        assert "warning: /camera/image_raw: " in said and "messages of 900 KiB" in said, said
 
 
 def test_play_refuses_fewer_than_one_subscriber():

@@ -162,7 +162,7 @@ def test_the_hint_for_lost_messages_names_the_segment_only_for_large_ones():
     assert large.startswith("messages of 900 KiB do not fit the 512 KiB shared-memory segment")
     assert large.endswith(f"FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}")
     small = runtime.lost_messages_hint(320 * 240, {})
-    assert small.startswith("DDS overwrote them before the node took them")
+    assert small.startswith("DDS overwrote them before they were taken")
     assert runtime.lost_messages_hint(640 * 480 * 3, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
                                       ) == small
 

@@ -63,8 +63,18 @@ def test_small_messages_get_the_other_reason_and_restarts_are_no_loss(clock):
     small = Image(1000)
     assert [gaps.lost(numbered(n), small) for n in (1, 2, 1, 2, 4)] == [0, 0, 0, 0, 1]
     assert logger.lines == ["features: 1 of 6 messages lost before reaching the node: DDS "
-                            "overwrote them before the node took them (it keeps qos_depth of "
-                            "them): a busy CPU or a lossy network"]
+                            "overwrote them before they were taken (a subscription keeps as "
+                            "many as its QoS depth, the nodes' qos_depth): a busy CPU or a "
+                            "lossy network"]
+
+
+def test_serialized_messages_are_sized_and_the_reader_named(clock):
+    logger = Logger()
+    gaps = transport.SequenceGaps(logger, "/camera/image_raw", reader="the recorder")
+    raw = bytes(640 * 480 * 3 + 60)  # a recorder takes the CDR bytes
+    assert [gaps.lost(numbered(n), raw) for n in (1, 3)] == [0, 1]
+    assert logger.lines[0].startswith("/camera/image_raw: 1 of 3 messages lost before reaching "
+                                      "the recorder: messages of 900 KiB do not fit"), logger.lines
 
 
 def test_without_a_logger_or_sequence_numbers_nothing_is_said():

@@ -47,15 +47,17 @@ class SequenceGaps:
     skipped numbers, a jump back (a restarted or second publisher) restarts the count.
     """
 
-    def __init__(self, logger=None, topic: str = "", period: float = 10.0):
+    def __init__(self, logger=None, topic: str = "", period: float = 10.0,
+                 reader: str = "the node"):
         self._last: int | None = None
-        self._logger, self._topic, self._period = logger, topic, period
+        self._logger, self._topic, self._period, self._reader = logger, topic, period, reader
         self._lost = self._received = 0
         self._since: float | None = None  # the first message since the last line
         self._warned = -float("inf")  # the first loss is said at once
 
     def lost(self, message_info, msg=None) -> int:
-        """How many were lost before this message (``msg``: for the warning's sizes)."""
+        """How many were lost before this message (``msg``, a message or its serialized
+        bytes: for the warning's sizes)."""
         number = (message_info or {}).get("publication_sequence_number")
         if not number:
             return 0
@@ -77,6 +79,13 @@ class SequenceGaps:
         self._logger.warning(
             f"{self._topic}: {self._lost} of {self._lost + self._received} messages "
             f"{f'in the last {seconds:.0f} s ' if seconds >= 1 else ''}lost before reaching "
-            f"the node: {lost_messages_hint(len(getattr(msg, 'data', b'')))}")
+            f"{self._reader}: {lost_messages_hint(_size(msg))}")
         self._lost = self._received = 0
         self._since, self._warned = None, now
+
+
+def _size(msg) -> int:
+    """Bytes of a serialized message, or of a message's ``data`` (an image's pixels)."""
+    if isinstance(msg, (bytes, bytearray, memoryview)):
+        return len(msg)
+    return len(getattr(msg, "data", b""))

@@ -17,6 +17,7 @@ from pathlib import Path
 
 from ..bagio import BagError, BagReader, BagWriter
 from ..bagtools.record import SAVE_SECONDS, announce_partial
+from ..nodes.transport import SequenceGaps
 
 SENSOR_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
                 "sensor_msgs/msg/CameraInfo")
@@ -189,14 +190,18 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             announce_partial(bag, log)
             last = [None]
             subscriptions = []
+            gaps = {topic: SequenceGaps(_Warnings(log), topic, reader="the recorder")
+                    for topic in topics}
+            lost = dict.fromkeys(topics, 0)
             for topic in topics:
                 connection = bag.add_topic(topic, types[topic])
                 best_effort = types[topic] in SENSOR_TYPES or any(
                     info.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
                     for info in node.get_publishers_info_by_topic(topic))
 
-                def write(raw: bytes, connection=connection) -> None:
+                def write(raw: bytes, info, connection=connection, topic=topic) -> None:
                     bag.write(connection, time.time_ns(), raw)
+                    lost[topic] += gaps[topic].lost(info, raw)
                     last[0] = time.monotonic()
 
                 subscriptions.append(node.create_subscription(
@@ -214,9 +219,22 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
                 if idle_timeout is not None and last[0] is not None and \
                         now - last[0] >= idle_timeout:
                     break
+            if any(lost.values()):
+                log("lost before reaching the recorder (DDS sequence gaps): "
+                    + ", ".join(f"{t} {n}" for t, n in lost.items() if n))
             return dict(bag.counts)
     finally:
         rclpy.try_shutdown()
+
+
+class _Warnings:
+    """SequenceGaps' logger for a command line: its warnings as `warning: ...` lines."""
+
+    def __init__(self, log: Callable[[str], None]):
+        self._log = log
+
+    def warning(self, text: str) -> None:
+        self._log(f"warning: {text}")
 
 
 def _wait_until_matched(node, rclpy, subscriptions, timeout: float, stop) -> None:
