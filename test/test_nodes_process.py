@@ -316,6 +316,8 @@ def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ro
     ("warmup_size:=[]", "parameter warmup_size: an empty value has no type; it takes a list of "
                         "integers"),
     ("max_keypoints:=true", "parameter max_keypoints: true is a boolean, it takes an integer"),
+    ("max_keypoints:=-5", "parameter max_keypoints: -5 is out of its range 1 … 65536"),
+    ("nms_radius:=1.5", "parameter nms_radius: 1.5 is a decimal number, it takes an integer"),
 ])
 def test_a_value_of_the_wrong_type_is_one_line_and_exit_2(value, reason, ros_domain_id):
     done = subprocess.run([str(BIN / "clidd-extractor"), "--ros-args", "-p", value],

@@ -52,6 +52,15 @@ def rcl_reason(exc: BaseException) -> str:
     if parsed:
         return (f"--params-file {parsed.group(1)}: not a valid parameters file "
                 f"({parsed.group(2).strip()})")
+    # rclpy's InvalidParameterValueException names the parameter last, after its reason
+    refused = re.match(r"Invalid parameter value \((.*)\) for parameter\. Reason: (.*): (\S+)$",
+                       text, re.S)
+    if refused:
+        value, reason, name = refused.groups()
+        bounds = re.match(r"Parameter \S+ out of range\.? Min: (\S+), Max: (\S+),", reason)
+        if bounds:
+            return f"parameter {name}: {value} is out of its range {bounds[1]} … {bounds[2]}"
+        return f"parameter {name}: {value} is refused ({reason})"
     return " ".join(text.split())
 
 
