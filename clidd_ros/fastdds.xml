@@ -2,12 +2,15 @@
 <!-- Fast DDS participant settings for clidd_ros processes (clidd_ros.runtime.configure_fastdds).
 
      Fast DDS's default transports are shared memory (same host) and UDPv4, with a 512 KiB
-     shared-memory segment per participant. A best-effort image larger than that (640x480 rgb8
-     is 900 KiB) is fragmented through the segment, and most of them are lost: measured with the
-     ROS 2 Jazzy PyPI wheels, 640x480 rgb8 at 30 Hz arrived 12-36 times out of 240. The same
-     transports with a 32 MiB segment carried 239 of 240, and 1920x1080 rgb8 230 of 240.
-     What decides is the publisher's segment: start a camera driver with this file too
-     (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>).
+     shared-memory segment per participant. A best-effort message larger than the segment
+     (640x480 rgb8 is 900 KiB) is fragmented through it, and most of them are lost: measured
+     with the ROS 2 Jazzy PyPI wheels, 640x480 rgb8 at 30 Hz arrived 12-36 times out of 240.
+     The same transports with an 8 MiB segment carried 178-180 of 180, 1280x720 rgb8 170-180,
+     1920x1080 rgb8 (6 MiB) 117-177 of 156-178 on a loaded 2-core machine. Each participant
+     keeps its whole segment in /dev/shm (RAM) while it runs. What decides is the
+     publisher's segment: start a camera driver with this file too
+     (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>); for images over 8 MiB copy it with a
+     larger segment_size.
      Between hosts (UDP) the subscriber's socket buffer decides: 4 MiB, which the kernel caps
      at net.core.rmem_max; over UDP alone on one host it took 640x480 rgb8 at 30 Hz from 52
      to 160 of 240 (rmem_max 4 MiB). -->
@@ -16,7 +19,7 @@
     <transport_descriptor>
       <transport_id>clidd_shm</transport_id>
       <type>SHM</type>
-      <segment_size>33554432</segment_size>
+      <segment_size>8388608</segment_size>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>clidd_udpv4</transport_id>

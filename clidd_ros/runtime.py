@@ -29,10 +29,12 @@ Measured with test_nodes.py's reliable burst of 100 images (2-core VM, three int
 Fast DDS: its default shared-memory segment (512 KiB per participant) loses most best-effort
 images larger than itself, at any rate (640x480 rgb8: 12-36 of 240 arrived at 30 Hz, 6 of 40
 at 5 Hz; `clidd-bag play` of such a bag: 4 and 17 of 20). :func:`configure_fastdds` points
-Fast DDS at ``clidd_ros/fastdds.xml`` (the same transports, a 32 MiB segment) unless the
-user chose a profile; Fast DDS reads it when the process creates its first participant, so
-it runs before ``rclpy.init``. The publisher's segment is what counts: a camera driver
-started without the file still loses them, and the extractor says so (``lost_messages_hint``).
+Fast DDS at ``clidd_ros/fastdds.xml`` (the same transports, an 8 MiB segment) unless the
+user chose a profile, or /dev/shm has too little room (each participant fills its whole
+segment there at once: 32 MiB ones took 34 MB of RAM per process); Fast DDS reads it when
+the process creates its first participant, so it runs before ``rclpy.init``. The
+publisher's segment is what counts: a camera driver started without the file still loses
+them, and the nodes say so (``lost_messages_hint``).
 """
 from __future__ import annotations
 
@@ -50,6 +52,9 @@ FASTDDS_PROFILE = Path(__file__).with_name("fastdds.xml")
 FASTDDS_PROFILE_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
 FASTDDS_DISABLE_ENV = "CLIDD_FASTDDS_PROFILE"  # "0" keeps Fast DDS's defaults
 FASTDDS_DEFAULT_SEGMENT_BYTES = 512 << 10
+FASTDDS_SEGMENT_BYTES = 8 << 20  # the profile's; each process holds it in /dev/shm
+SHM_FOLDER = Path("/dev/shm")
+SHM_FREE_SEGMENTS = 16  # room for this many processes' segments, or Fast DDS's defaults
 FASTDDS_RMWS = ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
 
 SPIN_COUNT = "10000"
@@ -104,12 +109,31 @@ def configure_fastdds(environ=os.environ) -> str:
         _fastdds_applied = f"Fast DDS profile {environ[chosen]} ({chosen})"
     elif environ.get(FASTDDS_DISABLE_ENV) == "0" and not chosen:
         _fastdds_applied = f"Fast DDS defaults ({FASTDDS_DISABLE_ENV}=0)"
+    elif not chosen and not shm_has_room():
+        # a process that cannot place its segment there ends with SIGBUS
+        _fastdds_applied = (
+            f"Fast DDS defaults (512 KiB segments): {SHM_FOLDER} has "
+            f"{_shm_free_bytes() >> 20} MiB free, too little for 8 MiB ones (a container's "
+            "default: docker run --shm-size=256m); images over 512 KiB are mostly lost")
     else:
         environ[FASTDDS_PROFILE_ENV[0]] = str(FASTDDS_PROFILE)
-        _fastdds_applied = (f"Fast DDS: 32 MiB shared-memory segment for large images "
+        _fastdds_applied = (f"Fast DDS: 8 MiB shared-memory segment for large images "
                             f"({FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}; "
                             f"{FASTDDS_DISABLE_ENV}=0 keeps Fast DDS's defaults)")
     return _fastdds_applied
+
+
+def shm_has_room() -> bool:
+    """Whether /dev/shm has room for :data:`SHM_FREE_SEGMENTS` of the profile's segments."""
+    return _shm_free_bytes() >= SHM_FREE_SEGMENTS * FASTDDS_SEGMENT_BYTES
+
+
+def _shm_free_bytes() -> int:
+    try:
+        stat = os.statvfs(SHM_FOLDER)
+    except OSError:  # no shared memory: Fast DDS uses UDP alone
+        return 0
+    return stat.f_bavail * stat.f_frsize
 
 
 def fastdds_setting() -> str:
@@ -150,6 +174,11 @@ def rmw_problem(environ=os.environ) -> str | None:
 
 def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
     """Why messages were lost before reaching a subscriber, and what to do, in one clause."""
+    if not _other_rmw(environ) and message_bytes > FASTDDS_SEGMENT_BYTES:
+        return (f"messages of {message_bytes >> 20} MiB do not fit a Fast DDS publisher's "
+                "shared-memory segment (512 KiB by default, 8 MiB in clidd_ros/fastdds.xml), "
+                "which loses most of them: start the publisher with a copy of "
+                f"{FASTDDS_PROFILE} whose segment_size is larger than them")
     if not _other_rmw(environ) and message_bytes > FASTDDS_DEFAULT_SEGMENT_BYTES:
         return (f"messages of {message_bytes / 1024:.0f} KiB do not fit the 512 KiB "
                 "shared-memory segment of a Fast DDS publisher with default settings, which "

@@ -18,6 +18,7 @@ import pytest
 import torch
 from bag_helpers import BAGS, REPO, read_topic, stamp_ns
 
+from clidd_ros import runtime
 from clidd_ros.bagtools import fixtures
 from clidd_ros.bagtools.process import process_bag
 from clidd_ros.model import build_model, get_config
@@ -252,6 +253,8 @@ def test_play_waits_for_as_many_readers_as_it_is_told(tmp_path, ros_domain_id):
     assert [len(read_topic(out, mono)) for out in outs] == [20, 20]
 
 
+@pytest.mark.skipif(not runtime.shm_has_room(),
+                    reason="/dev/shm has too little room for the Fast DDS profile")
 def test_play_carries_every_frame_of_a_vga_colour_bag(tmp_path, ros_domain_id):
     """640x480 rgb8 (900 KiB a frame, over Fast DDS's default 512 KiB shared-memory segment):
     the player's own Fast DDS profile carries every frame to a recorder in another process.

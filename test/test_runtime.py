@@ -98,7 +98,7 @@ def test_node_processes_shorten_the_gil_switch_interval():
 
 def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
     """What the profile changes: Fast DDS's own transports (shared memory, UDPv4) for every
-    participant of the process, the shared-memory segment 64x its 512 KiB default and
+    participant of the process, the shared-memory segment 16x its 512 KiB default and
     4 MiB UDP socket buffers."""
     import xml.etree.ElementTree as ET
 
@@ -109,7 +109,7 @@ def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
     assert sorted(kinds.values()) == ["SHM", "UDPv4"]
     segment = root.find("f:transport_descriptors/f:transport_descriptor[f:type='SHM']"
                         "/f:segment_size", ns)
-    assert int(segment.text) == 32 << 20 == 64 * runtime.FASTDDS_DEFAULT_SEGMENT_BYTES
+    assert int(segment.text) == runtime.FASTDDS_SEGMENT_BYTES == 16 * (512 << 10)
     udp = root.find("f:transport_descriptors/f:transport_descriptor[f:type='UDPv4']", ns)
     assert int(udp.find("f:receiveBufferSize", ns).text) == 4 << 20  # capped by rmem_max
     participant = root.find("f:participant", ns)
@@ -120,8 +120,8 @@ def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
 
 
 @pytest.mark.parametrize("environ, applied, says", [
-    ({}, True, "Fast DDS: 32 MiB shared-memory segment"),
-    ({"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}, True, "Fast DDS: 32 MiB"),
+    ({}, True, "Fast DDS: 8 MiB shared-memory segment"),
+    ({"RMW_IMPLEMENTATION": "rmw_fastrtps_cpp"}, True, "Fast DDS: 8 MiB"),
     ({"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}, False,
      "rmw_cyclonedds_cpp: its own DDS settings"),
     ({"FASTRTPS_DEFAULT_PROFILES_FILE": "/etc/mine.xml"}, False,
@@ -133,6 +133,7 @@ def test_the_fastdds_profile_is_the_default_transports_with_a_large_segment():
 def test_configure_fastdds_sets_the_profile_unless_the_user_chose(environ, applied, says,
                                                                    monkeypatch):
     monkeypatch.setattr(runtime, "_fastdds_applied", None)
+    monkeypatch.setattr(runtime, "_shm_free_bytes", lambda: 1 << 30)
     given = dict(environ)
     assert runtime.configure_fastdds(given).startswith(says)
     assert runtime.fastdds_setting().startswith(says)
@@ -144,6 +145,20 @@ def test_configure_fastdds_sets_the_profile_unless_the_user_chose(environ, appli
         assert given == environ
 
 
+def test_a_small_dev_shm_keeps_fastdds_defaults(monkeypatch):
+    """A container's 64 MiB /dev/shm: a process whose segment does not fit ends with SIGBUS,
+    so Fast DDS keeps its 512 KiB segments and the line says how to make room."""
+    monkeypatch.setattr(runtime, "_fastdds_applied", None)
+    monkeypatch.setattr(runtime, "_shm_free_bytes", lambda: 40 << 20)
+    given = {}
+    assert runtime.configure_fastdds(given) == (
+        "Fast DDS defaults (512 KiB segments): /dev/shm has 40 MiB free, too little for 8 MiB "
+        "ones (a container's default: docker run --shm-size=256m); images over 512 KiB are "
+        "mostly lost")
+    assert given == {}
+
+
+@pytest.mark.skipif(not runtime.shm_has_room(), reason="/dev/shm too small for the profile")
 def test_node_and_bag_processes_set_the_fastdds_profile_before_rclpy():
     """Importing the nodes or the rclpy side of the bag tools sets it (Fast DDS reads it
     when the process makes its first participant), and the file is there."""
@@ -161,6 +176,9 @@ def test_the_hint_for_lost_messages_names_the_segment_only_for_large_ones():
     large = runtime.lost_messages_hint(640 * 480 * 3, {})
     assert large.startswith("messages of 900 KiB do not fit the 512 KiB shared-memory segment")
     assert large.endswith(f"FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}")
+    huge = runtime.lost_messages_hint(3840 * 2160 * 3, {})
+    assert huge.startswith("messages of 23 MiB do not fit a Fast DDS publisher's shared-memory "
+                           "segment (512 KiB by default, 8 MiB in clidd_ros/fastdds.xml)"), huge
     small = runtime.lost_messages_hint(320 * 240, {})
     assert small.startswith("DDS overwrote them before they were taken")
     assert runtime.lost_messages_hint(640 * 480 * 3, {"RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"}
