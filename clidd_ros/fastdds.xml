@@ -5,8 +5,8 @@
      shared-memory segment per participant. A best-effort message larger than the segment
      (640x480 rgb8 is 900 KiB) is fragmented through it, and most of them are lost: measured
      with the ROS 2 Jazzy PyPI wheels, 640x480 rgb8 at 30 Hz arrived 12-36 times out of 240.
-     The same transports with an 8 MiB segment carried 178-180 of 180, 1280x720 rgb8 170-180,
-     1920x1080 rgb8 (6 MiB) 117-177 of 156-178 on a loaded 2-core machine. Each participant
+     The same transports with an 8 MiB segment carried every image of 640x480, 1280x720 and
+     1920x1080 rgb8 at 30 Hz (`clidd-bench transport`, docs/bench/transport.md). Each participant
      keeps its whole segment in /dev/shm (RAM) while it runs. What decides is the
      publisher's segment: start a camera driver with this file too
      (FASTRTPS_DEFAULT_PROFILES_FILE=<this file>); for images over 8 MiB copy it with a

@@ -21,6 +21,7 @@ from bag_helpers import BAGS, REPO, read_topic, stamp_ns
 from clidd_ros import runtime
 from clidd_ros.bagtools import fixtures
 from clidd_ros.bagtools.process import process_bag
+from clidd_ros.benchmarks import transport
 from clidd_ros.model import build_model, get_config
 from clidd_ros.pipeline import ExtractorSettings, MatchSettings
 from msg_adapters import image_to_numpy, pointcloud2_to_features, pointcloud2_to_matches
@@ -284,46 +285,24 @@ def test_play_carries_every_frame_of_a_vga_colour_bag(tmp_path, ros_domain_id):
     assert all(np.array_equal(a.data, b.data) for (_, a), (_, b) in zip(got, sent))
 
 
-# A camera driver that is not ours: Fast DDS as it comes, best effort, frame index in frame_id.
-CAMERA = """
-import sys, time
-import numpy as np, rclpy
-from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Image
-rclpy.init()
-node = rclpy.create_node("camera")
-pub = node.create_publisher(Image, "/camera/image_raw", qos_profile_sensor_data)
-deadline = time.monotonic() + 60
-while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
-    time.sleep(0.1)
-time.sleep(1.0)
-for index in range(int(sys.argv[1])):
-    msg = Image(height=480, width=640, encoding="rgb8", step=640 * 3)
-    msg.header.frame_id = str(index)
-    msg.data = np.full(640 * 480 * 3, index % 256, np.uint8).tobytes()
-    pub.publish(msg)
-    time.sleep(0.05)
-"""
-
-
 def test_record_counts_every_frame_it_did_not_get(tmp_path, ros_domain_id):
     """A VGA rgb8 camera outside the project (Fast DDS defaults, which lose most such frames
     on the way): each frame between the first and the last recorded is either in the bag or
     in the recorder's count of frames lost before reaching it, and the warning says why."""
-    env = {key: value for key, value in os.environ.items()
-           if key not in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")}
-    env.update(PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
-    camera = start([sys.executable, "-c", CAMERA, "60"], env, tmp_path / "camera.log")
+    topic = "/camera/image_raw"
+    camera = start([sys.executable, "-c", transport.CAMERA, topic, "60", "640", "480", "20"],
+                   transport.camera_env("default"), tmp_path / "camera.log")
+    env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     try:
         recorder = subprocess.run(
-            [*BAG_CLI, "record", tmp_path / "cam", "--topics", "/camera/image_raw",
-             "--idle-timeout", "3"], env=env, cwd=REPO, capture_output=True, text=True,
+            [*BAG_CLI, "record", tmp_path / "cam", "--topics", topic, "--idle-timeout", "3"],
+            env=env, cwd=REPO, capture_output=True, text=True,
             timeout=120)
         camera.wait(timeout=60)
     finally:
         stop_all([camera])
     assert recorder.returncode == 0, recorder.stderr
-    got = [int(m.header.frame_id) for _, m in read_topic(tmp_path / "cam", "/camera/image_raw")]
+    got = [int(m.header.frame_id) for _, m in read_topic(tmp_path / "cam", topic)]
     said = recorder.stdout
     lost = [int(n) for n in re.findall(r"lost before reaching the recorder \(DDS sequence "
                                        r"gaps\): /camera/image_raw (\d+)", said)] or [0]

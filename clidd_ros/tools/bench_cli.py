@@ -20,6 +20,7 @@ SUBCOMMANDS = {
     "node": "node overhead and drop rate over real DDS",
     "soak": "long run at 30 Hz: latency and RSS over time",
     "adapters": "msg_adapters packing / image conversion cost",
+    "transport": "camera images delivered over DDS, by size and Fast DDS settings",
     "fleet": "clidd-bag process over many bags: one local process vs Ray workers",
     "all": "the CPU suite of `make bench`: accuracy + extract, refreshes docs/benchmarks.md",
 }
