@@ -105,12 +105,13 @@ def configure_fastdds(environ=os.environ) -> str:
     chosen = next((name for name in FASTDDS_PROFILE_ENV if environ.get(name)), None)
     if other:
         _fastdds_applied = f"{other}: its own DDS settings"
-    elif chosen and environ[chosen] != str(FASTDDS_PROFILE):
+    elif chosen and environ[chosen] != str(FASTDDS_PROFILE):  # ours only when inherited
         _fastdds_applied = f"Fast DDS profile {environ[chosen]} ({chosen})"
-    elif environ.get(FASTDDS_DISABLE_ENV) == "0" and not chosen:
+    elif environ.get(FASTDDS_DISABLE_ENV) == "0":
+        environ.pop(FASTDDS_PROFILE_ENV[0], None)
         _fastdds_applied = f"Fast DDS defaults ({FASTDDS_DISABLE_ENV}=0)"
-    elif not chosen and not shm_has_room():
-        # a process that cannot place its segment there ends with SIGBUS
+    elif not shm_has_room():  # a process that cannot place its segment there dies (SIGBUS)
+        environ.pop(FASTDDS_PROFILE_ENV[0], None)
         _fastdds_applied = (
             f"Fast DDS defaults (512 KiB segments): {SHM_FOLDER} has "
             f"{_shm_free_bytes() >> 20} MiB free, too little for 8 MiB ones (a container's "

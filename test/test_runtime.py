@@ -145,6 +145,14 @@ def test_configure_fastdds_sets_the_profile_unless_the_user_chose(environ, appli
         assert given == environ
 
 
+def test_turned_off_in_a_child_of_a_process_that_set_it(monkeypatch):
+    monkeypatch.setattr(runtime, "_fastdds_applied", None)
+    given = {"FASTRTPS_DEFAULT_PROFILES_FILE": str(runtime.FASTDDS_PROFILE),
+             "CLIDD_FASTDDS_PROFILE": "0"}
+    assert runtime.configure_fastdds(given) == "Fast DDS defaults (CLIDD_FASTDDS_PROFILE=0)"
+    assert given == {"CLIDD_FASTDDS_PROFILE": "0"}
+
+
 def test_a_small_dev_shm_keeps_fastdds_defaults(monkeypatch):
     """A container's 64 MiB /dev/shm: a process whose segment does not fit ends with SIGBUS,
     so Fast DDS keeps its 512 KiB segments and the line says how to make room."""
