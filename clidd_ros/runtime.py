@@ -175,18 +175,18 @@ def rmw_problem(environ=os.environ) -> str | None:
 
 def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
     """Why messages were lost before reaching a subscriber, and what to do, in one clause."""
-    if not _other_rmw(environ) and message_bytes > FASTDDS_SEGMENT_BYTES:
+    if _other_rmw(environ) or message_bytes <= FASTDDS_DEFAULT_SEGMENT_BYTES:
+        return ("DDS overwrote them before they were taken (a subscription keeps as many as "
+                "its QoS depth, the nodes' qos_depth): a busy CPU or a lossy network")
+    if message_bytes > FASTDDS_SEGMENT_BYTES:
         return (f"messages of {message_bytes >> 20} MiB do not fit a Fast DDS publisher's "
                 "shared-memory segment (512 KiB by default, 8 MiB in clidd_ros/fastdds.xml), "
                 "which loses most of them: start the publisher with a copy of "
                 f"{FASTDDS_PROFILE} whose segment_size is larger than them")
-    if not _other_rmw(environ) and message_bytes > FASTDDS_DEFAULT_SEGMENT_BYTES:
-        return (f"messages of {message_bytes / 1024:.0f} KiB do not fit the 512 KiB "
-                "shared-memory segment of a Fast DDS publisher with default settings, which "
-                "loses most of them: start the publisher (the camera driver) with "
-                f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}")
-    return ("DDS overwrote them before they were taken (a subscription keeps as many as its "
-            "QoS depth, the nodes' qos_depth): a busy CPU or a lossy network")
+    return (f"messages of {message_bytes / 1024:.0f} KiB do not fit the 512 KiB shared-memory "
+            "segment of a Fast DDS publisher with default settings, which loses most of them: "
+            "start the publisher (the camera driver) with "
+            f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}")
 
 
 def openmp_setting() -> str:

@@ -50,6 +50,7 @@ class SequenceGaps:
     def __init__(self, logger=None, topic: str = "", period: float = 10.0,
                  reader: str = "the node"):
         self._last: int | None = None
+        self.total = 0  # lost since this subscription began
         self._logger, self._topic, self._period, self._reader = logger, topic, period, reader
         self._lost = self._received = 0
         self._since: float | None = None  # the first message since the last line
@@ -63,6 +64,7 @@ class SequenceGaps:
             return 0
         gap = number - self._last - 1 if self._last is not None and number > self._last else 0
         self._last = number
+        self.total += gap
         if self._logger is not None:
             self._warn(gap, msg)
         return gap

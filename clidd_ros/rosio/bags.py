@@ -192,7 +192,6 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             subscriptions = []
             gaps = {topic: SequenceGaps(_Warnings(log), topic, reader="the recorder")
                     for topic in topics}
-            lost = dict.fromkeys(topics, 0)
             for topic in topics:
                 connection = bag.add_topic(topic, types[topic])
                 best_effort = types[topic] in SENSOR_TYPES or any(
@@ -201,7 +200,7 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
 
                 def write(raw: bytes, info, connection=connection, topic=topic) -> None:
                     bag.write(connection, time.time_ns(), raw)
-                    lost[topic] += gaps[topic].lost(info, raw)
+                    gaps[topic].lost(info, raw)
                     last[0] = time.monotonic()
 
                 subscriptions.append(node.create_subscription(
@@ -219,9 +218,9 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
                 if idle_timeout is not None and last[0] is not None and \
                         now - last[0] >= idle_timeout:
                     break
-            if any(lost.values()):
+            if any(g.total for g in gaps.values()):
                 log("lost before reaching the recorder (DDS sequence gaps): "
-                    + ", ".join(f"{t} {n}" for t, n in lost.items() if n))
+                    + ", ".join(f"{t} {g.total}" for t, g in gaps.items() if g.total))
             return dict(bag.counts)
     finally:
         rclpy.try_shutdown()
