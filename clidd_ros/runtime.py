@@ -34,14 +34,18 @@ user chose a profile, or /dev/shm has too little room (each participant fills it
 segment there at once: 32 MiB ones took 34 MB of RAM per process); Fast DDS reads it when
 the process creates its first participant, so it runs before ``rclpy.init``. The
 publisher's segment is what counts: a camera driver started without the file still loses
-them, and the nodes say so (``lost_messages_hint``).
+them, and the nodes say so (``lost_messages_hint``). A killed process leaves its segment in
+/dev/shm (RAM) for good: 37 of them, 1.3 GB, after a test run that kills nodes on purpose.
+:func:`remove_dead_segments` removes those whose owner is gone when a process starts.
 """
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
 import os
+import re
 import sys
+import time
 from pathlib import Path
 
 MMAP_THRESHOLD_BYTES = 64 << 20  # far above the 1-10 MiB maps of a 640x480 frame
@@ -55,6 +59,10 @@ FASTDDS_DEFAULT_SEGMENT_BYTES = 512 << 10
 FASTDDS_SEGMENT_BYTES = 8 << 20  # the profile's; each process holds it in /dev/shm
 SHM_FOLDER = Path("/dev/shm")
 SHM_FREE_SEGMENTS = 16  # room for this many processes' segments, or Fast DDS's defaults
+# A Fast DDS participant's segment is /dev/shm/fastrtps_<16 hex digits>, and its owner holds
+# an flock on the file beside it with "_el" appended while it lives.
+FASTDDS_SEGMENT_NAME = re.compile(r"fastrtps_[0-9a-f]{16}")
+DEAD_SEGMENT_MIN_AGE_S = 10.0  # a starting process creates its lock file before it locks it
 FASTDDS_RMWS = ("rmw_fastrtps_cpp", "rmw_fastrtps_dynamic_cpp")
 
 SPIN_COUNT = "10000"
@@ -110,18 +118,56 @@ def configure_fastdds(environ=os.environ) -> str:
     elif environ.get(FASTDDS_DISABLE_ENV) == "0":
         environ.pop(FASTDDS_PROFILE_ENV[0], None)
         _fastdds_applied = f"Fast DDS defaults ({FASTDDS_DISABLE_ENV}=0)"
-    elif not shm_has_room():  # a process that cannot place its segment there dies (SIGBUS)
-        environ.pop(FASTDDS_PROFILE_ENV[0], None)
-        _fastdds_applied = (
-            f"Fast DDS defaults (512 KiB segments): {SHM_FOLDER} has "
-            f"{_shm_free_bytes() >> 20} MiB free, too little for 8 MiB ones (a container's "
-            "default: docker run --shm-size=256m); images over 512 KiB are mostly lost")
     else:
-        environ[FASTDDS_PROFILE_ENV[0]] = str(FASTDDS_PROFILE)
-        _fastdds_applied = (f"Fast DDS: 8 MiB shared-memory segment for large images "
-                            f"({FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}; "
-                            f"{FASTDDS_DISABLE_ENV}=0 keeps Fast DDS's defaults)")
+        segments, freed = remove_dead_segments()  # before the room left is measured
+        if shm_has_room():
+            environ[FASTDDS_PROFILE_ENV[0]] = str(FASTDDS_PROFILE)
+            _fastdds_applied = (f"Fast DDS: 8 MiB shared-memory segment for large images "
+                                f"({FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}; "
+                                f"{FASTDDS_DISABLE_ENV}=0 keeps Fast DDS's defaults)")
+        else:  # a process that cannot place its segment there dies (SIGBUS)
+            environ.pop(FASTDDS_PROFILE_ENV[0], None)
+            _fastdds_applied = (
+                f"Fast DDS defaults (512 KiB segments): {SHM_FOLDER} has "
+                f"{_shm_free_bytes() >> 20} MiB free, too little for 8 MiB ones (a container's "
+                "default: docker run --shm-size=256m); images over 512 KiB are mostly lost")
+        if segments:
+            _fastdds_applied += (f"; removed {segments} shared-memory segments ({freed >> 20} "
+                                 f"MiB) of Fast DDS processes that were killed")
     return _fastdds_applied
+
+
+def remove_dead_segments(folder: Path = SHM_FOLDER,
+                         min_age_s: float = DEAD_SEGMENT_MIN_AGE_S) -> tuple[int, int]:
+    """Removes the segments of Fast DDS participants that ended without closing (a killed
+    process leaves its whole segment in RAM: 8 MiB each with the profile); returns how many
+    and their bytes. A segment is dead when nobody holds the lock on its "_el" file, as
+    Fast DDS's own ``fastdds shm clean`` decides; segments of other users stay."""
+    import fcntl
+
+    segments = freed = 0
+    now = time.time()
+    for lock in folder.glob("fastrtps_*_el"):
+        segment = lock.with_name(lock.name[:-3])
+        if not FASTDDS_SEGMENT_NAME.fullmatch(segment.name):
+            continue  # the port files are shared by the live participants
+        try:
+            if now - lock.stat().st_mtime < min_age_s:
+                continue
+            fd = os.open(lock, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held while the owner lives
+            size = segment.stat().st_size if segment.exists() else 0
+            segment.unlink(missing_ok=True)
+            lock.unlink()
+            segments, freed = segments + 1, freed + size
+        except OSError:  # alive, or not ours to remove
+            pass
+        finally:
+            os.close(fd)
+    return segments, freed
 
 
 def shm_has_room() -> bool:

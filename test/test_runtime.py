@@ -1,9 +1,12 @@
 """clidd_ros.runtime: the process-wide allocator, OpenMP, GIL and Fast DDS settings."""
 from __future__ import annotations
 
+import fcntl
+import os
 import platform
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -134,6 +137,7 @@ def test_configure_fastdds_sets_the_profile_unless_the_user_chose(environ, appli
                                                                    monkeypatch):
     monkeypatch.setattr(runtime, "_fastdds_applied", None)
     monkeypatch.setattr(runtime, "_shm_free_bytes", lambda: 1 << 30)
+    monkeypatch.setattr(runtime, "remove_dead_segments", lambda: (0, 0))
     given = dict(environ)
     assert runtime.configure_fastdds(given).startswith(says)
     assert runtime.fastdds_setting().startswith(says)
@@ -158,12 +162,79 @@ def test_a_small_dev_shm_keeps_fastdds_defaults(monkeypatch):
     so Fast DDS keeps its 512 KiB segments and the line says how to make room."""
     monkeypatch.setattr(runtime, "_fastdds_applied", None)
     monkeypatch.setattr(runtime, "_shm_free_bytes", lambda: 40 << 20)
+    monkeypatch.setattr(runtime, "remove_dead_segments", lambda: (0, 0))
     given = {}
     assert runtime.configure_fastdds(given) == (
         "Fast DDS defaults (512 KiB segments): /dev/shm has 40 MiB free, too little for 8 MiB "
         "ones (a container's default: docker run --shm-size=256m); images over 512 KiB are "
         "mostly lost")
     assert given == {}
+
+
+def _segment(folder, name: str, age_s: float, size: int = 4096):
+    """A Fast DDS segment file and its lock file, ``age_s`` seconds old."""
+    segment, lock = folder / name, folder / f"{name}_el"
+    segment.write_bytes(b"\0" * size)
+    lock.touch()
+    then = time.time() - age_s
+    os.utime(lock, (then, then))
+    return segment, lock
+
+
+def test_dead_segments_are_removed_live_young_and_port_ones_kept(tmp_path):
+    dead = _segment(tmp_path, "fastrtps_00112233aabbccdd", 60, size=3 << 20)
+    young = _segment(tmp_path, "fastrtps_0123456789abcdef", 1)  # its owner may lock it yet
+    live = _segment(tmp_path, "fastrtps_fedcba9876543210", 60)
+    port = _segment(tmp_path, "fastrtps_port7411", 60)  # shared by every live participant
+    held = os.open(live[1], os.O_RDONLY)
+    fcntl.flock(held, fcntl.LOCK_EX)  # as the living owner does
+    try:
+        assert runtime.remove_dead_segments(tmp_path) == (1, 3 << 20)
+    finally:
+        os.close(held)
+    assert not any(path.exists() for path in dead)
+    assert all(path.exists() for path in (*young, *live, *port))
+
+
+def test_configure_fastdds_says_what_it_removed(monkeypatch):
+    monkeypatch.setattr(runtime, "_fastdds_applied", None)
+    monkeypatch.setattr(runtime, "_shm_free_bytes", lambda: 1 << 30)
+    monkeypatch.setattr(runtime, "remove_dead_segments", lambda: (3, 24 << 20))
+    assert runtime.configure_fastdds({}).endswith(
+        "; removed 3 shared-memory segments (24 MiB) of Fast DDS processes that were killed")
+
+
+@pytest.mark.skipif(not runtime.shm_has_room(), reason="/dev/shm too small for the profile")
+def test_the_segment_of_a_killed_node_process_is_removed_a_living_ones_kept():
+    """Real Fast DDS participants: the one killed with SIGKILL leaves its 8 MiB segment, the
+    next start removes it, the living one's stays."""
+    def start() -> tuple[subprocess.Popen, set[str]]:
+        before = set(os.listdir(runtime.SHM_FOLDER))
+        child = subprocess.Popen(
+            [sys.executable, "-c", "import clidd_ros.nodes, rclpy, sys, time\n"
+             "rclpy.init(); node = rclpy.create_node('segment_probe')\n"
+             "print('up', flush=True); time.sleep(60)"],
+            stdout=subprocess.PIPE, text=True, env={**os.environ, "ROS_DOMAIN_ID": "171"})
+        assert child.stdout.readline().strip() == "up"
+        made = {name for name in set(os.listdir(runtime.SHM_FOLDER)) - before
+                if runtime.FASTDDS_SEGMENT_NAME.fullmatch(name)}
+        assert len(made) == 1, made
+        return child, made
+
+    killed, killed_segment = start()
+    living, living_segment = start()
+    try:
+        killed.kill()
+        killed.wait()
+        assert killed_segment <= set(os.listdir(runtime.SHM_FOLDER)), "Fast DDS removed it"
+        segments, freed = runtime.remove_dead_segments(min_age_s=0)
+        assert segments >= 1 and freed >= runtime.FASTDDS_SEGMENT_BYTES
+        left = set(os.listdir(runtime.SHM_FOLDER))
+        assert not killed_segment & left and living_segment <= left
+    finally:
+        living.kill()
+        living.wait()
+    runtime.remove_dead_segments(min_age_s=0)
 
 
 @pytest.mark.skipif(not runtime.shm_has_room(), reason="/dev/shm too small for the profile")
