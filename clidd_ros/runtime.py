@@ -232,7 +232,8 @@ def lost_messages_hint(message_bytes: int, environ=os.environ) -> str:
     return (f"messages of {message_bytes / 1024:.0f} KiB do not fit the 512 KiB shared-memory "
             "segment of a Fast DDS publisher with default settings, which loses most of them: "
             "start the publisher (the camera driver) with "
-            f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}")
+            f"{FASTDDS_PROFILE_ENV[0]}={FASTDDS_PROFILE}; if it has that file, they were "
+            "overwritten before they were taken (a busy CPU: the nodes' qos_depth)")
 
 
 def openmp_setting() -> str:

@@ -31,7 +31,6 @@ from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
     extractor,
     image_msg,
-    next_features,
     publish_until,
     scene,
     wait_for_diagnostics,
@@ -183,9 +182,8 @@ def test_cuda_out_of_memory_in_a_frame_is_counted_and_the_node_continues(ros, mo
     assert raised and node.health.counters.snapshot()["failed"] == 1
     wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("failed", 0)) == 1
                          and int(v.get("processed", 0)) >= 1)
-    count = len(features)
-    pub.publish(image_msg(scene(), "mono8", sec=2))
-    assert next_features(features, count).stamp == (2, 500)
+    publish_until(pub, image_msg(scene(), "mono8", sec=2), features)  # best-effort: may be lost
+    assert pointcloud2_to_features(features[-1]).stamp == (2, 500)
 
 
 # ----------------------------------------------------------------------------- shutdown

@@ -213,17 +213,15 @@ def test_variant_switch_and_invalid_variant(ros):
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64")])
     assert result.successful, result.reason
     assert pub.get_subscription_count() == 1  # the same subscription, never re-created
-    count = len(features)
-    pub.publish(msg)
-    decoded = next_features(features, count)
+    publish_until(pub, msg, features)  # one best-effort image may be lost in DDS
+    decoded = pointcloud2_to_features(features[-1])
     assert decoded.descriptors.shape[1] == 64 and decoded.variant == "N64"
 
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="Z99")])
     assert not result.successful and "Z99" in result.reason and "A48" in result.reason
     assert node.get_parameter("variant").value == "N64"
-    count = len(features)
-    pub.publish(msg)
-    assert next_features(features, count).descriptors.shape[1] == 64
+    publish_until(pub, msg, features)
+    assert pointcloud2_to_features(features[-1]).descriptors.shape[1] == 64
 
 
 def test_models_are_built_and_swapped_on_the_worker_thread(ros, monkeypatch):
@@ -312,10 +310,13 @@ def test_bad_weights_refused_and_previous_model_kept(ros, tmp_path):
 
 
 def test_malformed_image_counted_node_alive(ros):
-    extractor(ros)
+    # Reliable: a best-effort message lost in DDS on a busy machine would be counted as lost,
+    # not malformed, and this test is about the node's handling, not the transport.
+    node = extractor(ros, Parameter("qos_reliability", value="reliable"),
+                     Parameter("qos_depth", value=10))
     features = ros.collect(PointCloud2, "features")
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
-    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    pub = ros.publisher(Image, "image", 10)
     ros.wait_for_publisher("features")
     good = image_msg(scene(), "mono8")
     publish_until(pub, good, features)
@@ -324,9 +325,11 @@ def test_malformed_image_counted_node_alive(ros):
     bad_encoding = image_msg(scene(), "mono8")
     bad_encoding.encoding = "not-an-encoding"
     tiny = image_msg(scene(8, 8), "mono8")  # converts, but is below the extractor's minimum
-    for msg in (short, bad_encoding, tiny):
+    for sent, msg in enumerate((short, bad_encoding, tiny), start=1):
         pub.publish(msg)
-        time.sleep(0.2)  # one at a time: the worker keeps only the newest
+        # One at a time: the worker keeps only the newest.
+        assert wait_until(lambda sent=sent: node.health.counters.snapshot()["malformed"] >= sent), \
+            f"the node never counted malformed image {sent}: {node.health.counters.snapshot()}"
     wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) >= 3)
     count = len(features)
     pub.publish(good)
@@ -457,9 +460,10 @@ def refuse_pairs(left, right, diagnostics: list, frame0, frame1, refusals: int =
 
 
 def test_matcher_sequential_shifted_crop(ros):
-    matcher(ros)
+    # Reliable: frame 2 is sent once (a copy would pair 2 with 2), and DDS must not lose it.
+    matcher(ros, Parameter("qos_reliability", value="reliable"), Parameter("qos_depth", value=10))
     matches = ros.collect(PointCloud2, "matches")
-    pub = ros.publisher(PointCloud2, "features", qos_profile_sensor_data)
+    pub = ros.publisher(PointCloud2, "features", 10)
     ros.wait_for_publisher("matches")
     (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
     publish_until(pub, features_msg(kp0, d0, "A48", sec=1), matches)  # frame 0 with itself
@@ -488,9 +492,8 @@ def test_matcher_debug_image_side_by_side_from_the_images(ros):
     (kp0, d0), (kp1, d1) = shifted_crops(shift=(7.0, -4.0))
     left, right = scene(200, 260, seed=1), scene(180, 300, seed=2)
     publish_until(features_pub, features_msg(kp0, d0, "A48", sec=1), matches)  # no images yet
-    count = len(matches)
-    features_pub.publish(features_msg(kp1, d1, "A48", sec=2))
-    assert wait_until(lambda: len(matches) > count)
+    # one best-effort message may be lost in DDS: sent until a match comes
+    publish_until(features_pub, features_msg(kp1, d1, "A48", sec=2), matches)
     values = wait_for_diagnostics(diagnostics, "matcher",
                                   lambda v: int(v.get("debug_without_images", 0)) >= 1)
     assert debug == [] and int(values["matched"]) >= 1

@@ -21,7 +21,6 @@ from test_nodes import (  # noqa: E402
     TIMEOUT,
     diagnostics_values,
     image_msg,
-    next_features,
     publish_until,
     scene,
     wait_for_diagnostics,
@@ -116,9 +115,8 @@ def test_budget_between_two_variants_picks_the_slower_one_within_it(ros):
     assert "chose L64" in values["auto_reason"] and values["variant"] == "L64"
     assert values["descriptor_dim"] == "64"
 
-    count = len(features)
-    pub.publish(image_msg(scene(120, 160), "mono8"))
-    assert next_features(features, count).variant == "L64"
+    publish_until(pub, image_msg(scene(120, 160), "mono8"), features)  # best-effort: may be lost
+    assert pointcloud2_to_features(features[-1]).variant == "L64"
     assert len(select.calls) == 1
 
 
@@ -153,9 +151,8 @@ def test_switching_to_and_from_auto_at_run_time(ros):
                                        Parameter("target_fps", value=40.0)])  # 25 ms
     assert result.successful, result.reason
     assert node.get_parameter("variant_selected").value == ""
-    count = len(features)
-    pub.publish(image_msg(scene(), "mono8"))
-    decoded = next_features(features, count)
+    publish_until(pub, image_msg(scene(), "mono8"), features)  # best-effort: may be lost
+    decoded = pointcloud2_to_features(features[-1])
     assert decoded.variant == "N64" and decoded.descriptors.shape[1] == 64
     assert node.get_parameter("variant_selected").value == "N64"
     assert select.calls[-1]["target_fps"] == 40.0
@@ -165,17 +162,15 @@ def test_switching_to_and_from_auto_at_run_time(ros):
     # Another extractor setting while auto: the choice depends on it, so it is made again.
     result = ros.set_parameters(name, [Parameter("max_keypoints", value=200)])
     assert result.successful and node.get_parameter("variant_selected").value == ""
-    count = len(features)
-    pub.publish(image_msg(scene(), "mono8"))
-    assert next_features(features, count).variant == "N64"
+    publish_until(pub, image_msg(scene(), "mono8"), features)
+    assert pointcloud2_to_features(features[-1]).variant == "N64"
     assert len(select.calls) == 2 and select.calls[-1]["max_keypoints"] == 200
 
     result = ros.set_parameters(name, [Parameter("variant", value="T64")])
     assert result.successful, result.reason
     assert node.get_parameter("variant_selected").value == ""
-    count = len(features)
-    pub.publish(image_msg(scene(), "mono8"))
-    assert next_features(features, count).variant == "T64"
+    publish_until(pub, image_msg(scene(), "mono8"), features)
+    assert pointcloud2_to_features(features[-1]).variant == "T64"
     assert len(select.calls) == 2
 
 

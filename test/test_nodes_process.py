@@ -19,8 +19,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.qos import qos_profile_sensor_data  # noqa: E402
 from sensor_msgs.msg import Image, PointCloud2  # noqa: E402
 from test_nodes import (  # noqa: E402
+    TIMEOUT,
     image_msg,
-    next_features,
     publish_until,
     refuse_pairs,
     scene,
@@ -35,6 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 WEIGHTS_DIR = REPO / "clidd_ros" / "weights"
 BIN = Path(sys.executable).parent
 RANDOM_CPU = ["-p", "weights:=random", "-p", "device:=cpu"]
+RELIABLE_QOS = ["-p", "qos_reliability:=reliable", "-p", "qos_depth:=10"]
 
 
 class NodeProcess:
@@ -157,9 +158,8 @@ def test_extractor_process_remap_namespace_params_file(ros, spawn):
 
     result = ros.set_parameters("/robot/clidd_extractor", [Parameter("variant", value="N64")])
     assert result.successful, result.reason
-    count = len(features)
-    pub.publish(image_msg(bgr, "bgr8", sec=4))
-    assert next_features(features, count).descriptors.shape[1] == 64
+    publish_until(pub, image_msg(bgr, "bgr8", sec=4), features)  # best-effort: may be lost
+    assert pointcloud2_to_features(features[-1]).descriptors.shape[1] == 64
     values = wait_for_diagnostics(diagnostics, "extractor",
                                   lambda v: v.get("variant") == "N64")
     assert values["device"] == "cpu"
@@ -176,16 +176,23 @@ def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
     publish_until(pub, image_msg(image, "mono8", sec=0), features)
     primed = len(features)
     rss = []
+    sent = 0
     for burst in range(3):  # the first burst warms up; RSS after it is the reference
         first = 100 * burst + 1
         for sec in range(first, first + 100):
             pub.publish(image_msg(image, "mono8", sec=sec))
-        assert wait_until(lambda last=first + 99: any(
-            (msg.header.stamp.sec == last) for msg in features[-3:])), "newest not processed"
+        sent += 100
+        # Best-effort: DDS may lose the newest itself; it is sent again (counted) until processed.
+        deadline = time.monotonic() + TIMEOUT
+        while not wait_until(lambda last=first + 99: any(
+                (msg.header.stamp.sec == last) for msg in features[-3:]), 5.0):
+            assert time.monotonic() < deadline, "newest not processed"
+            pub.publish(image_msg(image, "mono8", sec=first + 99))
+            sent += 1
         rss.append(node.rss_kib())
     values = wait_for_diagnostics(
         diagnostics, "extractor",
-        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == primed + 300)
+        lambda v: int(v.get("received", 0)) + int(v.get("lost_in_transport", 0)) == primed + sent)
     assert int(values["dropped"]) + int(values["lost_in_transport"]) > 0
     assert int(values["processed"]) < 300
     assert rss[2] - rss[0] < 20 * 1024, f"RSS grew: {rss} KiB"
@@ -197,24 +204,27 @@ def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
 
 def test_extractor_and_matcher_processes_chain(ros, spawn):
     """Image -> extractor process -> matcher process -> matches; malformed input on the way."""
-    extractor = spawn("clidd-extractor", *RANDOM_CPU)
-    matcher = spawn("clidd-matcher", "--params-file", str(REPO / "config/matcher.yaml"))
+    # Reliable on both hops: the malformed image and frame 2 are sent once (exact counts, and a
+    # copy of frame 2 would pair 2 with 2), so DDS must not lose them.
+    extractor = spawn("clidd-extractor", *RANDOM_CPU, *RELIABLE_QOS)
+    matcher = spawn("clidd-matcher", "--params-file", str(REPO / "config/matcher.yaml"),
+                    *RELIABLE_QOS)
     matches = ros.collect(PointCloud2, "matches")
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
-    pub = ros.publisher(Image, "image", qos_profile_sensor_data)
+    pub = ros.publisher(Image, "image", 10)
     ros.wait_for_publisher("matches")
     assert wait_until(lambda: ros.probe.count_subscribers("features") >= 1)
     publish_until(pub, image_msg(scene(seed=1), "mono8", sec=1), matches)
     bad = image_msg(scene(), "mono8")
     bad.encoding = "16UC7"
     pub.publish(bad)
-    time.sleep(0.5)
+    # counted before frame 2 is sent: the worker keeps only the newest
+    wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) == 1)
     count = len(matches)
     pub.publish(image_msg(scene(seed=2), "mono8", sec=2))
     assert wait_until(lambda: len(matches) > count), matcher.output()
     decoded = pointcloud2_to_matches(matches[-1])
     assert decoded.stamp0 == (1, 500) and decoded.stamp1 == (2, 500)
-    wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("malformed", 0)) == 1)
     wait_for_diagnostics(diagnostics, "matcher", lambda v: int(v.get("matched", 0)) >= 1)
     assert extractor.proc.poll() is None and matcher.proc.poll() is None
     assert matcher.stop() == 0 and extractor.stop() == 0

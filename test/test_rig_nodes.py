@@ -57,10 +57,16 @@ def test_one_set_goes_through_the_network_as_one_batch(ros):
     three, each camera's features on its own topic with its own header, equal to the image
     extracted alone; per-camera and batch diagnostics."""
     names = ("cam0", "cam1", "cam2")
-    rig_extractor(ros, cameras_param(*names))
+    # Reliable, and each reader matched both ways before the first set: a best-effort image lost
+    # in DDS, or sent before its reader matched, leaves a set of two (unsynced, batch size 2).
+    node = rig_extractor(ros, cameras_param(*names), Parameter("qos_reliability", value="reliable"),
+                         Parameter("qos_depth", value=10))
     features = {cam: ros.collect(PointCloud2, f"{cam}/features") for cam in names}
     diagnostics = ros.collect(DiagnosticArray, "/diagnostics")
-    pubs = {cam: ros.publisher(Image, f"{cam}/image", qos_profile_sensor_data) for cam in names}
+    pubs = {cam: ros.publisher(Image, f"{cam}/image", 10) for cam in names}
+    readers = [sub for sub in node.subscriptions if sub.topic_name.endswith("/image")]
+    assert len(readers) == 3 and wait_until(
+        lambda: all(sub.get_publisher_count() > 0 for sub in readers)), "a reader never matched"
     images = fixtures.render_rig_frame("rig_room", 0, width=160, height=128)
     msgs = {}
     for k, cam in enumerate(names):

@@ -254,7 +254,10 @@ def test_node_and_bag_processes_set_the_fastdds_profile_before_rclpy():
 def test_the_hint_for_lost_messages_names_the_segment_only_for_large_ones():
     large = runtime.lost_messages_hint(640 * 480 * 3, {})
     assert large.startswith("messages of 900 KiB do not fit the 512 KiB shared-memory segment")
-    assert large.endswith(f"FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}")
+    assert f"FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}; " in large
+    # A publisher that has the file loses none of them: then the node was too busy to take them.
+    assert large.endswith("if it has that file, they were overwritten before they were taken "
+                          "(a busy CPU: the nodes' qos_depth)")
     huge = runtime.lost_messages_hint(3840 * 2160 * 3, {})
     assert huge.startswith("messages of 23 MiB do not fit a Fast DDS publisher's shared-memory "
                            "segment (512 KiB by default, 8 MiB in clidd_ros/fastdds.xml)"), huge

@@ -44,7 +44,8 @@ def test_gaps_are_counted_and_said_at_once_then_at_most_every_period(clock, monk
         "/camera/image_raw: 2 of 6 messages lost before reaching the node: messages of "
         "900 KiB do not fit the 512 KiB shared-memory segment of a Fast DDS publisher with "
         "default settings, which loses most of them: start the publisher (the camera driver) "
-        f"with FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}"]
+        f"with FASTRTPS_DEFAULT_PROFILES_FILE={runtime.FASTDDS_PROFILE}; if it has that "
+        "file, they were overwritten before they were taken (a busy CPU: the nodes' qos_depth)"]
     clock[0] += 4.0
     assert gaps.lost(numbered(20), vga) == 9  # within the period: counted, not said
     clock[0] += 2.0
