@@ -109,6 +109,31 @@ def test_extractor_refuses_to_start_with_clear_error(spawn, ros_domain_id, args,
     assert words in node.output() and "Traceback" not in node.output()
 
 
+@pytest.mark.parametrize("script,args,topic,theirs,hint", [
+    # A compressed camera topic remapped onto the raw `image`.
+    ("clidd-extractor", RANDOM_CPU, "/cam/image_raw/compressed", "CompressedImage",
+     "for compressed images set transport:=compressed, and remap image/compressed"),
+    # Images remapped onto the matcher's features.
+    ("clidd-matcher", [], "/cam/image_raw", "Image",
+     "remap it to a topic of sensor_msgs/msg/PointCloud2"),
+])
+def test_a_topic_of_another_type_is_named_once(ros, spawn, script, args, topic, theirs, hint):
+    """DDS never connects a publisher and a subscription of different message types, and
+    says nothing; the node does, once."""
+    import sensor_msgs.msg
+
+    subscribed = "image" if script == "clidd-extractor" else "features"
+    node = spawn(script, *args, "-r", f"{subscribed}:={topic}")
+    ros.probe.create_publisher(getattr(sensor_msgs.msg, theirs), topic, 10)
+    ours = "Image" if script == "clidd-extractor" else "PointCloud2"
+    said = (f"{topic}: published as sensor_msgs/msg/{theirs}, but this node takes "
+            f"sensor_msgs/msg/{ours}: DDS never connects the two, nothing arrives; {hint}")
+    assert wait_until(lambda: said in node.output()), node.output()
+    time.sleep(2.5)  # another check: said once, not each time
+    assert node.output().count(said) == 1
+    assert node.stop() == 0
+
+
 def test_cuda_without_gpu_is_a_clear_start_up_error(spawn, ros_domain_id):
     import torch
 

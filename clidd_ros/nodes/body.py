@@ -9,6 +9,9 @@ from typing import Any
 
 from .diagnostics import Health
 from .params import MANAGED_PARAMS, Param, declare_params, params_as_declared, unknown_params
+from .transport import TopicTypeCheck
+
+TYPE_CHECK_PERIOD_S = 2.0  # how often the subscriptions are checked for a topic of another type
 
 
 class StartupError(RuntimeError):
@@ -26,7 +29,8 @@ class NodeBody:
       read) and ``_load(values)``: build the core, torch work on the worker thread; a failure
       raises StartupError and leaves nothing behind, so the node stays unconfigured.
     * activate: ``_start(values)`` creates the publishers, subscriptions and timers; the ones
-      it created are recorded and are all the node publishes and listens with.
+      it created are recorded and are all the node publishes and listens with. A timer of
+      its own warns when a subscription's topic carries another message type.
     * deactivate: ``_stop()`` finishes the work in progress (what waits or arrives is dropped
       and counted), then the subscriptions, timers and publishers go.
     * cleanup: ``_unload()`` frees what ``_load`` built (the network, the worker thread).
@@ -90,6 +94,7 @@ class NodeBody:
         before = self._entities()
         try:
             self._start(self._body_values)
+            self.create_timer(TYPE_CHECK_PERIOD_S, TopicTypeCheck(self).check)
         finally:
             self._body_entities = tuple(list(now - then) for now, then in
                                         zip(self._entities(), before, strict=True))

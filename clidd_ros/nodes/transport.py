@@ -37,6 +37,51 @@ def logged_matches(node, topic: str, publisher: bool):
 
     return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(matched=matched)
 
+
+def type_name(msg_type) -> str:
+    """A message class's ROS name, as the graph reports it: ``sensor_msgs/msg/Image``."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+TRANSPORT_HINTS = {  # (this node's type, the publisher's): what to change
+    ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"):
+        "for compressed images set transport:=compressed, and remap image/compressed",
+    ("sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/Image"):
+        "for raw images set transport:=raw, and remap image",
+}
+
+
+class TopicTypeCheck:
+    """Warns, once per topic and set of types, when a subscription has no publisher but the
+    graph has publishers of its topic with another message type: DDS never connects the two
+    and nothing else says so (a CompressedImage topic remapped onto ``image``)."""
+
+    def __init__(self, node):
+        self._node = node
+        self._said: set[tuple[str, frozenset]] = set()
+
+    def check(self) -> list[str]:
+        """The lines warned by this call (a timer's callback)."""
+        lines = []
+        for subscription in self._node.subscriptions:
+            if subscription.get_publisher_count():
+                continue
+            topic, ours = subscription.topic_name, type_name(subscription.msg_type)
+            theirs = frozenset(info.topic_type for info in
+                               self._node.get_publishers_info_by_topic(topic)) - {ours}
+            if not theirs or (topic, theirs) in self._said:
+                continue
+            self._said.add((topic, theirs))
+            hints = [TRANSPORT_HINTS[ours, other] for other in sorted(theirs)
+                     if (ours, other) in TRANSPORT_HINTS]
+            line = (f"{topic}: published as {', '.join(sorted(theirs))}, but this node takes "
+                    f"{ours}: DDS never connects the two, nothing arrives; "
+                    + (hints[0] if hints else f"remap it to a topic of {ours}"))
+            self._node.get_logger().warning(line)
+            lines.append(line)
+        return lines
+
+
 class SequenceGaps:
     """Messages lost before they reached the node, from DDS publication sequence numbers,
     and (given a logger) a WARN line about them at most every ``period`` seconds: how many of
