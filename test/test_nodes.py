@@ -368,8 +368,7 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     image = scene(240, 320)
     publish_until(pub, image_msg(image, "mono8", sec=0), features)
     start = time.perf_counter()
-    pub.publish(image_msg(image, "mono8", sec=0))
-    next_features(features, 1)
+    publish_until(pub, image_msg(image, "mono8", sec=0), features)
     single = time.perf_counter() - start
     primed = len(features)
     burst = [image_msg(image, "mono8", sec=i) for i in range(1, 101)]
@@ -377,8 +376,14 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
     for msg in burst:
         pub.publish(msg)
     published = time.perf_counter() - start
-    assert wait_until(lambda: pointcloud2_to_features(features[-1]).stamp[0] == 100), \
-        "the newest image was never processed"
+    sent = len(burst)
+    deadline = time.monotonic() + TIMEOUT
+    # Best-effort DDS may lose the newest image itself: it is sent again (counted) until processed.
+    while not wait_until(lambda: pointcloud2_to_features(features[-1]).stamp[0] == 100, 10.0):
+        assert reliability == "best_effort" and time.monotonic() < deadline, \
+            "the newest image was never processed"
+        pub.publish(burst[-1])
+        sent += 1
     done = time.perf_counter()
     newest_latency = done - start - published
     values = wait_for_diagnostics(
@@ -386,10 +391,10 @@ def test_burst_keeps_newest_and_counts_drops(ros, reliability, depth):
         lambda v: int(v.get("processed", 0)) == len(features)
         and int(v.get("processed", 0)) + int(v.get("dropped", 0)) == int(v["received"]))
     # Every image after the first received one is accounted for: processed, dropped or lost.
-    assert int(values["received"]) + int(values["lost_in_transport"]) == primed + 100
+    assert int(values["received"]) + int(values["lost_in_transport"]) == primed + sent
     processed = len(features) - primed
     assert processed < 100
-    assert int(values["dropped"]) + int(values["lost_in_transport"]) == 100 - processed
+    assert int(values["dropped"]) + int(values["lost_in_transport"]) == sent - processed
     if reliability == "reliable":
         assert int(values["lost_in_transport"]) == 0 and int(values["dropped"]) > 0
     # Newest-only: an image waits at most for the frame in progress and its own, never for a
