@@ -134,6 +134,26 @@ def test_a_topic_of_another_type_is_named_once(ros, spawn, script, args, topic, 
     assert node.stop() == 0
 
 
+def test_a_peer_whose_qos_cannot_match_is_named_with_the_setting(ros, spawn):
+    """A best-effort camera and a reliable extractor never connect; neither does a subscriber
+    that asks for transient-local features: the node says so and what to set."""
+    from rclpy.qos import DurabilityPolicy, QoSProfile
+
+    node = spawn("clidd-extractor", *RANDOM_CPU, *RELIABLE_QOS)
+    ros.probe.create_publisher(Image, "image", qos_profile_sensor_data)
+    ros.probe.create_subscription(PointCloud2, "features", lambda msg: None, QoSProfile(
+        depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    camera = ("/image: a publisher offers QoS this node cannot take (RELIABILITY): nothing "
+              "arrives from it; it publishes best effort (as camera drivers do) and this node "
+              "asks for reliable: set qos_reliability:=best_effort")
+    latched = ("/features: a subscriber asks for QoS this node does not offer (DURABILITY): it "
+               "gets nothing from it")
+    assert wait_until(lambda: camera in node.output() and latched in node.output()), \
+        node.output()
+    assert "offering incompatible QoS" not in node.output()  # rclpy's own line, replaced
+    assert node.stop() == 0
+
+
 def test_cuda_without_gpu_is_a_clear_start_up_error(spawn, ros_domain_id):
     import torch
 

@@ -18,13 +18,15 @@ def qos_profile(depth: int, reliability: str):
 
 
 def logged_matches(node, topic: str, publisher: bool):
-    """Event callbacks that log each change in how many peers ``topic`` is matched with.
+    """Event callbacks that log each change in how many peers ``topic`` is matched with, and
+    warn about a peer whose QoS cannot match, saying which setting to change.
 
     DDS matches the two ends of a topic separately: a recorder whose reader already has our
     writer may not be known to the writer yet, and what we publish meanwhile never reaches it.
     These lines, not the graph, say when a peer is connected in both directions.
     """
     from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
+    from rclpy.qos import QoSPolicyKind, qos_policy_name_from_kind
 
     name = node.resolve_topic_name(topic)
     peer = "subscriber" if publisher else "publisher"
@@ -35,7 +37,21 @@ def logged_matches(node, topic: str, publisher: bool):
         count = status.current_count
         node.get_logger().info(f"{name}: matched with {count} {peer}{'' if count == 1 else 's'}")
 
-    return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(matched=matched)
+    def incompatible(status) -> None:
+        policy = qos_policy_name_from_kind(status.last_policy_kind)
+        if publisher:
+            line = (f"{name}: a subscriber asks for QoS this node does not offer ({policy}): it "
+                    "gets nothing from it")
+        else:
+            line = (f"{name}: a publisher offers QoS this node cannot take ({policy}): nothing "
+                    "arrives from it")
+            if status.last_policy_kind == QoSPolicyKind.RELIABILITY:
+                line += ("; it publishes best effort (as camera drivers do) and this node asks "
+                         "for reliable: set qos_reliability:=best_effort")
+        node.get_logger().warning(line)
+
+    return (PublisherEventCallbacks if publisher else SubscriptionEventCallbacks)(
+        matched=matched, incompatible_qos=incompatible)
 
 
 def type_name(msg_type) -> str:
