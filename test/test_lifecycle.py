@@ -250,9 +250,12 @@ def test_managed_parameter_picks_the_base_class_and_cleanup_frees_the_network(ro
     services = {name for name, _ in plain.get_service_names_and_types_by_node(
         plain.get_name(), plain.get_namespace())}
     assert services and not any(name.endswith("/change_state") for name in services)
-    plain.close()
+    # Out of the executor first: its thread must not be adding entities to a wait set while
+    # close() destroys them (rclpy's InvalidHandle in the spin thread).
     ros.nodes.remove(plain)
     ros.executor.remove_node(plain)
+    time.sleep(0.2)  # the spin thread wakes and builds its next wait set without the node
+    plain.close()
     plain.destroy_node()
 
     node = make_node(ros.context, parameter_overrides=[

@@ -7,6 +7,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -218,7 +219,11 @@ def test_stereo_matches_and_camera_infos_in_metric_odometry_out(ros):
     assert int(values["stereo_points"]) == 280 and int(values["inliers"]) >= 270
     np.testing.assert_allclose(odometry[-1].pose.pose.position.x, 0.16, atol=0.006)
 
-    node.close()  # what run_node does at exit, before the exit line
+    # What run_node does at exit, before the exit line; out of the executor first, so that its
+    # spin thread never puts an entity that close() destroys into a wait set.
+    ros.executor.remove_node(node)
+    time.sleep(0.2)
+    node.close()
     counts = node.counted()
     assert counts["received"] == 3 == counts["tracked"] + counts["failures"] + counts["failed"]
     assert counts["dropped"] == 0 and counts["gaps"] == 0
