@@ -32,6 +32,7 @@ from test_nodes import (  # noqa: E402
     extractor,
     image_msg,
     publish_until,
+    publish_until_answered,
     scene,
     wait_for_diagnostics,
     wait_until,
@@ -182,8 +183,8 @@ def test_cuda_out_of_memory_in_a_frame_is_counted_and_the_node_continues(ros, mo
     assert raised and node.health.counters.snapshot()["failed"] == 1
     wait_for_diagnostics(diagnostics, "extractor", lambda v: int(v.get("failed", 0)) == 1
                          and int(v.get("processed", 0)) >= 1)
-    publish_until(pub, image_msg(scene(), "mono8", sec=2), features)  # best-effort: may be lost
-    assert pointcloud2_to_features(features[-1]).stamp == (2, 500)
+    answer = publish_until_answered(pub, image_msg(scene(), "mono8", sec=2), features)
+    assert pointcloud2_to_features(answer).stamp == (2, 500)
 
 
 # ----------------------------------------------------------------------------- shutdown

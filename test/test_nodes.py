@@ -154,6 +154,23 @@ def publish_until(publisher, msg, received: list, period: float = 0.5) -> None:
         wait_until(lambda: len(received) > count, period)
 
 
+def publish_until_answered(publisher, msg, received: list, period: float = 0.5):
+    """Publish ``msg`` until a message with its header stamp comes back, and return that one:
+    a best-effort message may be lost on the way, and late answers to earlier messages (other
+    stamps: give each step its own) may still arrive, so the newest one need not be its answer."""
+    stamp = msg.header.stamp
+
+    def answer():
+        return next((m for m in reversed(received) if m.header.stamp == stamp), None)
+
+    deadline = time.monotonic() + TIMEOUT
+    while answer() is None:
+        assert time.monotonic() < deadline, "nothing came back"
+        publisher.publish(msg)
+        wait_until(lambda: answer() is not None, period)
+    return answer()
+
+
 def wait_until_matched(node, topic: str, readers: int, what: str) -> None:
     """Until ``node``'s writer on ``topic`` is matched with ``readers`` readers: matched, not
     only seen in the graph, since a reader that discovery has announced but the writer has not
@@ -213,15 +230,15 @@ def test_variant_switch_and_invalid_variant(ros):
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="N64")])
     assert result.successful, result.reason
     assert pub.get_subscription_count() == 1  # the same subscription, never re-created
-    publish_until(pub, msg, features)  # one best-effort image may be lost in DDS
-    decoded = pointcloud2_to_features(features[-1])
+    decoded = pointcloud2_to_features(publish_until_answered(
+        pub, image_msg(scene(), "mono8", sec=2), features))
     assert decoded.descriptors.shape[1] == 64 and decoded.variant == "N64"
 
     result = ros.set_parameters(node.get_name(), [Parameter("variant", value="Z99")])
     assert not result.successful and "Z99" in result.reason and "A48" in result.reason
     assert node.get_parameter("variant").value == "N64"
-    publish_until(pub, msg, features)
-    assert pointcloud2_to_features(features[-1]).descriptors.shape[1] == 64
+    answer = publish_until_answered(pub, image_msg(scene(), "mono8", sec=3), features)
+    assert pointcloud2_to_features(answer).descriptors.shape[1] == 64
 
 
 def test_models_are_built_and_swapped_on_the_worker_thread(ros, monkeypatch):

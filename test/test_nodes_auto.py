@@ -22,6 +22,7 @@ from test_nodes import (  # noqa: E402
     diagnostics_values,
     image_msg,
     publish_until,
+    publish_until_answered,
     scene,
     wait_for_diagnostics,
 )
@@ -98,8 +99,8 @@ def test_budget_between_two_variants_picks_the_slower_one_within_it(ros):
         time.sleep(0.3)
     assert select.calls == []
 
-    publish_until(pub, image_msg(scene(120, 160), "mono8"), features)
-    decoded = pointcloud2_to_features(features[-1])
+    decoded = pointcloud2_to_features(publish_until_answered(
+        pub, image_msg(scene(120, 160), "mono8", sec=2), features))
     assert decoded.variant == "L64" and decoded.descriptors.shape[1] == 64
     assert 0 < len(decoded.keypoints) <= 300
     assert node.get_parameter("variant_selected").value == "L64"
@@ -115,8 +116,8 @@ def test_budget_between_two_variants_picks_the_slower_one_within_it(ros):
     assert "chose L64" in values["auto_reason"] and values["variant"] == "L64"
     assert values["descriptor_dim"] == "64"
 
-    publish_until(pub, image_msg(scene(120, 160), "mono8"), features)  # best-effort: may be lost
-    assert pointcloud2_to_features(features[-1]).variant == "L64"
+    answer = publish_until_answered(pub, image_msg(scene(120, 160), "mono8", sec=3), features)
+    assert pointcloud2_to_features(answer).variant == "L64"
     assert len(select.calls) == 1
 
 
@@ -151,8 +152,8 @@ def test_switching_to_and_from_auto_at_run_time(ros):
                                        Parameter("target_fps", value=40.0)])  # 25 ms
     assert result.successful, result.reason
     assert node.get_parameter("variant_selected").value == ""
-    publish_until(pub, image_msg(scene(), "mono8"), features)  # best-effort: may be lost
-    decoded = pointcloud2_to_features(features[-1])
+    decoded = pointcloud2_to_features(publish_until_answered(
+        pub, image_msg(scene(), "mono8", sec=2), features))
     assert decoded.variant == "N64" and decoded.descriptors.shape[1] == 64
     assert node.get_parameter("variant_selected").value == "N64"
     assert select.calls[-1]["target_fps"] == 40.0
@@ -162,15 +163,15 @@ def test_switching_to_and_from_auto_at_run_time(ros):
     # Another extractor setting while auto: the choice depends on it, so it is made again.
     result = ros.set_parameters(name, [Parameter("max_keypoints", value=200)])
     assert result.successful and node.get_parameter("variant_selected").value == ""
-    publish_until(pub, image_msg(scene(), "mono8"), features)
-    assert pointcloud2_to_features(features[-1]).variant == "N64"
+    answer = publish_until_answered(pub, image_msg(scene(), "mono8", sec=3), features)
+    assert pointcloud2_to_features(answer).variant == "N64"
     assert len(select.calls) == 2 and select.calls[-1]["max_keypoints"] == 200
 
     result = ros.set_parameters(name, [Parameter("variant", value="T64")])
     assert result.successful, result.reason
     assert node.get_parameter("variant_selected").value == ""
-    publish_until(pub, image_msg(scene(), "mono8"), features)
-    assert pointcloud2_to_features(features[-1]).variant == "T64"
+    answer = publish_until_answered(pub, image_msg(scene(), "mono8", sec=4), features)
+    assert pointcloud2_to_features(answer).variant == "T64"
     assert len(select.calls) == 2
 
 

@@ -22,6 +22,7 @@ from test_nodes import (  # noqa: E402
     TIMEOUT,
     image_msg,
     publish_until,
+    publish_until_answered,
     refuse_pairs,
     scene,
     shifted_crops,
@@ -203,8 +204,8 @@ def test_extractor_process_remap_namespace_params_file(ros, spawn):
 
     result = ros.set_parameters("/robot/clidd_extractor", [Parameter("variant", value="N64")])
     assert result.successful, result.reason
-    publish_until(pub, image_msg(bgr, "bgr8", sec=4), features)  # best-effort: may be lost
-    assert pointcloud2_to_features(features[-1]).descriptors.shape[1] == 64
+    answer = publish_until_answered(pub, image_msg(bgr, "bgr8", sec=4), features)
+    assert pointcloud2_to_features(answer).descriptors.shape[1] == 64
     values = wait_for_diagnostics(diagnostics, "extractor",
                                   lambda v: v.get("variant") == "N64")
     assert values["device"] == "cpu"
