@@ -147,11 +147,7 @@ def publish_until(publisher, msg, received: list, period: float = 0.5) -> None:
     """Publish ``msg`` until ``received`` grows: the first messages after discovery may reach a
     reader that has not matched the writer yet and be lost, so tests never count on them."""
     count = len(received)
-    deadline = time.monotonic() + TIMEOUT
-    while len(received) == count:
-        assert time.monotonic() < deadline, "nothing came back"
-        publisher.publish(msg)
-        wait_until(lambda: len(received) > count, period)
+    _publish_until(publisher, msg, lambda: len(received) > count, period)
 
 
 def publish_until_answered(publisher, msg, received: list, period: float = 0.5):
@@ -163,12 +159,16 @@ def publish_until_answered(publisher, msg, received: list, period: float = 0.5):
     def answer():
         return next((m for m in reversed(received) if m.header.stamp == stamp), None)
 
+    _publish_until(publisher, msg, lambda: answer() is not None, period)
+    return answer()
+
+
+def _publish_until(publisher, msg, done, period: float) -> None:
     deadline = time.monotonic() + TIMEOUT
-    while answer() is None:
+    while not done():
         assert time.monotonic() < deadline, "nothing came back"
         publisher.publish(msg)
-        wait_until(lambda: answer() is not None, period)
-    return answer()
+        wait_until(done, period)
 
 
 def wait_until_matched(node, topic: str, readers: int, what: str) -> None:

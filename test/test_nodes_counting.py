@@ -30,8 +30,7 @@ from test_vo_node import camera_info, matches  # noqa: E402
 spawn = test_nodes_process.spawn  # that file's fixture, shared
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 # Every message published reaches the node's worker (a burst is then dropped there, counted).
-RELIABLE_ARGS = ["-p", "qos_reliability:=reliable", "-p", "qos_depth:=10",
-                 "-p", "diagnostics_period:=0.1"]
+RELIABLE_ARGS = [*test_nodes_process.RELIABLE_QOS, "-p", "diagnostics_period:=0.1"]
 
 
 def exit_counts(node: NodeProcess, prog: str) -> dict[str, int]:

@@ -88,11 +88,10 @@ class TopicTypeCheck:
             if not theirs or (topic, theirs) in self._said:
                 continue
             self._said.add((topic, theirs))
-            hints = [TRANSPORT_HINTS[ours, other] for other in sorted(theirs)
-                     if (ours, other) in TRANSPORT_HINTS]
+            hint = next((TRANSPORT_HINTS[ours, other] for other in sorted(theirs)
+                         if (ours, other) in TRANSPORT_HINTS), f"remap it to a topic of {ours}")
             line = (f"{topic}: published as {', '.join(sorted(theirs))}, but this node takes "
-                    f"{ours}: DDS never connects the two, nothing arrives; "
-                    + (hints[0] if hints else f"remap it to a topic of {ours}"))
+                    f"{ours}: DDS never connects the two, nothing arrives; {hint}")
             self._node.get_logger().warning(line)
             lines.append(line)
         return lines
