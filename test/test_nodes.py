@@ -689,6 +689,34 @@ def test_a_misspelt_parameter_is_named_not_ignored_in_silence(ros, capfd):
            "max_keypoints?)" in err, err
 
 
+@pytest.mark.parametrize("section", [
+    "clidd_extractor", "/clidd_extractor", "robot:\n  clidd_extractor", "/robot/clidd_extractor",
+    "/*", "/robot/*", "/**", "/**/clidd_extractor", "/robot/**", "clidd_matcher", "/robot",
+    "/*/*"])
+def test_which_params_file_sections_apply_is_what_rcl_does(section, tmp_path, ros_domain_id):
+    """section_applies (the node's warning about a file that sets it nothing) against rcl
+    itself, in the root namespace and in /robot."""
+    import yaml
+
+    from clidd_ros.nodes.params import given_params, params_file_sections, section_applies
+
+    path = tmp_path / "params.yaml"
+    indent = "  " * (section.count("\n") + 1)
+    path.write_text(f"{section}:\n{indent}ros__parameters:\n{indent}  marker: 1\n")
+    (name,) = params_file_sections(yaml.safe_load(path.read_text()))
+    for namespace in ("/", "/robot"):
+        context = rclpy.Context()
+        rclpy.init(args=["test", "--ros-args", "--params-file", str(path)], context=context)
+        try:
+            node = rclpy.create_node("clidd_extractor", namespace=namespace, context=context)
+            applied = "marker" in given_params(node)
+            assert section_applies(name, node.get_fully_qualified_name()) == applied, \
+                (name, namespace)
+            node.destroy_node()
+        finally:
+            rclpy.shutdown(context=context)
+
+
 @pytest.mark.parametrize("preset", sorted((Path(__file__).parents[1] / "config" / "presets")
                                           .glob("*.yaml")), ids=lambda path: path.stem)
 def test_presets_name_only_extractor_parameters(preset):

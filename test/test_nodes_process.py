@@ -210,6 +210,7 @@ def test_extractor_process_remap_namespace_params_file(ros, spawn):
                                   lambda v: v.get("variant") == "N64")
     assert values["device"] == "cpu"
     assert node.stop(signal.SIGINT) == 0, node.output()
+    assert "none of its sections" not in node.output()  # /** is every node's section
 
 
 def test_extractor_process_burst_memory_and_sigterm(ros, spawn):
@@ -364,6 +365,25 @@ def test_unusable_params_file_is_one_line_and_exit_2(script, fault, tmp_path, ro
               "rcl_refuses": "not a valid parameters file (Sequence should be of same type",
               "directory": "is a directory", "no_parameters": "holds no ros__parameters"}[fault]
     assert reason in output
+
+
+@pytest.mark.parametrize(("section", "ros_args", "node_name"), [
+    ("extractor", [], "/clidd_extractor"),  # the executable's name, not the node's
+    ("clidd_extractor", ["-r", "__ns:=/robot"], "/robot/clidd_extractor"),
+])
+def test_a_params_file_for_another_node_is_named(section, ros_args, node_name, spawn,
+                                                 tmp_path, ros_domain_id):
+    """rcl sets nothing from a file none of whose sections is the node, without a word: the
+    node says so once, with the name the section needs, and runs."""
+    path = tmp_path / "params.yaml"
+    path.write_text(f"{section}:\n  ros__parameters:\n    max_keypoints: 100\n")
+    node = spawn("clidd-extractor", "--params-file", str(path), *RANDOM_CPU, *ros_args)
+    line = (f"--params-file {path}: none of its sections (/{section}) is this node, "
+            f"{node_name}, so none of its values are set; name the section {node_name} or /**")
+    assert wait_until(lambda: line in node.output(), timeout=TIMEOUT), node.output()
+    assert "max_keypoints 1024" in node.output()  # the file's 100 did not apply
+    assert node.stop(signal.SIGINT) == 0, node.output()
+    assert node.output().count(line) == 1, node.output()
 
 
 @pytest.mark.parametrize(("value", "reason"), [

@@ -234,6 +234,12 @@ MANAGED_PARAMS = (
           "configure and activate at start-up.", read_only=True),
 )
 
+def _params_files(args: Sequence[str]) -> list[str]:
+    """The files named by ``--params-file`` among the ROS arguments."""
+    ros_args = list(args[args.index("--ros-args"):]) if "--ros-args" in args else []
+    return [name for flag, name in zip(ros_args, ros_args[1:]) if flag == "--params-file"]
+
+
 def params_file_problem(args: Sequence[str]) -> str | None:
     """Why a ``--params-file`` among the ROS arguments cannot be read or is not YAML, or None.
     Checked before rcl, which logs its own error line and then only fails to initialise."""
@@ -241,10 +247,7 @@ def params_file_problem(args: Sequence[str]) -> str | None:
 
     import yaml
 
-    ros_args = list(args[args.index("--ros-args"):]) if "--ros-args" in args else []
-    for flag, name in zip(ros_args, ros_args[1:]):
-        if flag != "--params-file":
-            continue
+    for name in _params_files(args):
         path = Path(name)
         if not path.exists():
             return f"--params-file {name}: no such file"
@@ -264,6 +267,52 @@ def params_file_problem(args: Sequence[str]) -> str | None:
             return (f"--params-file {name}: holds no ros__parameters (a parameters file maps "
                     "a node name or /** to ros__parameters: and the parameters below it)")
     return None
+
+
+def params_file_sections(document, prefix: str = "") -> list[str]:
+    """The node names (patterns) a parameters file gives ros__parameters to, as written:
+    ``/ns/node``, or nested keys ``ns: node:`` joined with '/'."""
+    if not isinstance(document, dict):
+        return []
+    names = []
+    for key, value in document.items():
+        if key == "ros__parameters":
+            names.append(prefix or "/")
+        else:
+            names += params_file_sections(value, f"{prefix}/{str(key).strip('/')}")
+    return names
+
+
+def section_applies(section: str, node_name: str) -> bool:
+    """Whether rcl gives the parameters of ``section`` (a node name, where ``*`` stands for
+    one name and ``**`` for any number of them, none too) to the node ``node_name`` (its
+    fully qualified name, /namespace/name)."""
+    def match(pattern: list[str], name: list[str]) -> bool:
+        if not pattern:
+            return not name
+        if pattern[0] == "**":
+            return any(match(pattern[1:], name[skip:]) for skip in range(len(name) + 1))
+        return bool(name) and pattern[0] in ("*", name[0]) and match(pattern[1:], name[1:])
+
+    return match([t for t in section.split("/") if t], [t for t in node_name.split("/") if t])
+
+
+def params_files_not_applied(args: Sequence[str], node_name: str) -> list[str]:
+    """One line per ``--params-file`` none of whose sections is the node ``node_name``: rcl
+    then sets none of its values without a word (a file keyed `extractor:`, or
+    `clidd_extractor:` once a namespace is added)."""
+    from pathlib import Path
+
+    import yaml
+
+    lines = []
+    for name in _params_files(args):
+        sections = params_file_sections(yaml.safe_load(Path(name).read_text()))
+        if sections and not any(section_applies(s, node_name) for s in sections):
+            lines.append(f"--params-file {name}: none of its sections ({', '.join(sections)}) "
+                         f"is this node, {node_name}, so none of its values are set; name the "
+                         f"section {node_name} or /**")
+    return lines
 
 
 def _holds_ros_parameters(document) -> bool:

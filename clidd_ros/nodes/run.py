@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .body import StartupError
-from .params import params_file_problem
+from .params import params_file_problem, params_files_not_applied
 
 EXIT_GRACE_S = 5.0  # after the exit line: the most DDS may take to tear down
 
@@ -124,6 +124,8 @@ def run_node(args: Sequence[str] | None, prog: str, help_text: str,
                 code = 2
                 print(f"{prog}: cannot start: {rcl_reason(exc)}", file=sys.stderr)
             return _end_process(code, prog, context, None)
+        for line in params_files_not_applied(args, node.get_fully_qualified_name()):
+            node.get_logger().warning(line)
         node.get_logger().info(f"{allocator}; {gil}; {fastdds_setting()}")
         # One executor thread: the heavy work runs on NewestWorker threads, and rclpy's
         # MultiThreadedExecutor added 7 ms per frame here (p99 507 ms; README, Benchmarks,
