@@ -194,13 +194,24 @@ def _other_rmw(environ) -> str | None:
     return None if rmw in FASTDDS_RMWS else rmw
 
 
+# Fast DDS's ports are 7400 + 250 * domain + offsets: above this domain they pass 65535
+FASTDDS_MAX_DOMAIN_ID = 232
+
+
 def rmw_problem(environ=os.environ) -> str | None:
-    """Why rclpy cannot start with this ``RMW_IMPLEMENTATION``, or None. rcl checks it when
-    rclpy is imported and ends the process there (exit 102, its own log line), so nodes and
-    tools ask first: a library ``librmw_<name>.so`` must be in the lib folder rclpy was
-    installed with (the PyPI wheels), on LD_LIBRARY_PATH or under AMENT_PREFIX_PATH."""
+    """Why rclpy cannot start with this ``RMW_IMPLEMENTATION`` and ``ROS_DOMAIN_ID``, or
+    None. rcl checks the RMW when rclpy is imported and ends the process there (exit 102, its
+    own log line), so nodes and tools ask first: a library ``librmw_<name>.so`` must be in the
+    lib folder rclpy was installed with (the PyPI wheels), on LD_LIBRARY_PATH or under
+    AMENT_PREFIX_PATH. Fast DDS ends the process at the first node (exit 1, a log line about
+    port numbers) when the domain is above FASTDDS_MAX_DOMAIN_ID."""
     import importlib.util
 
+    domain = environ.get("ROS_DOMAIN_ID", "").strip()
+    if not _other_rmw(environ) and domain.isdigit() and int(domain) > FASTDDS_MAX_DOMAIN_ID:
+        return (f"ROS_DOMAIN_ID={domain} is above {FASTDDS_MAX_DOMAIN_ID}, the last domain "
+                "Fast DDS has port numbers for (7400 + 250 × domain): use 0 … 101, the "
+                "domains ROS advises on Linux")
     name = environ.get("RMW_IMPLEMENTATION")
     rclpy = importlib.util.find_spec("rclpy")
     if not name or rclpy is None or not rclpy.origin:  # no rclpy: its ImportError says it

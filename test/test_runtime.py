@@ -293,3 +293,31 @@ def test_an_rmw_that_is_not_installed_is_named_before_rcl_ends_the_process(tmp_p
                              text=True, env=env, timeout=120, cwd=repo)
         assert run.returncode == 2, run.stderr
         assert run.stderr.strip().splitlines() == [f"{prog}: {problem}"], run.stderr
+
+
+def test_a_domain_fast_dds_has_no_ports_for_is_named_before_it_ends_the_process(ros_domain_id):
+    """Fast DDS ends a process at its first node when ROS_DOMAIN_ID is above 232 (exit 1, a
+    log line about port numbers); the nodes say it in one line, exit 2. The limit is Fast
+    DDS's own: 232 starts a node, 233 ends the process."""
+    import os
+
+    assert runtime.rmw_problem({"ROS_DOMAIN_ID": str(runtime.FASTDDS_MAX_DOMAIN_ID)}) is None
+    other_rmw = runtime.rmw_problem({"ROS_DOMAIN_ID": "233",
+                                     "RMW_IMPLEMENTATION": "rmw_cyclonedds_cpp"})
+    assert "ROS_DOMAIN_ID" not in (other_rmw or "")  # its ports are its own business
+    node = ("import rclpy; rclpy.init(); rclpy.create_node('probe'); "
+            "print('started', flush=True); rclpy.shutdown()")
+    for domain, started in ((runtime.FASTDDS_MAX_DOMAIN_ID, True),
+                            (runtime.FASTDDS_MAX_DOMAIN_ID + 1, False)):
+        env = {**os.environ, "ROS_DOMAIN_ID": str(domain)}
+        run = subprocess.run([sys.executable, "-c", node], capture_output=True, text=True,
+                             env=env, timeout=120)
+        assert ("started" in run.stdout) == started, (domain, run.stdout, run.stderr)
+    problem = runtime.rmw_problem({"ROS_DOMAIN_ID": "233"})
+    assert problem.startswith("ROS_DOMAIN_ID=233 is above 232, the last domain Fast DDS has "
+                              "port numbers for"), problem
+    env = {**os.environ, "ROS_DOMAIN_ID": "233"}
+    run = subprocess.run([sys.executable, "-m", "clidd_ros.nodes.extractor_node"],
+                         capture_output=True, text=True, env=env, timeout=120)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().splitlines() == [f"clidd-extractor: cannot start: {problem}"]
