@@ -322,9 +322,9 @@ def test_similarity_distillation_is_zero_on_the_reference_and_pulls_a_student_to
         losses[-1], rel=0.05)
 
 
-def _blob_cache(path, size: int = 64, crops_count: int = 4):
+def _blob_cache(path, size: int = 64, crops_count: int = 4, seed: int = 0):
     """A small synthetic teacher cache: blob crops with keypoints at the blobs."""
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     crops, counts, keypoints, descriptors = [], [], [], []
     for _ in range(crops_count):
         crop = np.zeros((size, size, 3), np.uint8)
@@ -452,3 +452,42 @@ def test_a_run_with_a_weight_average_exports_it_and_resumes_it(tmp_path):
     after = torch.load(out / "checkpoint.pt", weights_only=True)
     expected = saved["average"][name].lerp(after["model"][name], 0.5)
     torch.testing.assert_close(after["average"][name], expected)
+
+
+def test_losses_compare_files_pair_for_pair_on_training_and_held_out_crops(tmp_path, capsys):
+    """`clidd-train losses`: the same pairs for every file (a file measured twice gives the
+    same figures, a held-out cache that is the training cache gives no gap), a trained
+    network below a random one on both, and a JSON row per file with its sha256."""
+    from clidd_ros.model import build_model, get_config
+    from clidd_ros.tools import train_cli
+    from clidd_ros.training.trainer import TrainConfig, train
+
+    cache = _blob_cache(tmp_path / "train.npz")
+    held_out = _blob_cache(tmp_path / "held.npz", seed=1)  # other crops
+    trained = train(TrainConfig(variant="A48", cache=str(cache), out=str(tmp_path / "run"),
+                                iterations=40, batch_size=2, threads=1))
+    random_file = tmp_path / "random.pt"
+    torch.save(build_model(get_config("A48")).state_dict(), random_file)
+    out = tmp_path / "losses.json"
+    args = ["losses", "--variant", "A48", "--weights", str(trained), "--variant", "A48",
+            "--weights", str(random_file), "--variant", "A48", "--weights", str(trained),
+            "--cache", str(cache), "--held-out", str(held_out), "--pairs", "4",
+            "--keypoints", "32", "--threads", "1", "--out", str(out)]
+    assert train_cli.main(args) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["weights_sha256"] for r in rows] == [sha256_of(trained), sha256_of(random_file),
+                                                   sha256_of(trained)]
+    assert rows[0]["training"] == rows[2]["training"] and rows[0]["held_out"] == rows[2]["held_out"]
+    for split in ("training", "held_out"):
+        assert rows[0][split]["us_mean"] < rows[1][split]["us_mean"]
+    assert f"A48 {trained}: DS training " in capsys.readouterr().out
+    same = tmp_path / "same.json"
+    assert train_cli.main([*args[:args.index("--held-out") + 1], str(cache), "--pairs", "4",
+                           "--keypoints", "32", "--threads", "1", "--out", str(same)]) == 0
+    row = json.loads(same.read_text())["rows"][0]
+    assert row["training"] == row["held_out"]
+    with pytest.raises(SystemExit) as refused:
+        train_cli.main(["losses", "--variant", "A48", "--variant", "A48", "--weights",
+                        str(trained), "--cache", str(cache), "--held-out", str(held_out)])
+    assert refused.value.code == 2
+    assert "give one --weights per --variant (2), got 1" in capsys.readouterr().err

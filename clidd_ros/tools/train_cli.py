@@ -1,7 +1,8 @@
 """`clidd-train`: distil a CLIDD variant from ALIKED-N32 on a folder of photographs.
 
 `clidd-train ship ...` and `clidd-train record ...` apply the shipping rule (see
-``clidd-train ship --help``)."""
+``clidd-train ship --help``); `clidd-train losses ...` compares files' losses on training and
+held-out photographs; `clidd-train pack ...` packs teacher caches for another machine."""
 from __future__ import annotations
 
 import argparse
@@ -125,6 +126,10 @@ def main(argv: list[str] | None = None) -> int:
         from .pack_cli import main as pack_main
 
         return pack_main(argv[1:])
+    if argv and argv[0] == "losses":
+        from .losses_cli import main as losses_main
+
+        return losses_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.init is not None and args.resume:

@@ -420,3 +420,29 @@ def plot_losses(log_path: Path, png_path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
+
+
+def pair_losses(model, cache: TeacherCache, pairs: int, max_keypoints: int = 1024,
+                seed: int = 0, homography: HomographyRanges | None = None
+                ) -> dict[str, float]:
+    """The DS and US losses (no gradient, inference mode) of ``model`` on ``pairs``
+    homography pairs of ``cache``, one crop each, drawn by ``seed``: the same pairs for every
+    network, so files compare pair for pair. On a cache of held-out photographs against one
+    of the training photographs, the gap says how much a network learnt the photographs
+    rather than the task."""
+    cfg = TrainConfig(variant="", cache="", out="", batch_size=1, max_keypoints=max_keypoints,
+                      homography=homography or HomographyRanges())
+    rng = np.random.default_rng(seed)
+    was_training = model.training
+    model.eval()
+    ds, us = [], []
+    try:
+        with torch.no_grad():
+            for _ in range(pairs):
+                parts = training_step(model, _sample_batch(cache, cfg, rng), (1.0, 0.0, 1.0))
+                ds.append(float(parts["ds"]))
+                us.append(float(parts["us"]))
+    finally:
+        model.train(was_training)
+    return {"pairs": pairs, "ds_mean": float(np.mean(ds)), "ds_median": float(np.median(ds)),
+            "us_mean": float(np.mean(us))}
