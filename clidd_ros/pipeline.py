@@ -513,15 +513,24 @@ def _incompatibility(frame0: FeaturesMessage, frame1: FeaturesMessage) -> str | 
 
 
 class SequentialPairs:
-    """Pairs each frame with the previous one of the same source."""
+    """Pairs each frame with the previous one of the same source (a camera of a rig, or the
+    frame_id of a topic that several cameras publish to). It keeps the newest frame of at most
+    ``max_sources`` sources, forgetting the one heard from longest ago."""
 
-    def __init__(self):
+    def __init__(self, max_sources: int = 64):
         self._previous: dict[str, FeaturesMessage] = {}
+        self._max_sources = max_sources
+
+    @property
+    def sources(self) -> list[str]:
+        return list(self._previous)
 
     def push(self, frame: FeaturesMessage, source: str = "") -> tuple[FeaturesMessage,
                                                                    FeaturesMessage] | None:
-        previous = self._previous.get(source)
-        self._previous[source] = frame
+        previous = self._previous.pop(source, None)
+        self._previous[source] = frame  # the last heard goes last
+        if len(self._previous) > self._max_sources:
+            del self._previous[next(iter(self._previous))]
         return None if previous is None else (previous, frame)
 
 

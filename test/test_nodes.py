@@ -500,6 +500,61 @@ def test_matcher_sequential_shifted_crop(ros):
     np.testing.assert_array_equal(kp0[decoded.indices0], decoded.keypoints0)
 
 
+def test_cameras_sharing_the_features_topic_are_each_matched_with_themselves(ros, capfd):
+    """Two cameras (frame_ids) interleaved on one features topic: each frame is paired with
+    the previous one of its own camera, never with the other camera's, and the node says
+    so once."""
+    matcher(ros, Parameter("qos_reliability", value="reliable"), Parameter("qos_depth", value=10))
+    matches = ros.collect(PointCloud2, "matches")
+    pub = ros.publisher(PointCloud2, "features", 10)
+    ros.wait_for_publisher("matches")
+    shifts = {"left": (7.0, -4.0), "right": (-3.0, 5.0)}
+    crops = {name: shifted_crops(shift=shift) for name, shift in shifts.items()}
+    for name, ((kp0, d0), _) in crops.items():  # each camera's first frame, with itself
+        publish_until(pub, features_msg(kp0, d0, "A48", sec=1, frame_id=name), matches)
+    count = len(matches)
+    for name, (_, (kp1, d1)) in crops.items():  # the second frames, one after the other
+        pub.publish(features_msg(kp1, d1, "A48", sec=2, frame_id=name))
+    assert wait_until(lambda: len(matches) >= count + 2)
+    for msg in matches[count:count + 2]:
+        decoded = pointcloud2_to_matches(msg)
+        assert decoded.frame_id0 == decoded.frame_id1
+        assert decoded.stamp0 == (1, 0) and decoded.stamp1 == (2, 0)
+        np.testing.assert_allclose(decoded.keypoints0 - decoded.keypoints1,
+                                   np.tile(shifts[decoded.frame_id1],
+                                           (len(decoded.confidence), 1)), atol=1e-4)
+    err = capfd.readouterr().err
+    assert err.count("/features carries frames of 2 frame_ids ('left', 'right'): each frame "
+                     "is matched with the previous one of its own frame_id") == 1, err
+
+
+def test_a_second_publisher_makes_no_lost_messages(ros, capfd):
+    """Each publisher numbers its own messages: a second camera on the topic (at its
+    message 1 while the first is at 5) must not count as 4 lost, and the node says that it
+    does not count while there are two."""
+    node = extractor(ros, Parameter("qos_reliability", value="reliable"),
+                     Parameter("qos_depth", value=10))
+    features = ros.collect(PointCloud2, "features")
+    first = ros.publisher(Image, "image", 10)
+    ros.wait_for_publisher("features")
+    received = lambda: node.health.counters.snapshot()["received"]  # noqa: E731
+    publish_until(first, image_msg(scene(), "mono8", sec=1), features)
+    for _ in range(4):
+        before = received()
+        first.publish(image_msg(scene(), "mono8", sec=1))
+        assert wait_until(lambda before=before: received() > before)
+    second = ros.publisher(Image, "image", 10)
+    assert wait_until(lambda: node.count_publishers("/image") == 2)
+    for publisher in (second, first, second):
+        before = received()
+        publisher.publish(image_msg(scene(), "mono8", sec=2))
+        assert wait_until(lambda before=before: received() > before)
+    assert node.health.counters.snapshot()["lost_in_transport"] == 0
+    err = capfd.readouterr().err
+    assert err.count("/image: 2 publishers: messages lost before reaching the node are not "
+                     "counted while there is more than one (each numbers its own)") == 1, err
+
+
 def test_matcher_debug_image_side_by_side_from_the_images(ros):
     """publish_debug_image: the matcher subscribes to `image`, pairs each features message
     with the image of its stamp and publishes both side by side; a pair whose image never

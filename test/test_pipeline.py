@@ -230,6 +230,15 @@ def test_sequential_pairs_per_source():
     assert pairs.push("a0", "left") is None and pairs.push("b0", "right") is None
     assert pairs.push("a1", "left") == ("a0", "a1")
     assert pairs.push("a2", "left") == ("a1", "a2")
+    assert pairs.sources == ["right", "left"]  # the last heard last
+
+
+def test_sequential_pairs_forget_the_source_heard_from_longest_ago():
+    pairs = SequentialPairs(max_sources=2)
+    for frame, source in (("a0", "a"), ("b0", "b"), ("a1", "a"), ("c0", "c")):
+        pairs.push(frame, source)
+    assert pairs.sources == ["a", "c"]  # b was heard from longest ago
+    assert pairs.push("b1", "b") is None and pairs.push("a2", "b") == ("b1", "a2")
 
 
 def test_approximate_sync_pairs_within_slop_only():

@@ -82,3 +82,17 @@ def test_without_a_logger_or_sequence_numbers_nothing_is_said():
     gaps = transport.SequenceGaps()
     assert [gaps.lost(numbered(n)) for n in (1, 5)] == [0, 3]
     assert transport.SequenceGaps(Logger()).lost(None) == 0
+
+
+def test_nothing_is_counted_while_a_topic_has_two_publishers(clock):
+    logger = Logger()
+    publishers = [1]
+    gaps = transport.SequenceGaps(logger, "/image", count_publishers=lambda topic: publishers[0])
+    assert [gaps.lost(numbered(n)) for n in (1, 2, 5)] == [0, 0, 2]
+    publishers[0] = 2  # a second camera at its message 1, the first at 6, 7
+    assert [gaps.lost(numbered(n)) for n in (1, 6, 2, 7)] == [0, 0, 0, 0]
+    publishers[0] = 1  # the second is gone: counting starts afresh
+    assert [gaps.lost(numbered(n)) for n in (8, 10)] == [0, 1]
+    assert logger.lines[1:] == ["/image: 2 publishers: messages lost before reaching the node "
+                                "are not counted while there is more than one (each numbers "
+                                "its own)"]

@@ -200,7 +200,8 @@ def _node_class():
             # new subscriptions: sequence numbers start afresh (set before they exist)
             image_topics = {camera: _topic(camera, "image/compressed" if compressed else "image")
                             for camera in cameras}
-            self._gaps_of = {camera: SequenceGaps(self.get_logger(), self.resolve_topic_name(topic))
+            self._gaps_of = {camera: SequenceGaps(self.get_logger(), self.resolve_topic_name(topic),
+                                                  count_publishers=self.count_publishers)
                              for camera, topic in image_topics.items()}
             self._gaps = self._gaps_of.get("")
             if self._rig is not None:

@@ -156,8 +156,10 @@ def _node_class():
                 return
             sides = self._sides
             self._gaps = [SequenceGaps(self.get_logger(), self.resolve_topic_name(
-                f"features{side}")) for side in sides]  # new subscriptions: new numbers
+                f"features{side}"), count_publishers=self.count_publishers)
+                for side in sides]  # new subscriptions: new numbers
             self._pairs = SequentialPairs()  # no pair across an inactive stretch
+            self._sources_named = 1
             self._matches_pub = self.create_publisher(
                 PointCloud2, "matches", 10,
                 event_callbacks=logged_matches(self, "matches", publisher=True))
@@ -226,7 +228,7 @@ def _node_class():
                 self.health.counters.add("malformed")
                 self.health.warn(f"skipped a malformed features message: {exc}")
                 return
-            pair = tuple(frames) if self._pair_mode else self._pairs.push(frames[0])
+            pair = tuple(frames) if self._pair_mode else self._sequential_pair(frames[0])
             if pair is None:  # the first frame: nothing to match it with yet
                 self.health.counters.add("unpaired")
                 return
@@ -241,6 +243,21 @@ def _node_class():
             self.health.counters.add("matched")
             if self._debug_pub is not None:
                 self._publish_debug(result)
+
+        def _sequential_pair(self, frame):
+            """The frame and the previous one of its frame_id: cameras that share the
+            features topic are each matched with themselves, never with each other."""
+            pair = self._pairs.push(frame, frame.frame_id)
+            sources = self._pairs.sources
+            if len(sources) > self._sources_named:
+                self._sources_named = len(sources)
+                if len(sources) > 1:
+                    self.get_logger().info(
+                        f"{self.resolve_topic_name('features')} carries frames of "
+                        f"{len(sources)} frame_ids ({', '.join(repr(s) for s in sources[:8])}"
+                        f"{', ...' if len(sources) > 8 else ''}): each frame is matched with "
+                        "the previous one of its own frame_id")
+            return pair
 
         def _publish_debug(self, result) -> None:
             sides = (0, 1) if self._pair_mode else (0, 0)
@@ -301,7 +318,8 @@ def _node_class():
 
         def _start_rig(self, values) -> None:
             self._gaps_of = {camera: SequenceGaps(self.get_logger(), self.resolve_topic_name(
-                f"{camera}/features")) for camera in self._rig_cameras}
+                f"{camera}/features"), count_publishers=self.count_publishers)
+                for camera in self._rig_cameras}
             self._pairs = SequentialPairs()  # no pair across an inactive stretch
             self._publishers_of = {name: self.create_publisher(
                 PointCloud2, topic, 10,

@@ -103,12 +103,18 @@ class SequenceGaps:
     how many since the last line, and the likely reason
     (:func:`clidd_ros.runtime.lost_messages_hint`). The counts go to the node's counters.
 
-    Assumes one publisher per topic (the usual camera driver): a jump forward counts the
-    skipped numbers, a jump back (a restarted or second publisher) restarts the count.
+    Each publisher numbers its own messages: with one (the usual camera driver) a jump
+    forward counts the skipped numbers and a jump back (a restarted driver) restarts the
+    count. Given ``count_publishers`` (a node's, asked with the topic at each message: a few
+    microseconds), nothing is counted while the topic has more than one publisher, whose
+    numbers interleave (a camera at message 1000 and one that just started would make 999
+    lost of every other message), and the node says so once.
     """
 
     def __init__(self, logger=None, topic: str = "", period: float = 10.0,
-                 reader: str = "the node"):
+                 reader: str = "the node", count_publishers=None):
+        self._count_publishers = count_publishers
+        self._shared_said = False
         self._last: int | None = None
         self.total = 0  # lost since this subscription began
         self._logger, self._topic, self._period, self._reader = logger, topic, period, reader
@@ -121,6 +127,16 @@ class SequenceGaps:
         bytes: for the warning's sizes)."""
         number = (message_info or {}).get("publication_sequence_number")
         if not number:
+            return 0
+        publishers = self._count_publishers(self._topic) if self._count_publishers else 1
+        if publishers > 1:
+            self._last = None  # counting starts afresh once one publisher is left
+            if not self._shared_said and self._logger is not None:
+                self._shared_said = True
+                self._logger.warning(
+                    f"{self._topic}: {publishers} publishers: messages lost before reaching "
+                    f"{self._reader} are not counted while there is more than one (each "
+                    "numbers its own)")
             return 0
         gap = number - self._last - 1 if self._last is not None and number > self._last else 0
         self._last = number

@@ -190,7 +190,8 @@ def record_topics(output: str | Path, topics: list[str], duration: float | None 
             announce_partial(bag, log)
             last = [None]
             subscriptions = []
-            gaps = {topic: SequenceGaps(_Warnings(log), topic, reader="the recorder")
+            gaps = {topic: SequenceGaps(_Warnings(log), topic, reader="the recorder",
+                                         count_publishers=node.count_publishers)
                     for topic in topics}
             for topic in topics:
                 connection = bag.add_topic(topic, types[topic])
