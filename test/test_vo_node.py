@@ -110,6 +110,28 @@ def test_matches_in_odometry_out_and_bad_messages_counted(ros):
     assert int(values["inliers"]) > 0.9 * len(pixels0) and float(values["inlier_ratio"]) > 0.9
 
 
+def test_matches_of_a_second_camera_are_named(ros, capfd):
+    """One vo node tracks one camera: matches of another frame_id on its topic are named
+    in a warning (they would make one trajectory of both)."""
+    from clidd_ros.nodes.vo_node import make_node
+
+    ros.add(make_node(ros.context))
+    odometry = ros.collect(Odometry, "odom")
+    matches_pub = ros.publisher(PointCloud2, "matches", 10)
+    info_pub = ros.publisher(CameraInfo, "camera_info")
+    ros.wait_for_publisher("odom")
+    pixels0, pixels1, _ = correspondences(motion(degrees=0.0, translation=(0.0, 0.0, 0.5)))
+    assert wait_until(lambda: info_pub.publish(camera_info()) or matches_pub.publish(
+        matches(pixels0, pixels1, 0, 1)) or odometry)
+    other = matches(pixels0, pixels1, 1, 2)
+    other.header.frame_id = "rear_optical"
+    line = ("/matches: matches of frame_id 'rear_optical' after 'cam_optical': this node "
+            "tracks one camera")
+    err = []
+    assert wait_until(lambda: matches_pub.publish(other) or err.append(capfd.readouterr().err)
+                      or line in "".join(err)), "".join(err)
+
+
 def test_help_needs_no_dds():
     script = Path(sys.executable).parent / "clidd-vo"
     result = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=60,

@@ -101,6 +101,7 @@ PARAMS = (
     *MANAGED_PARAMS,
 )
 DEFAULT_CHILD_FRAME = "camera"
+MAX_NAMED_FRAMES = 8  # frame_ids of matches named in a warning (beyond: a broken publisher)
 
 HELP = usage("clidd-vo", SUMMARY, PARAMS, TOPICS)
 
@@ -169,6 +170,7 @@ def _node_class():
             self.health = Health(self.get_logger(), ("received", "tracked", "failures",
                                                      "gaps"), warn_on=("failures", "gaps"))
             self._last_step = None
+            self._camera_frames: list[str] = []  # frame_ids of the matches heard
             self._tf_cls = tf_message_class() if values["publish_tf"] else None
             if self._tf_cls is None and values["publish_tf"]:
                 self.get_logger().info("tf2_msgs is not installed: publishing no TF "
@@ -254,6 +256,15 @@ def _node_class():
             gaps = self.tracker.gaps
             record = self.tracker.process(msg)
             self._last_step = record.step
+            frames = self._camera_frames  # each new frame_id is said once
+            if record.frame_id not in frames and len(frames) < MAX_NAMED_FRAMES:
+                if frames:
+                    self.get_logger().warning(
+                        f"{self.resolve_topic_name('matches')}: matches of frame_id "
+                        f"{record.frame_id!r} after {frames[-1]!r}: this node tracks one "
+                        "camera, and two on one topic give one trajectory of both; run a vo "
+                        "node per camera (remap its matches)")
+                frames.append(record.frame_id)
             if self.tracker.gaps > gaps:
                 self.health.counters.add("gaps")
                 self.health.warn("a matches message is missing (its frame 0 is not the "
